@@ -1,0 +1,105 @@
+"""Per-subject MuJoCo models from the packaged MJCF template, and their batch for MJX.
+
+Each subject's `mujoco.MjModel` is compiled by MuJoCo from the template with Winter's segment
+values (so derived constants such as subtree masses and inverse weights are MuJoCo's own). The
+batch for MJX is one `mjx.Model` whose body-dependent fields carry a leading subject axis; the
+returned `in_axes` tree says which (Brax's `domain_randomize` pattern), so a one-subject step is
+vmapped over the batch.
+"""
+
+import functools
+from importlib import resources
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from hipexo_jax import anthropometry
+
+TEMPLATE = resources.files("hipexo_jax") / "assets" / "subject.xml"
+SIDES = ("l", "r")
+
+# Indices into qpos/qvel (joint order of the template) and ctrl (actuator order).
+HIP = (0, 3)
+KNEE = (1, 4)
+EXO = (2, 5)
+CTRL_EXO = (0, 1)
+CTRL_HIP = (2, 4)
+CTRL_KNEE = (3, 5)
+TORQUE_LIMIT_NM = 105.9  # UTO-52 motor through 100:1 harmonic drive, peak (paper, Sec. II.A)
+
+
+def build_subject_model(body_mass_kg: float, height_m: float) -> mujoco.MjModel:
+  """Compiles the template for one body (Winter 2009, Table 4.1 segment values)."""
+  spec = mujoco.MjSpec.from_file(str(TEMPLATE))
+  seg = anthropometry.leg_segments(body_mass_kg, height_m)
+  spec.body("pelvis").pos = [0.0, 0.0, anthropometry.leg_length_m(height_m)]
+  foot_drop = 0.5 * anthropometry.ANKLE_HEIGHT_FRACTION * height_m
+  for s in SIDES:
+    for name, child in (("thigh", "shank"), ("shank", "foot")):
+      b = spec.body(f"{name}_{s}")
+      g = seg[name]
+      b.mass = g.mass_kg
+      b.ipos = [0.0, 0.0, -g.com_from_proximal_m]
+      # Hinge-axis (y) inertia from the radius of gyration; x equal, long axis a fifth of it.
+      b.inertia = [g.inertia_com_kgm2, g.inertia_com_kgm2, 0.2 * g.inertia_com_kgm2]
+      spec.body(f"{child}_{s}").pos = [0.0, 0.0, -g.length_m]
+      spec.geom(f"{name}_{s}").fromto = [0, 0, 0, 0, 0, -g.length_m]
+    f = spec.body(f"foot_{s}")
+    g = seg["foot"]
+    f.mass = g.mass_kg
+    f.ipos = [anthropometry.FOOT_COM_AHEAD_OF_ANKLE * g.length_m, 0.0, -foot_drop]
+    f.inertia = [g.inertia_com_kgm2, g.inertia_com_kgm2, 0.2 * g.inertia_com_kgm2]
+  return spec.compile()
+
+
+@functools.cache
+def varying_fields() -> tuple[str, ...]:
+  """mjx.Model leaves that depend on the body, found by comparing two very different bodies.
+
+  Fixed for every population, so the batch's tree structure (and the compiled step) never
+  depends on which subjects happen to be in it.
+  """
+  a = jax.tree_util.tree_flatten_with_path(mjx.put_model(build_subject_model(45.0, 1.45)))[0]
+  b = jax.tree_util.tree_flatten_with_path(mjx.put_model(build_subject_model(120.0, 2.05)))[0]
+  names = []
+  for (path, x), (_, y) in zip(a, b):
+    if isinstance(x, (np.ndarray, jax.Array)) and not np.array_equal(x, y):
+      names.append(jax.tree_util.keystr(path))
+  return tuple(names)
+
+
+def _mj_field(m: mujoco.MjModel, name: str) -> np.ndarray:
+  """The MjModel array behind an mjx.Model leaf named like '.stat.center'."""
+  obj = m
+  for attr in name.strip(".").split("."):
+    obj = getattr(obj, attr)
+  return np.asarray(obj)
+
+
+def stack_models(models: Sequence[mujoco.MjModel]) -> tuple[mjx.Model, mjx.Model]:
+  """One mjx.Model for a batch of subject models, and its vmap `in_axes` tree.
+
+  Body-dependent leaves (see `varying_fields`) get a leading subject axis, read straight from
+  each compiled MjModel; the rest are shared with the first subject's mjx.Model. (MJX keeps a
+  few NumPy arrays as static metadata; of those only `geom_rbound_hfield` depends on the body,
+  and it is read only by collision detection, which the template disables.)
+  """
+  if not models:
+    raise ValueError("models: need at least one subject model")
+  varying = set(varying_fields())
+  leaves0, treedef = jax.tree_util.tree_flatten_with_path(mjx.put_model(models[0]))
+  leaves, axes = [], []
+  for path, leaf in leaves0:
+    name = jax.tree_util.keystr(path)
+    if name in varying:
+      stacked = np.stack([_mj_field(m, name) for m in models]).astype(leaf.dtype)
+      leaves.append(jnp.asarray(stacked.reshape((len(models),) + leaf.shape)))
+      axes.append(0)
+    else:
+      leaves.append(leaf)
+      axes.append(None)
+  return treedef.unflatten(leaves), treedef.unflatten(axes)
