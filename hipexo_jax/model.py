@@ -103,3 +103,13 @@ def stack_models(models: Sequence[mujoco.MjModel]) -> tuple[mjx.Model, mjx.Model
       leaves.append(leaf)
       axes.append(None)
   return treedef.unflatten(leaves), treedef.unflatten(axes)
+
+
+def flatten_axes(in_axes: mjx.Model) -> tuple:
+  """The `in_axes` tree as a hashable tuple (for a static jit argument)."""
+  return tuple(jax.tree.leaves(in_axes, is_leaf=lambda x: x is None))
+
+
+def unflatten_axes(m: mjx.Model, axes: tuple) -> mjx.Model:
+  """Inverse of `flatten_axes`, on the structure of model `m`."""
+  return jax.tree.unflatten(jax.tree.structure(m), axes)

@@ -1,0 +1,61 @@
+"""Default exoskeleton and controller parameters, and the calibrated values that override them.
+
+`sims/calibrate.py` writes `assets/calibration.json`; the values it holds replace the
+hand-set defaults below (the file records what the calibration reached, and how).
+"""
+
+import json
+from importlib import resources
+
+import jax.numpy as jnp
+
+from hipexo_jax import controller, detection, model, profile, sim
+
+CALIBRATION = resources.files("hipexo_jax") / "assets" / "calibration.json"
+
+EXO = dict(
+    cuff_stiffness_nm_rad=300.0,  # strap-and-cuff interfaces: a few hundred N·m/rad (Yandell et al. 2017)
+    cuff_damping_nms_rad=2.0,
+    armature_kgm2=0.11,  # ~1.1e-5 kg·m² rotor × 100² harmonic drive
+    joint_damping_nms_rad=0.5,
+    coulomb_friction_nm=1.0,
+    friction_eps_rad_s=0.05,
+    angle_noise_rad=2e-4,
+    torque_noise_nm=0.2,
+)
+CONTROLLER = dict(
+    virtual_inertia_kgm2=0.05,
+    virtual_damping_nms=0.0,
+    kp_motor_nm_rad=600.0,
+    kd_motor_nms_rad=12.0,
+    torque_ff_gain=1.0,
+    friction_comp_nm=1.0,
+    friction_eps_rad_s=0.05,
+    velocity_cutoff_hz=40.0,
+    torque_limit_nm=model.TORQUE_LIMIT_NM,
+    ramp_cycles=3.0,
+)
+
+
+def calibrated() -> dict:
+  """{'exo': {...}, 'controller': {...}} from the checked-in calibration (empty if absent)."""
+  if not CALIBRATION.is_file():
+    return {"exo": {}, "controller": {}}
+  data = json.loads(CALIBRATION.read_text())
+  return {"exo": data.get("exo", {}), "controller": data.get("controller", {})}
+
+
+def _f32(d):
+  return {k: jnp.asarray(v, jnp.float32) for k, v in d.items()}
+
+
+def exo_params(**overrides) -> sim.ExoParams:
+  return sim.ExoParams(**_f32({**EXO, **calibrated()["exo"], **overrides}))
+
+
+def controller_params(body_mass_kg: float, **overrides) -> controller.ControllerParams:
+  values = {**CONTROLLER, **calibrated()["controller"], **overrides}
+  det = {k: values.pop(k) for k in list(values) if k.startswith("det_")}
+  values.setdefault("peak_nm", profile.PEAK_NM_PER_KG * body_mass_kg)
+  return controller.ControllerParams(
+      detector=detection.default_params(**{k[4:]: v for k, v in det.items()}), **_f32(values))

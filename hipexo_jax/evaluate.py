@@ -1,0 +1,75 @@
+"""Batch evaluation: many subjects (or many parameter sets) through `sim.run_cycles` at once.
+
+Host-side glue used by the CLI and the calibration: builds and validates inputs, broadcasts
+per-subject parameters, and vmaps the one-subject trial once, at the outside.
+"""
+
+import functools
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hipexo_jax import defaults, model, profile, sim, subjects as subjects_lib
+from hipexo_jax.subjects import Subject, check_range
+
+
+def check_timing(t_peak_pct: float, t_offset_pct: float):
+  """Timings inside the paper's bounds with t_offset > t_peak, else ValueError naming the field."""
+  check_range("t_peak", t_peak_pct, *profile.PEAK_BOUNDS_PCT)
+  check_range("t_offset", t_offset_pct, *profile.OFFSET_BOUNDS_PCT)
+  if not t_offset_pct > t_peak_pct:
+    raise ValueError(f"t_offset={t_offset_pct!r} is not allowed: must be greater than t_peak={t_peak_pct!r}")
+
+
+@functools.partial(jax.jit, static_argnames=("axes", "n_cycles", "warmup_cycles", "max_steps"))
+def _run(m, params, keys, *, axes, n_cycles, warmup_cycles, max_steps):
+  in_axes = model.unflatten_axes(m, axes)
+  return jax.vmap(
+      lambda m_, p, k: sim.run_cycles(m_, p, k, n_cycles, warmup_cycles, max_steps),
+      in_axes=(in_axes, 0, 0))(m, params, keys)
+
+
+def _stack(dicts_or_params):
+  return jax.tree.map(lambda *x: jnp.stack(x), *dicts_or_params)
+
+
+def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=(25.0, 45.0),
+             n_cycles: int = 20, warmup_cycles: int = 5, seed: int = 0,
+             exo: Sequence[dict] | dict | None = None, ctrl: Sequence[dict] | dict | None = None,
+             assist_sides=(True, False), built=None) -> dict:
+  """Runs each subject for `n_cycles` recorded cycles; returns per-cycle NumPy arrays.
+
+  `mode`, `timing_pct` (shape (2,) or (N, 2)), `exo` and `ctrl` (override dicts) may be given per
+  subject. Subject i uses PRNG stream fold_in(key(seed), i).
+  """
+  n = len(subjects)
+  if n < 1:
+    raise ValueError("subjects: need at least 1 subject")
+  if n_cycles < 1:
+    raise ValueError(f"cycles={n_cycles!r} is not allowed: must be an integer >= 1")
+  modes = [mode] * n if isinstance(mode, str) else list(mode)
+  for md in modes:
+    if md not in sim.MODES:
+      raise ValueError(f"mode={md!r} is not allowed: must be one of {', '.join(sim.MODES)}")
+  timing = np.broadcast_to(np.asarray(timing_pct, np.float32), (n, 2))
+  for tp, to in timing:
+    check_timing(float(tp), float(to))
+  exo = [exo or {}] * n if exo is None or isinstance(exo, dict) else list(exo)
+  ctrl = [ctrl or {}] * n if ctrl is None or isinstance(ctrl, dict) else list(ctrl)
+
+  m, in_axes, hp = built if built is not None else subjects_lib.build(subjects)
+  params = sim.SimParams(
+      human=hp,
+      exo=_stack([defaults.exo_params(**e) for e in exo]),
+      ctrl=_stack([defaults.controller_params(s.body_mass_kg, **c) for s, c in zip(subjects, ctrl)]),
+      mode=jnp.asarray([sim.MODES.index(md) for md in modes], jnp.int32),
+      assist_sides=jnp.broadcast_to(jnp.asarray(assist_sides, bool), (n, 2)),
+      timing_pct=jnp.asarray(timing))
+  base = jax.random.key(seed)
+  keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
+  max_steps = int((warmup_cycles + n_cycles + 3) * 1.3 * max(s.stride_s for s in subjects) / 0.001)
+  table = _run(m, params, keys, axes=model.flatten_axes(in_axes), n_cycles=n_cycles, warmup_cycles=warmup_cycles,
+               max_steps=max_steps)
+  return {k: np.asarray(v) for k, v in vars(table).items()}

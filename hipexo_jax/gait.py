@@ -1,0 +1,73 @@
+"""Normative walking: reference joint angles, cadence, and the stance-phase hip load.
+
+Phase `phi` is in gait cycles (0 = heel strike, 1 = next heel strike of the same leg) for the
+human; the controller's cycle (0 = maximum hip flexion) is a different, detected one.
+
+Reference angles are sampled every 5 % of the cycle from the normative curves of D. A. Winter,
+*Biomechanics and Motor Control of Human Movement*, 4th ed. (2009), Appendix A (natural cadence,
+sagittal hip and knee angles; values read to ~1° and rounded), and fitted with a short Fourier
+series (`HARMONICS` harmonics) so the reference is smooth and periodic.
+"""
+
+import numpy as np
+import jax.numpy as jnp
+
+HARMONICS = 5
+# Hip flexion (+) and knee flexion (+), degrees, at 0, 5, ..., 95 % of the heel-strike cycle.
+HIP_DEG = np.array([21, 21, 19, 16, 12, 8, 4, 0, -3, -6, -9, -9.5, -6, 2, 11, 18, 23, 25.5, 25, 23])
+KNEE_DEG = np.array([4, 11, 17, 19, 17, 13, 9, 6, 5, 6, 10, 18, 30, 45, 57, 61, 55, 40, 20, 7])
+
+# Stance-phase external hip load, N·m per kg of body mass, written as the net hip extensor moment
+# that body-weight support and propulsion demand on top of the swinging leg's own dynamics:
+# an extensor peak in loading response and a flexor peak in late stance (Winter 2009, App. A,
+# hip moment of natural cadence, ~+0.6 and ~-0.6 N·m/kg). Raised-cosine bumps: (peak N·m/kg,
+# centre phase, half-width phase).
+STANCE_BUMPS = ((0.55, 0.08, 0.12), (-0.55, 0.50, 0.14))
+
+# Step length ~0.415 x height at the reference speed (common anthropometric rule, e.g. Winter 2009
+# Ch. 1), growing with the square root of speed (Grieve, Biomed. Eng. 3:119, 1968).
+STEP_LENGTH_PER_HEIGHT = 0.415
+REFERENCE_SPEED_MPS = 1.3
+
+
+def fourier_fit(samples: np.ndarray, harmonics: int = HARMONICS) -> np.ndarray:
+  """Least-squares Fourier coefficients [a0, a1..aH, b1..bH] of samples equally spaced over a cycle."""
+  n = len(samples)
+  phi = np.arange(n) / n
+  k = np.arange(1, harmonics + 1)
+  basis = np.concatenate(
+      [np.ones((n, 1)), np.cos(2 * np.pi * np.outer(phi, k)), np.sin(2 * np.pi * np.outer(phi, k))], 1)
+  return np.linalg.lstsq(basis, samples, rcond=None)[0]
+
+
+def fourier(coef, phi):
+  """Value, d/dphi and d²/dphi² of a Fourier series [a0, a1..aH, b1..bH] at phase phi (cycles)."""
+  h = (coef.shape[-1] - 1) // 2
+  w = 2 * jnp.pi * jnp.arange(1, h + 1)
+  a, b = coef[..., 1:h + 1], coef[..., h + 1:]
+  c, s = jnp.cos(w * phi), jnp.sin(w * phi)
+  val = coef[..., 0] + jnp.sum(a * c + b * s, -1)
+  d1 = jnp.sum(w * (-a * s + b * c), -1)
+  d2 = jnp.sum(-(w ** 2) * (a * c + b * s), -1)
+  return val, d1, d2
+
+
+HIP_COEF = fourier_fit(np.deg2rad(HIP_DEG))
+KNEE_COEF = fourier_fit(np.deg2rad(KNEE_DEG))
+
+
+def stance_hip_moment(phi):
+  """Net hip extensor moment (N·m/kg, extension +) of the stance load at heel-strike phase phi."""
+  phi = jnp.mod(phi, 1.0)
+  out = 0.0
+  for peak, centre, half in STANCE_BUMPS:
+    x = jnp.clip((phi - centre) / half, -1.0, 1.0)
+    out = out + peak * 0.5 * (1 + jnp.cos(jnp.pi * x))
+  return out
+
+
+def stride_duration_s(height_m, speed_mps):
+  """Nominal stride (two steps) duration for a height and treadmill speed."""
+  height_m, speed_mps = np.asarray(height_m, float), np.asarray(speed_mps, float)
+  stride_m = 2 * STEP_LENGTH_PER_HEIGHT * height_m * np.sqrt(speed_mps / REFERENCE_SPEED_MPS)
+  return stride_m / speed_mps

@@ -1,0 +1,195 @@
+"""One subject wearing the exoskeleton, stepped by MJX at 1 kHz; written for one subject.
+
+`step(m, params, state, key) -> (state, outputs)` advances the human, the sensors, both sides'
+controllers and the physics by one time step. `run_cycles` is a whole trial as one compiled loop
+(a `lax.while_loop` over fixed blocks of `lax.scan`), ending when the requested number of gait
+cycles has been recorded. Callers vmap both over subjects with the model's `in_axes`.
+
+Modes: `free` cuts the cuff (the human walks without the exo, motors off); `zero-torque` runs the
+admittance loop with no assistance; `assist` assists the sides in `assist_sides`.
+"""
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from hipexo_jax import controller, human, metrics, model, sensors
+from hipexo_jax._pytree import pytree, static
+
+MODES = ("free", "zero-torque", "assist")
+FREE, ZERO_TORQUE, ASSIST = range(3)
+BLOCK_STEPS = 50  # steps per scan block inside the trial loop
+
+
+@pytree
+class ExoParams:
+  """Mechanics of the exoskeleton and its sensors (one set per subject)."""
+  cuff_stiffness_nm_rad: jax.Array
+  cuff_damping_nms_rad: jax.Array
+  armature_kgm2: jax.Array  # rotor inertia × 100² (harmonic drive), reflected to the joint
+  joint_damping_nms_rad: jax.Array
+  coulomb_friction_nm: jax.Array
+  friction_eps_rad_s: jax.Array  # smoothing velocity of the Coulomb friction, tanh(ω/ε)
+  angle_noise_rad: jax.Array
+  torque_noise_nm: jax.Array
+
+
+@pytree
+class SimParams:
+  human: human.HumanParams
+  exo: ExoParams
+  ctrl: controller.ControllerParams
+  mode: jax.Array  # int, one of FREE, ZERO_TORQUE, ASSIST
+  assist_sides: jax.Array  # (2,) bool, left, right
+  timing_pct: jax.Array  # (2,) t_peak, t_offset
+  dt: float = static(0.001)
+
+
+@pytree
+class SimState:
+  d: mjx.Data
+  human: human.HumanState
+  ctrl: controller.ControllerState  # batched over the two sides
+  effort_sq: jax.Array  # (2,) ∫ extensor torque² dt over the current cycle of each side
+  effort_t: jax.Array  # (2,) ∫ dt over that cycle
+  time_s: jax.Array
+
+
+@pytree
+class StepOutputs:
+  cycle: controller.CycleRecord  # (2,) per side
+  effort_rms_nm: jax.Array  # (2,) extensor RMS of the cycle that closes at an event
+  tau_int_nm: jax.Array  # (2,) true interaction torque
+  tau_motor_nm: jax.Array  # (2,)
+  tau_human_hip_nm: jax.Array  # (2,)
+  qpos: jax.Array
+
+
+def with_exo(m: mjx.Model, exo: ExoParams, coupled) -> mjx.Model:
+  """The subject's model with the exo's mechanics; an uncoupled cuff (free walking) has k = b = 0."""
+  c = jnp.asarray(coupled, jnp.float32)
+  ex = jnp.array(model.EXO)
+  return m.replace(
+      tendon_stiffness=jnp.full((2,), exo.cuff_stiffness_nm_rad * c),
+      tendon_damping=jnp.full((2,), exo.cuff_damping_nms_rad * c),
+      dof_armature=m.dof_armature.at[ex].set(exo.armature_kgm2),
+      dof_damping=m.dof_damping.at[ex].set(exo.joint_damping_nms_rad))
+
+
+def _initial_qpos(state: human.HumanState):
+  phis = jnp.mod(state.phi + jnp.array([0.0, 0.5]), 1.0)
+  q_ref, qd_ref = jax.vmap(lambda p: human._ref(p, state.amp, state.rate))(phis)  # (2 legs, 2)
+  qpos = jnp.zeros(6).at[jnp.array(model.HIP)].set(q_ref[:, 0]).at[jnp.array(model.KNEE)].set(q_ref[:, 1])
+  qvel = jnp.zeros(6).at[jnp.array(model.HIP)].set(qd_ref[:, 0]).at[jnp.array(model.KNEE)].set(qd_ref[:, 1])
+  ex, hp = jnp.array(model.EXO), jnp.array(model.HIP)
+  return qpos.at[ex].set(qpos[hp]), qvel.at[ex].set(qvel[hp])
+
+
+def init(m: mjx.Model, params: SimParams, key) -> SimState:
+  k_h, k_s = jax.random.split(key)
+  hs = human.init(params.human, k_h)
+  qpos, qvel = _initial_qpos(hs)
+  d = mjx.make_data(m).replace(qpos=qpos, qvel=qvel)
+  sens = sensors.read(with_exo(m, params.exo, params.mode != FREE), d, jnp.zeros(()),
+                      params.exo.angle_noise_rad, params.exo.torque_noise_nm, k_s,
+                      worn=params.mode != FREE)
+  ctrl = jax.vmap(lambda a: controller.init(params.ctrl, a, 0.0, params.timing_pct))(sens.angle_rad)
+  z = jnp.zeros(2)
+  return SimState(d=d, human=hs, ctrl=ctrl, effort_sq=z, effort_t=z, time_s=jnp.zeros(()))
+
+
+def step(m: mjx.Model, params: SimParams, state: SimState, key):
+  """One 1 kHz step of one subject. Returns (state, StepOutputs)."""
+  k_sens, k_human = jax.random.split(key)
+  coupled = params.mode != FREE
+  m = with_exo(m, params.exo, coupled)
+  d = state.d
+
+  # Controller: sees only the sensors.
+  sens = sensors.read(m, d, state.time_s, params.exo.angle_noise_rad, params.exo.torque_noise_nm,
+                      k_sens, worn=coupled)
+  assist_on = (params.mode == ASSIST) & params.assist_sides
+  ctrl, tau_motor, cycle = jax.vmap(
+      lambda s, a, t, on: controller.step(params.ctrl, s, a, t, sens.time_s, on, params.dt))(
+          state.ctrl, sens.angle_rad, sens.torque_nm, assist_on)
+  tau_motor = jnp.where(coupled, tau_motor, 0.0)
+
+  # Human: tracking torques and the stance load; exo joint friction.
+  tau_h, load, _ = human.torques(params.human, state.human, d.qpos, d.qvel)
+  ex = jnp.array(model.EXO)
+  friction = -params.exo.coulomb_friction_nm * jnp.tanh(d.qvel[ex] / params.exo.friction_eps_rad_s)
+  ctrl_vec = jnp.concatenate([tau_motor, tau_h.reshape(-1)])  # exo_l, exo_r, hip_l, knee_l, hip_r, knee_r
+  qfrc = jnp.zeros(6).at[jnp.array(model.HIP)].set(load).at[ex].set(friction)
+  tau_int = sensors.cuff_torque(m, d.qpos, d.qvel)
+  d = mjx.step(m, d.replace(ctrl=ctrl_vec, qfrc_applied=qfrc))
+
+  # Scoring (simulator truth): the human's extensor effort per detected cycle of each side.
+  ext_sq = metrics.extensor_torque(tau_h[:, 0]) ** 2 * params.dt
+  ev = cycle.event
+  effort_rms = jnp.sqrt(state.effort_sq / jnp.maximum(state.effort_t, 1e-6))
+  new = SimState(
+      d=d, human=human.advance(params.human, state.human, params.dt, k_human), ctrl=ctrl,
+      effort_sq=jnp.where(ev, 0.0, state.effort_sq) + ext_sq,
+      effort_t=jnp.where(ev, 0.0, state.effort_t) + params.dt,
+      time_s=state.time_s + params.dt)
+  out = StepOutputs(cycle=cycle, effort_rms_nm=effort_rms, tau_int_nm=tau_int,
+                    tau_motor_nm=tau_motor, tau_human_hip_nm=tau_h[:, 0], qpos=state.d.qpos)
+  return new, out
+
+
+@pytree
+class CycleTable:
+  """Recorded whole cycles per side, arrays (2 sides, n_cycles); NaN where not recorded."""
+  duration_s: jax.Array
+  eta: jax.Array
+  w_pos_j: jax.Array
+  w_neg_j: jax.Array
+  peak_power_w: jax.Array
+  effort_rms_nm: jax.Array
+  recorded: jax.Array  # (2,) int
+
+
+def run_cycles(m: mjx.Model, params: SimParams, key, n_cycles: int, warmup_cycles: int,
+               max_steps: int) -> CycleTable:
+  """Simulates one subject until `n_cycles` whole cycles past `warmup_cycles` are recorded on
+  both sides, or `max_steps`. One compiled loop; `n_cycles`, `warmup_cycles`, `max_steps` static."""
+  key, k0 = jax.random.split(key)
+  state = init(m, params, k0)
+  nan = jnp.full((2, n_cycles), jnp.nan)
+  table = CycleTable(nan, nan, nan, nan, nan, nan, jnp.zeros(2, jnp.int32))
+  complete = jnp.zeros(2, jnp.int32)
+
+  def record(carry, out: StepOutputs):
+    table, complete = carry
+    c = out.cycle
+    idx = complete - warmup_cycles
+    write = c.complete & (idx >= 0) & (idx < n_cycles)
+    col = jnp.clip(idx, 0, n_cycles - 1)
+    def put(arr, val):
+      return arr.at[jnp.arange(2), col].set(jnp.where(write, val, arr[jnp.arange(2), col]))
+    table = CycleTable(
+        duration_s=put(table.duration_s, c.duration_s), eta=put(table.eta, c.eta),
+        w_pos_j=put(table.w_pos_j, c.w_pos_j), w_neg_j=put(table.w_neg_j, c.w_neg_j),
+        peak_power_w=put(table.peak_power_w, c.peak_power_w),
+        effort_rms_nm=put(table.effort_rms_nm, out.effort_rms_nm),
+        recorded=table.recorded + write.astype(jnp.int32))
+    return table, complete + c.complete.astype(jnp.int32)
+
+  def block(carry):
+    state, table, complete, i, key = carry
+    key, sub = jax.random.split(key)
+    def body(c, k):
+      state, table, complete = c
+      state, out = step(m, params, state, k)
+      table, complete = record((table, complete), out)
+      return (state, table, complete), None
+    (state, table, complete), _ = jax.lax.scan(
+        body, (state, table, complete), jax.random.split(sub, BLOCK_STEPS))
+    return state, table, complete, i + BLOCK_STEPS, key
+
+  def cond(carry):
+    _, table, _, i, _ = carry
+    return jnp.any(table.recorded < n_cycles) & (i < max_steps)
+
+  _, table, _, _, _ = jax.lax.while_loop(cond, block, (state, table, complete, 0, key))
+  return table
