@@ -35,20 +35,9 @@ def _stack(dicts_or_params):
   return jax.tree.map(lambda *x: jnp.stack(x), *dicts_or_params)
 
 
-def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=(25.0, 45.0),
-             n_cycles: int = 20, warmup_cycles: int = 5, seed: int = 0,
-             exo: Sequence[dict] | dict | None = None, ctrl: Sequence[dict] | dict | None = None,
-             assist_sides=(True, False), built=None) -> dict:
-  """Runs each subject for `n_cycles` recorded cycles; returns per-cycle NumPy arrays.
-
-  `mode`, `timing_pct` (shape (2,) or (N, 2)), `exo` and `ctrl` (override dicts) may be given per
-  subject. Subject i uses PRNG stream fold_in(key(seed), i).
-  """
+def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=None):
+  """Validated, batched (model, in_axes, SimParams, per-subject keys) for a list of subjects."""
   n = len(subjects)
-  if n < 1:
-    raise ValueError("subjects: need at least 1 subject")
-  if n_cycles < 1:
-    raise ValueError(f"cycles={n_cycles!r} is not allowed: must be an integer >= 1")
   modes = [mode] * n if isinstance(mode, str) else list(mode)
   for md in modes:
     if md not in sim.MODES:
@@ -69,7 +58,71 @@ def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=
       timing_pct=jnp.asarray(timing))
   base = jax.random.key(seed)
   keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
+  return m, in_axes, params, keys
+
+
+def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=(25.0, 45.0),
+             n_cycles: int = 20, warmup_cycles: int = 5, seed: int = 0,
+             exo: Sequence[dict] | dict | None = None, ctrl: Sequence[dict] | dict | None = None,
+             assist_sides=(True, False), built=None) -> dict:
+  """Runs each subject for `n_cycles` recorded cycles; returns per-cycle NumPy arrays.
+
+  `mode`, `timing_pct` (shape (2,) or (N, 2)), `exo` and `ctrl` (override dicts) may be given per
+  subject. Subject i uses PRNG stream fold_in(key(seed), i).
+  """
+  n = len(subjects)
+  if n < 1:
+    raise ValueError("subjects: need at least 1 subject")
+  if n_cycles < 1:
+    raise ValueError(f"cycles={n_cycles!r} is not allowed: must be an integer >= 1")
+  m, in_axes, params, keys = prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built)
   max_steps = int((warmup_cycles + n_cycles + 3) * 1.3 * max(s.stride_s for s in subjects) / 0.001)
   table = _run(m, params, keys, axes=model.flatten_axes(in_axes), n_cycles=n_cycles, warmup_cycles=warmup_cycles,
                max_steps=max_steps)
   return {k: np.asarray(v) for k, v in vars(table).items()}
+
+
+PEAK_GRID_PCT = (15.0, 20.0, 25.0, 30.0, 35.0, 40.0)
+OFFSET_GRID_PCT = (30.0, 35.0, 40.0, 45.0, 50.0, 55.0)
+
+
+def landscape(subject: Subject | None = None, peaks=PEAK_GRID_PCT, offsets=OFFSET_GRID_PCT,
+              n_cycles: int = 10, seed: int = 0, exo: dict | None = None,
+              ctrl: dict | None = None) -> dict:
+  """Assisted-mode η, peak positive power and effort over a (t_peak, t_offset) grid.
+
+  One batch: each admissible grid point (t_offset > t_peak) is a copy of the subject. Returns
+  2-D arrays (rows = peak values) of cycle means on the assisted (left) side; NaN where
+  t_offset <= t_peak.
+  """
+  subject = subject or Subject()
+  pts = [(p, o) for p in peaks for o in offsets if o > p]
+  r = simulate([subject] * len(pts), "assist", timing_pct=np.array(pts), n_cycles=n_cycles,
+               seed=seed, exo=exo, ctrl=ctrl)
+  out = {k: np.full((len(peaks), len(offsets)), np.nan)
+         for k in ("eta", "peak_positive_power_w", "human_effort")}
+  for j, (p, o) in enumerate(pts):
+    i, k = list(peaks).index(p), list(offsets).index(o)
+    out["eta"][i, k] = np.nanmean(r["eta"][j, 0])
+    out["peak_positive_power_w"][i, k] = np.nanmean(r["peak_power_w"][j, 0])
+    out["human_effort"][i, k] = np.nanmean(r["effort_rms_nm"][j, 0])
+  return {"peak_pct": list(peaks), "offset_pct": list(offsets), **out}
+
+
+@functools.partial(jax.jit, static_argnames=("axes", "n_steps"))
+def _trace(m, params, keys, *, axes, n_steps):
+  in_axes = model.unflatten_axes(m, axes)
+  return jax.vmap(lambda m_, p, k: sim.rollout(m_, p, k, n_steps), in_axes=(in_axes, 0, 0))(
+      m, params, keys)
+
+
+def trace(subjects: Sequence[Subject], mode, timing_pct=(25.0, 45.0), seconds: float = 5.0,
+          seed: int = 0, exo=None, ctrl=None, assist_sides=(True, False)) -> dict:
+  """1 kHz traces (NumPy, (subject, step, ...)) for a few subjects, for plots and checks."""
+  if not 0 < seconds <= 120:
+    raise ValueError(f"seconds={seconds!r} is not allowed: must be in (0, 120]")
+  m, in_axes, params, keys = prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides)
+  out = _trace(m, params, keys, axes=model.flatten_axes(in_axes), n_steps=int(round(seconds / 0.001)))
+  flat = {f"cycle_{k}": v for k, v in vars(out.cycle).items()}
+  flat.update({k: v for k, v in vars(out).items() if k != "cycle"})
+  return {k: np.asarray(v) for k, v in flat.items()}

@@ -193,3 +193,13 @@ def run_cycles(m: mjx.Model, params: SimParams, key, n_cycles: int, warmup_cycle
 
   _, table, _, _, _ = jax.lax.while_loop(cond, block, (state, table, complete, 0, key))
   return table
+
+
+def rollout(m: mjx.Model, params: SimParams, key, n_steps: int) -> StepOutputs:
+  """1 kHz outputs of one subject over `n_steps` (for plots and tests of a few subjects only)."""
+  key, k0 = jax.random.split(key)
+  state = init(m, params, k0)
+  def body(s, k):
+    return step(m, params, s, k)
+  _, outs = jax.lax.scan(body, state, jax.random.split(key, n_steps))
+  return outs

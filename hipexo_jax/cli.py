@@ -1,0 +1,133 @@
+"""`hipexo` command line: a thin layer over the library."""
+
+import argparse
+import json
+import math
+import sys
+
+import numpy as np
+
+from hipexo_jax import evaluate, profile, sim
+from hipexo_jax.subjects import Subject
+
+
+def _mean(x):
+  x = np.asarray(x, float)
+  return float(np.nanmean(x)) if np.isfinite(x).any() else float("nan")
+
+
+def _json_safe(obj):
+  if isinstance(obj, float) and not math.isfinite(obj):
+    return None
+  if isinstance(obj, dict):
+    return {k: _json_safe(v) for k, v in obj.items()}
+  if isinstance(obj, (list, tuple)):
+    return [_json_safe(v) for v in obj]
+  return obj
+
+
+def _subject(args) -> Subject:
+  return Subject(body_mass_kg=args.mass, height_m=args.height, speed_mps=args.speed)
+
+
+def _add_subject_args(p):
+  p.add_argument("--mass", type=float, default=80.0, help="body mass, kg (default 80: the paper's subject)")
+  p.add_argument("--height", type=float, default=1.72, help="height, m (default 1.72)")
+  p.add_argument("--speed", type=float, default=1.3, help="treadmill speed, m/s (default 1.3)")
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+def cmd_simulate(args):
+  subject = _subject(args)
+  if args.subjects < 1:
+    raise ValueError(f"subjects={args.subjects!r} is not allowed: must be an integer >= 1")
+  evaluate.check_timing(args.peak, args.offset)
+  r = evaluate.simulate([subject] * args.subjects, args.mode, timing_pct=(args.peak, args.offset),
+                        n_cycles=args.cycles, seed=args.seed)
+  worn = args.mode != "free"
+  left = {k: v[:, 0] for k, v in r.items() if k != "recorded"}  # (subjects, cycles), assisted side
+  per_cycle = [
+      {"cycle": c + 1, "stride_s": _mean(left["duration_s"][:, c]),
+       "eta": _mean(left["eta"][:, c]) if worn else None,
+       "w_pos_j": _mean(left["w_pos_j"][:, c]) if worn else None,
+       "w_neg_j": _mean(left["w_neg_j"][:, c]) if worn else None,
+       "peak_positive_power_w": _mean(left["peak_power_w"][:, c]) if worn else None,
+       "human_effort": _mean(left["effort_rms_nm"][:, c])}
+      for c in range(args.cycles)]
+  out = {
+      "mode": args.mode, "subjects": args.subjects, "cycles": args.cycles,
+      "t_peak_pct": args.peak if args.mode == "assist" else None,
+      "t_offset_pct": args.offset if args.mode == "assist" else None,
+      "cycles_recorded_min": int(r["recorded"][:, 0].min()),
+      "eta_mean": _mean(left["eta"]) if worn else None,
+      "w_pos_j": _mean(left["w_pos_j"]) if worn else None,
+      "w_neg_j": _mean(left["w_neg_j"]) if worn else None,
+      "peak_positive_power_w": _mean(left["peak_power_w"]) if worn else None,
+      "human_effort": _mean(left["effort_rms_nm"]),
+      "human_effort_units": "N·m, RMS of the left hip's human extensor torque over a cycle",
+      "stride_s": _mean(left["duration_s"]),
+      "per_cycle": per_cycle,
+  }
+  if args.json:
+    print(json.dumps(_json_safe(out)))
+    return
+  fmt = lambda v, f: "   -  " if v is None else format(v, f)
+  print(f"mode={args.mode} subjects={args.subjects} (mean over subjects, left side)")
+  print(" cycle  stride_s    eta    W+ (J)   W- (J)  Ppos_pk (W)  effort (N·m)")
+  for c in per_cycle:
+    print(f" {c['cycle']:5d}  {c['stride_s']:8.3f}  {fmt(c['eta'], '6.3f')}  {fmt(c['w_pos_j'], '7.3f')}"
+          f"  {fmt(c['w_neg_j'], '7.3f')}  {fmt(c['peak_positive_power_w'], '11.1f')}  {c['human_effort']:12.2f}")
+  print(f"  mean  {out['stride_s']:8.3f}  {fmt(out['eta_mean'], '6.3f')}  {fmt(out['w_pos_j'], '7.3f')}"
+        f"  {fmt(out['w_neg_j'], '7.3f')}  {fmt(out['peak_positive_power_w'], '11.1f')}  {out['human_effort']:12.2f}")
+
+
+def cmd_landscape(args):
+  subject = _subject(args)
+  land = evaluate.landscape(subject, n_cycles=args.cycles, seed=args.seed)
+  out = {k: (np.asarray(v).tolist() if k not in ("peak_pct", "offset_pct") else v) for k, v in land.items()}
+  if args.out:
+    with open(args.out, "w") as f:
+      json.dump(_json_safe(out), f, indent=1)
+  if args.json:
+    print(json.dumps(_json_safe(out)))
+    return
+  for key, title in (("eta", "eta"), ("peak_positive_power_w", "peak positive power (W)"),
+                     ("human_effort", "human effort (N·m)")):
+    print(f"{title}: rows t_peak %, columns t_offset %")
+    print("        " + "".join(f"{o:8.0f}" for o in land["offset_pct"]))
+    for p, row in zip(land["peak_pct"], land[key]):
+      print(f"  {p:5.0f} " + "".join("       -" if not np.isfinite(v) else f"{v:8.3f}" for v in row))
+
+
+def parser():
+  ap = argparse.ArgumentParser(prog="hipexo", description=__doc__)
+  sub = ap.add_subparsers(dest="command", required=True)
+  p = sub.add_parser("simulate", help="simulate subjects in one mode and print per-cycle results")
+  p.add_argument("--mode", choices=sim.MODES, default="zero-torque")
+  p.add_argument("--peak", type=float, default=25.0, help="t_peak, %% of cycle (15-40)")
+  p.add_argument("--offset", type=float, default=35.0, help="t_offset, %% of cycle (30-55)")
+  p.add_argument("--subjects", type=int, default=1)
+  p.add_argument("--cycles", type=int, default=10)
+  _add_subject_args(p)
+  p.set_defaults(fn=cmd_simulate)
+  p = sub.add_parser("landscape", help="assisted eta, power and effort over the (peak, offset) grid")
+  p.add_argument("--cycles", type=int, default=10)
+  p.add_argument("--out", help="also write the grid to this JSON file")
+  _add_subject_args(p)
+  p.set_defaults(fn=cmd_landscape)
+  return ap
+
+
+def main(argv=None):
+  args = parser().parse_args(argv)
+  try:
+    args.fn(args)
+  except ValueError as e:
+    print(f"hipexo: error: {e}", file=sys.stderr)
+    return 2
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
