@@ -4,10 +4,11 @@
 hand-set defaults below (the file records what the calibration reached, and how).
 """
 
+import functools
 import json
 from importlib import resources
 
-import jax.numpy as jnp
+import numpy as np
 
 from hipexo_jax import controller, detection, model, profile, sim
 
@@ -35,8 +36,10 @@ CONTROLLER = dict(
     torque_limit_nm=model.TORQUE_LIMIT_NM,
     ramp_cycles=3.0,
 )
+DETECTOR = detection.DEFAULTS
 
 
+@functools.cache
 def calibrated() -> dict:
   """{'exo': {...}, 'controller': {...}} from the checked-in calibration (empty if absent)."""
   if not CALIBRATION.is_file():
@@ -46,7 +49,7 @@ def calibrated() -> dict:
 
 
 def _f32(d):
-  return {k: jnp.asarray(v, jnp.float32) for k, v in d.items()}
+  return {k: np.asarray(v, np.float32) for k, v in d.items()}
 
 
 def exo_params(**overrides) -> sim.ExoParams:
@@ -57,5 +60,5 @@ def controller_params(body_mass_kg: float, **overrides) -> controller.Controller
   values = {**CONTROLLER, **calibrated()["controller"], **overrides}
   det = {k: values.pop(k) for k in list(values) if k.startswith("det_")}
   values.setdefault("peak_nm", profile.PEAK_NM_PER_KG * body_mass_kg)
-  return controller.ControllerParams(
-      detector=detection.default_params(**{k[4:]: v for k, v in det.items()}), **_f32(values))
+  det = detection.DetectorParams(**_f32({**DETECTOR, **{k[4:]: v for k, v in det.items()}}))
+  return controller.ControllerParams(detector=det, **_f32(values))

@@ -34,9 +34,11 @@ class DetectorState:
   n_events: jax.Array  # int, cycle starts seen
 
 
+DEFAULTS = dict(cutoff_hz=8.0, arm_velocity_rad_s=0.3, refractory=0.6, init_stride_s=1.1)
+
+
 def default_params(**kw) -> DetectorParams:
-  base = dict(cutoff_hz=8.0, arm_velocity_rad_s=0.3, refractory=0.6, init_stride_s=1.1)
-  base.update(kw)
+  base = {**DEFAULTS, **kw}
   return DetectorParams(**{k: jnp.asarray(v, jnp.float32) for k, v in base.items()})
 
 

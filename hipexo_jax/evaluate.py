@@ -31,8 +31,9 @@ def _run(m, params, keys, *, axes, n_cycles, warmup_cycles, max_steps):
       in_axes=(in_axes, 0, 0))(m, params, keys)
 
 
-def _stack(dicts_or_params):
-  return jax.tree.map(lambda *x: jnp.stack(x), *dicts_or_params)
+def _stack(trees):
+  """Stacks per-subject pytrees of NumPy leaves into one batch of device arrays."""
+  return jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *trees)
 
 
 def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=None):

@@ -56,7 +56,7 @@ class Subject:
 
 def human_params(subject: Subject, mj_model) -> human.HumanParams:
   g, i = human.feedforward_coefficients(mj_model, subject.stride_s)
-  f = lambda x: jnp.asarray(x, jnp.float32)
+  f = lambda x: np.asarray(x, np.float32)
   return human.HumanParams(
       mass_kg=f(subject.body_mass_kg), stride_s=f(subject.stride_s), stride_cv=f(subject.stride_cv),
       amp_cv=f(subject.amp_cv), kp=f(np.array(KP_PER_KG) * subject.body_mass_kg),
@@ -71,4 +71,4 @@ def build(subjects: Sequence[Subject]):
   mj = [model.build_subject_model(s.body_mass_kg, s.height_m) for s in subjects]
   batched, in_axes = model.stack_models(mj)
   hp = [human_params(s, m) for s, m in zip(subjects, mj)]
-  return batched, in_axes, jax.tree.map(lambda *x: jnp.stack(x), *hp)
+  return batched, in_axes, jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *hp)

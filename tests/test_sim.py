@@ -1,0 +1,76 @@
+"""The simulated subject with the exo: batch invariance, recompilation, finiteness, tracking."""
+
+import jax
+import numpy as np
+import pytest
+
+from hipexo_jax import evaluate, subjects
+
+CYCLES = 4
+WARMUP = 3
+
+
+def run(bodies, mode="assist", timing=(25.0, 35.0), seed=0, built=None, **kw):
+  return evaluate.simulate(bodies, mode, timing_pct=timing, n_cycles=CYCLES,
+                           warmup_cycles=WARMUP, seed=seed, built=built, **kw)
+
+
+@pytest.fixture(scope="session")
+def batch_result(bodies, built):
+  return run(bodies, built=built)
+
+
+def test_subject_alone_equals_subject_in_batch(bodies, batch_result):
+  # Subject 0 alone (batch of 1) vs. inside a batch of different bodies: same PRNG stream
+  # (fold_in(seed, 0)), same model, so the same cycles. Float tolerance: XLA may fuse
+  # differently at another batch size.
+  alone = run(bodies[:1])
+  for k in ("eta", "duration_s", "peak_power_w", "effort_rms_nm"):
+    np.testing.assert_allclose(alone[k][0], batch_result[k][0], rtol=1e-4, atol=1e-5, err_msg=k)
+
+
+def test_all_cycles_recorded_and_finite(batch_result):
+  assert np.all(batch_result["recorded"] == CYCLES)
+  for k in ("eta", "duration_s", "w_pos_j", "w_neg_j", "peak_power_w", "effort_rms_nm"):
+    assert np.all(np.isfinite(batch_result[k])), k
+  eta = batch_result["eta"]
+  assert np.all((eta >= 0) & (eta <= 1))
+
+
+def test_stride_follows_body_and_speed(bodies, batch_result):
+  expected = np.array([b.stride_s for b in bodies])
+  np.testing.assert_allclose(np.mean(batch_result["duration_s"][:, 0], 1), expected, rtol=0.05)
+
+
+def test_new_values_do_not_recompile(bodies, built, batch_result):
+  before = evaluate._run._cache_size()
+  other = run(bodies, timing=(20.0, 45.0), seed=3, built=built,
+              ctrl=dict(virtual_inertia_kgm2=0.3))
+  assert evaluate._run._cache_size() == before
+  assert not np.allclose(other["eta"], batch_result["eta"])
+
+
+def test_ten_seconds_multi_subject_no_nan(bodies):
+  tr = evaluate.trace(bodies, "assist", timing_pct=(30.0, 50.0), seconds=10.0)
+  for k, v in tr.items():
+    if v.dtype.kind == "f":
+      assert np.all(np.isfinite(v[:, 1:])), k  # step 0 has no closed cycle yet
+
+
+def test_human_tracks_reference_in_free_walking(bodies):
+  # Inverse-dynamics feed-forward + PD: without the exo and without noise the hip follows its
+  # normative reference closely; a wrong feed-forward would leave degrees of error.
+  quiet = [subjects.Subject(b.body_mass_kg, b.height_m, b.speed_mps, stride_cv=0.0, amp_cv=0.0)
+           for b in bodies]
+  tr = evaluate.trace(quiet, "free", seconds=3.0)
+  from hipexo_jax import gait
+  import jax.numpy as jnp
+  t = np.arange(tr["qpos"].shape[1]) * 1e-3
+  for i, b in enumerate(quiet):
+    q = tr["qpos"][i, :, 0]
+    # phase 0 starts within the first 2 % of a stride (human.init): fit that offset.
+    errs = []
+    for phi0 in np.linspace(0, 0.02, 21):
+      ref = np.asarray(gait.fourier(jnp.asarray(gait.HIP_COEF), jnp.asarray(phi0 + t / b.stride_s)[:, None])[0])
+      errs.append(np.sqrt(np.mean((q[500:] - ref[500:]) ** 2)))
+    assert np.rad2deg(min(errs)) < 1.0
