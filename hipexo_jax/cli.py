@@ -100,6 +100,25 @@ def cmd_landscape(args):
       print(f"  {p:5.0f} " + "".join("       -" if not np.isfinite(v) else f"{v:8.3f}" for v in row))
 
 
+def cmd_paper(args):
+  from hipexo_jax import paper
+  from hipexo_jax.protocol import ProtocolConfig
+  cfg = ProtocolConfig()
+  if args.trials < 1:
+    raise ValueError(f"trials={args.trials!r} is not allowed: must be an integer >= 1")
+  r = paper.run(args.trials, args.seed, cfg)
+  summary = paper.summarize(r, args.seed, cfg)
+  if args.out:
+    paper.write(summary, r, args.out, cfg.update_period)
+  if args.json:
+    print(json.dumps(_json_safe(summary)))
+    return
+  print(f"The paper's experiment: nominal subject, {args.trials} trials, seed {args.seed}")
+  print(paper.table(summary))
+  if args.out:
+    print(f"wrote {args.out}/summary.json and {args.trials} trial plots")
+
+
 def parser():
   ap = argparse.ArgumentParser(prog="hipexo", description=__doc__)
   sub = ap.add_subparsers(dest="command", required=True)
@@ -116,6 +135,12 @@ def parser():
   p.add_argument("--out", help="also write the grid to this JSON file")
   _add_subject_args(p)
   p.set_defaults(fn=cmd_landscape)
+  p = sub.add_parser("paper", help="the paper's LSPI experiment on its nominal subject")
+  p.add_argument("--trials", type=int, default=4)
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--out", default="out/paper", help="folder for summary.json and plots ('' for none)")
+  p.add_argument("--json", action="store_true")
+  p.set_defaults(fn=cmd_paper)
   return ap
 
 

@@ -1,0 +1,144 @@
+"""The paper's experiment on its nominal subject (Sec. III-IV), and its report.
+
+N trials of the nominal subject (80 kg, 1.72 m, 1.3 m/s), each from random initial timings and a
+random initial policy, run as one batch through `protocol.run`; a side-by-side table with the
+paper's results; `summary.json`; one Fig. 5-style PNG per trial.
+"""
+
+import json
+import pathlib
+import subprocess
+
+import numpy as np
+
+import hipexo_jax
+from hipexo_jax import trials as trials_lib
+from hipexo_jax.protocol import ProtocolConfig
+from hipexo_jax.subjects import Subject
+
+# Paper, Sec. IV (three successful trials of four).
+PAPER = {
+    "success_rate": 0.75,
+    "action_updates": (65, 67, 66),
+    "policy_updates": (3, 3, 3),
+    "assisted_time_s": (347, 369, 358),
+    "t_peak": (22.67, 15.27, 20.78),
+    "t_offset": (38.86, 39.39, 41.28),
+    "eta_final": (0.1593, 0.1621, 0.1602),
+    "zero_torque_eta": 0.3396,
+    "zero_torque_peak_positive_power_w": 31.12,
+    "assisted_peak_positive_power_w": (101.2, 101.1, 98.51),
+    "effort_reduction_emg": 1 - np.mean([0.130, 0.132, 0.125]) / 0.211,
+}
+
+
+def git_commit() -> str:
+  try:
+    return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                          cwd=pathlib.Path(__file__).parent, timeout=10).stdout.strip() or "unknown"
+  except (OSError, subprocess.SubprocessError):
+    return "unknown"
+
+
+def run(n_trials: int = 4, seed: int = 0, cfg: ProtocolConfig | None = None) -> dict:
+  if n_trials < 1:
+    raise ValueError(f"trials={n_trials!r} is not allowed: must be an integer >= 1")
+  cfg = cfg or ProtocolConfig()
+  return trials_lib.run([Subject()] * n_trials, cfg, seed=seed)
+
+
+def summarize(r: dict, seed: int, cfg: ProtocolConfig) -> dict:
+  conv = r["converged"].astype(bool)
+  sel = conv if conv.any() else np.ones_like(conv)
+  effort_red = 1 - r["assisted"][:, 2] / r["zero_torque"][:, 2]
+  f = lambda v: float(v)
+  trials = [{"converged": bool(conv[i]), "action_updates": int(r["action_updates"][i]),
+             "policy_updates": int(r["policy_updates"][i]),
+             "rejected_policy_updates": int(r["rejected_policy_updates"][i]),
+             "assisted_time_s": f(r["assisted_time_s"][i]), "t_peak": f(r["t_peak"][i]),
+             "t_offset": f(r["t_offset"][i]), "eta_final": f(r["eta_final"][i]),
+             "initial_t_peak": f(r["initial_timing"][i, 0]), "initial_t_offset": f(r["initial_timing"][i, 1])}
+            for i in range(len(conv))]
+  med = lambda k: f(np.median(r[k][conv])) if conv.any() else None
+  return {
+      "trials": trials,
+      "success_rate": f(conv.mean()),
+      "median_action_updates": med("action_updates"),
+      "median_assisted_time_s": med("assisted_time_s"),
+      "zero_torque": {"eta": f(np.mean(r["zero_torque"][:, 0])),
+                      "peak_positive_power_w": f(np.mean(r["zero_torque"][:, 1])),
+                      "human_effort_nm": f(np.mean(r["zero_torque"][:, 2]))},
+      "assisted": {"eta": f(np.mean(r["assisted"][sel, 0])),
+                   "peak_positive_power_w": f(np.mean(r["assisted"][sel, 1])),
+                   "human_effort_nm": f(np.mean(r["assisted"][sel, 2])),
+                   "effort_reduction": f(np.mean(effort_red[sel])),
+                   "over": "converged trials" if conv.any() else "all trials"},
+      "seed": seed, "config": {k: v for k, v in vars(cfg).items()},
+      "version": hipexo_jax.__version__, "git_commit": git_commit(),
+  }
+
+
+def table(summary: dict) -> str:
+  conv = [t for t in summary["trials"] if t["converged"]]
+  rng = lambda xs, fmt: "-" if not xs else (format(min(xs), fmt) + "–" + format(max(xs), fmt))
+  rows = [
+      ("success rate", "3 of 4 (0.75)", f"{sum(t['converged'] for t in summary['trials'])} of "
+       f"{len(summary['trials'])} ({summary['success_rate']:.2f})"),
+      ("action updates to stop", "65, 67, 66", rng([t["action_updates"] for t in conv], "d")
+       + f" (median {summary['median_action_updates']})"),
+      ("policy updates", "3, 3, 3", rng([t["policy_updates"] for t in conv], "d")),
+      ("assisted time to stop (s)", "347, 369, 358", rng([t["assisted_time_s"] for t in conv], ".0f")
+       + (f" (median {summary['median_assisted_time_s']:.0f})" if conv else "")),
+      ("final t_peak (%)", "22.67, 15.27, 20.78", rng([t["t_peak"] for t in conv], ".2f")),
+      ("final t_offset (%)", "38.86, 39.39, 41.28", rng([t["t_offset"] for t in conv], ".2f")),
+      ("final eta", "0.1593, 0.1621, 0.1602", rng([t["eta_final"] for t in conv], ".4f")),
+      ("zero-torque eta", "0.3396", f"{summary['zero_torque']['eta']:.4f}"),
+      ("zero-torque peak positive power (W)", "31.12", f"{summary['zero_torque']['peak_positive_power_w']:.1f}"),
+      ("assisted peak positive power (W)", "101.2, 101.1, 98.5", f"{summary['assisted']['peak_positive_power_w']:.1f}"),
+      ("effort reduction vs zero-torque", f"{PAPER['effort_reduction_emg']:.0%} (RMS EMG)",
+       f"{summary['assisted']['effort_reduction']:.0%} (RMS extensor torque)"),
+  ]
+  w = max(len(r[0]) for r in rows)
+  w2 = max(len(r[1]) for r in rows)
+  lines = [f"{'':{w}}  {'paper':{w2}}  hipexo_jax", "-" * (w + w2 + 30)]
+  lines += [f"{a:{w}}  {b:{w2}}  {c}" for a, b, c in rows]
+  return "\n".join(lines)
+
+
+def plot_trials(r: dict, out_dir: pathlib.Path, update_period: int) -> list[pathlib.Path]:
+  """Fig. 5-style PNG per trial: peak timing, offset timing, state and stage cost per update."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  paths = []
+  for i in range(r["converged"].shape[0]):
+    n = int(min(r["action_updates"][i], r["rec_t_peak"].shape[1]))
+    k = np.arange(1, n + 1)
+    fig, ax = plt.subplots(4, 1, figsize=(6, 7), sharex=True)
+    series = (("rec_t_peak", "peak timing (%)"), ("rec_t_offset", "offset timing (%)"),
+              ("rec_x", "state x"), ("rec_cost", "stage cost U"))
+    for a, (key, label) in zip(ax, series):
+      a.plot(k, r[key][i, :n], lw=1.2)
+      a.set_ylabel(label)
+      for j in range(update_period, n + 1, update_period):
+        a.axvline(j, color="0.7", lw=0.8, ls="--")
+    ax[2].axhspan(-0.07, 0.07, color="g", alpha=0.1)
+    ax[-1].set_xlabel("action update")
+    status = "converged" if r["converged"][i] else "not converged (cap)"
+    ax[0].set_title(f"trial {i + 1}: {status}, {n} updates, {r['assisted_time_s'][i]:.0f} s assisted")
+    fig.tight_layout()
+    path = out_dir / f"trial_{i + 1:02d}.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    paths.append(path)
+  return paths
+
+
+def write(summary: dict, r: dict, out_dir, update_period: int) -> list[pathlib.Path]:
+  """Writes summary.json (atomically) and the per-trial PNGs into out_dir."""
+  out_dir = pathlib.Path(out_dir)
+  out_dir.mkdir(parents=True, exist_ok=True)
+  tmp = out_dir / "summary.json.tmp"
+  tmp.write_text(json.dumps(summary, indent=1) + "\n")
+  tmp.replace(out_dir / "summary.json")
+  return [out_dir / "summary.json"] + plot_trials(r, out_dir, update_period)

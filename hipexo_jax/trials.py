@@ -1,0 +1,44 @@
+"""Batched protocol runs: many subjects (or many trials of one) through `protocol.run` at once."""
+
+import functools
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hipexo_jax import evaluate, model, protocol
+from hipexo_jax.protocol import ProtocolConfig
+from hipexo_jax.subjects import Subject
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "axes", "max_time_s"))
+def _run(m, sim_params, proto_params, keys, *, cfg, axes, max_time_s):
+  in_axes = model.unflatten_axes(m, axes)
+  return jax.vmap(lambda m_, sp, pp, k: protocol.run(cfg, m_, sp, pp, k, max_time_s),
+                  in_axes=(in_axes, 0, 0, 0))(m, sim_params, proto_params, keys)
+
+
+def max_time_s(cfg: ProtocolConfig, subjects: Sequence[Subject]) -> float:
+  """Simulated-time bound: zero-torque phase, ramp, the cap, and one window of slack."""
+  stride = max(s.stride_s for s in subjects) * 1.3
+  return cfg.zero_torque_s + (cfg.ramp_cycles + 2 * cfg.window_cycles + 2) * stride + cfg.max_assist_s
+
+
+def run(subjects: Sequence[Subject], cfg: ProtocolConfig | None = None, seed: int = 0,
+        exo=None, ctrl=None, protocol_params: Sequence[protocol.ProtocolParams] | None = None,
+        built=None) -> dict:
+  """Runs the protocol for every subject; subject i uses stream fold_in(key(seed), i).
+
+  Returns NumPy arrays with a leading subject axis (records are (subject, action update)).
+  """
+  cfg = cfg or ProtocolConfig()
+  m, in_axes, sim_params, keys = evaluate.prepare(subjects, "zero-torque", (25.0, 35.0), seed, exo,
+                                                  ctrl, cfg.assist_sides, built)
+  pp = protocol_params or [cfg.traced()] * len(subjects)
+  pp = evaluate._stack(pp)
+  out = _run(m, sim_params, pp, keys, cfg=cfg, axes=model.flatten_axes(in_axes),
+             max_time_s=max_time_s(cfg, subjects))
+  flat = {f"rec_{k}": v for k, v in vars(out.records).items()}
+  flat.update({k: v for k, v in vars(out).items() if k != "records"})
+  return {k: np.asarray(v) for k, v in flat.items()}

@@ -1,0 +1,93 @@
+"""The paper's protocol rules on scripted sequences (no physics): stopping, bounds, schedule."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hipexo_jax import protocol
+
+CFG = protocol.ProtocolConfig()
+
+
+def scripted(cfg, etas, timing=(25.0, 40.0), gain=(0.0, 0.0), explore=(0.0, 0.0)):
+  """Feeds window means `etas` to on_window; returns the states after each action update."""
+  p = cfg.traced().replace(lspi=cfg.traced().lspi.replace(
+      explore_std_pct=np.asarray(explore, np.float32)))
+  s = protocol.init(cfg, p, jax.random.key(0))
+  s = s.replace(phase=jnp.asarray(protocol.ASSIST), timing=jnp.asarray(timing, jnp.float32),
+                learner=s.learner.replace(gain=jnp.asarray(gain, jnp.float32)))
+  step = jax.jit(lambda s, e, t, k: protocol.on_window(cfg, p, s, e, t, k, do=s.phase != protocol.DONE))
+  out = []
+  for i, e in enumerate(etas):
+    s = step(s, jnp.float32(e), jnp.float32(i), jax.random.key(i))
+    out.append(s)
+  return out
+
+
+def test_stops_after_ten_consecutive_in_tolerance():
+  # 3 inside, 1 outside (resets), then 10 inside: stop at update 14, not before.
+  etas = [0.165, 0.155, 0.16, 0.19] + [0.161] * 12
+  states = scripted(CFG, etas)
+  stopped = [bool(s.converged) for s in states]
+  assert stopped.index(True) == 13
+  assert int(states[-1].n_updates) == 14  # no action updates after the stop
+  assert int(states[12].in_tol) == 9
+
+
+def test_tolerance_edge():
+  # |η − η_t| <= 0.01 counts (0.0099 either side), 0.0102 does not (float32 blurs the exact edge).
+  assert int(scripted(CFG, [0.1699])[0].in_tol) == 1
+  assert int(scripted(CFG, [0.1501])[0].in_tol) == 1
+  assert int(scripted(CFG, [0.1702])[0].in_tol) == 0
+
+
+def test_out_of_bounds_keeps_old_timing():
+  # gain 100 %/unit x and x = 7 (0.2 − 0.16) = 0.28: u = +28 % → offset 68 % > 55 %: kept.
+  s = scripted(CFG, [0.2], timing=(25.0, 40.0), gain=(0.0, 100.0))[0]
+  np.testing.assert_allclose(np.asarray(s.timing), [25.0, 40.0])
+  np.testing.assert_allclose(np.asarray(s.records.u[0]), [0.0, 0.0])
+  # A small in-bounds action is applied.
+  s = scripted(CFG, [0.2], timing=(25.0, 40.0), gain=(0.0, 10.0))[0]
+  np.testing.assert_allclose(np.asarray(s.timing), [25.0, 42.8], rtol=1e-5)
+
+
+def test_out_of_bounds_clip_option():
+  cfg = protocol.ProtocolConfig(out_of_bounds="clip")
+  s = scripted(cfg, [0.2], timing=(25.0, 40.0), gain=(-100.0, 100.0))[0]
+  np.testing.assert_allclose(np.asarray(s.timing), [15.0, 55.0])
+  np.testing.assert_allclose(np.asarray(s.records.u[0]), [-10.0, 15.0], rtol=1e-5)
+
+
+def test_min_gap_is_an_out_of_bound():
+  # peak 30 → 34, offset 38 → 37: gap 3 % < 5 %: kept.
+  s = scripted(CFG, [0.2], timing=(30.0, 38.0), gain=(4 / 0.28, -1 / 0.28))[0]
+  np.testing.assert_allclose(np.asarray(s.timing), [30.0, 38.0])
+
+
+def test_policy_updates_every_fifteen_samples():
+  # Outside the tolerance throughout, with exploration: a sample per update from the second on.
+  etas = list(0.22 + 0.02 * np.sin(np.arange(50)))
+  states = scripted(CFG, etas, explore=(1.0, 1.0))
+  n_samples = [int(s.learner.n_samples) for s in states]
+  assert n_samples[:3] == [0, 1, 2] and n_samples[-1] == 49
+  attempts = [int(s.learner.n_policy_updates + s.learner.n_rejected) for s in states]
+  # Policy updates at action updates 16, 31, 46 (samples 15, 30, 45).
+  changes = [i + 1 for i in range(1, len(attempts)) if attempts[i] != attempts[i - 1]]
+  assert changes == [16, 31, 46]
+  at = np.asarray(states[-1].records.weights_at)
+  assert list(at[:3]) == [16, 31, 46]
+
+
+@pytest.mark.parametrize("kw,field", [
+    (dict(gamma=0.0), "gamma"), (dict(gamma=1.5), "gamma"), (dict(gamma=float("nan")), "gamma"),
+    (dict(r_u=((1.0, 0.0), (0.0, -1.0))), "r_u"), (dict(r_u=((1.0, 2.0), (2.0, 1.0))), "r_u"),
+    (dict(r_x=0.0), "r_x"), (dict(window_cycles=0), "window_cycles"),
+    (dict(update_period=0), "update_period"), (dict(eta_target=1.0), "eta_target"),
+    (dict(eta_target=0.0), "eta_target"), (dict(peak_bounds_pct=(40.0, 15.0)), "peak_bounds_pct"),
+    (dict(peak_bounds_pct=(50.0, 60.0), offset_bounds_pct=(30.0, 52.0)), "offset_bounds_pct"),
+    (dict(out_of_bounds="wrap"), "out_of_bounds"), (dict(samples="some"), "samples"),
+])
+def test_bad_config_rejected(kw, field):
+  with pytest.raises(ValueError, match=field):
+    protocol.ProtocolConfig(**kw)
