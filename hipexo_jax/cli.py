@@ -109,7 +109,7 @@ def cmd_paper(args):
   r = paper.run(args.trials, args.seed, cfg)
   summary = paper.summarize(r, args.seed, cfg)
   if args.out:
-    paper.write(summary, r, args.out, cfg.update_period)
+    paper.write(summary, r, args.out)
   if args.json:
     print(json.dumps(_json_safe(summary)))
     return

@@ -36,9 +36,20 @@ def _stack(trees):
   return jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *trees)
 
 
-def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=None):
-  """Validated, batched (model, in_axes, SimParams, per-subject keys) for a list of subjects."""
+def subject_keys(seed: int, subject_ids) -> jax.Array:
+  """One PRNG stream per subject, fold_in(key(seed), subject_id): independent of batching."""
+  base = jax.random.key(seed)
+  return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(subject_ids, jnp.uint32))
+
+
+def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=None, subject_ids=None):
+  """Validated, batched (model, in_axes, SimParams, per-subject keys) for a list of subjects.
+
+  `subject_ids` (default 0..N-1) name each subject's PRNG stream."""
   n = len(subjects)
+  ids = np.arange(n) if subject_ids is None else np.asarray(subject_ids)
+  if ids.shape != (n,):
+    raise ValueError(f"subject_ids: need one id per subject ({n}), got shape {ids.shape}")
   modes = [mode] * n if isinstance(mode, str) else list(mode)
   for md in modes:
     if md not in sim.MODES:
@@ -57,9 +68,7 @@ def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=Non
       mode=jnp.asarray([sim.MODES.index(md) for md in modes], jnp.int32),
       assist_sides=jnp.broadcast_to(jnp.asarray(assist_sides, bool), (n, 2)),
       timing_pct=jnp.asarray(timing))
-  base = jax.random.key(seed)
-  keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
-  return m, in_axes, params, keys
+  return m, in_axes, params, subject_keys(seed, ids)
 
 
 def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=(25.0, 45.0),

@@ -12,9 +12,15 @@ samples (x, u, c, x′) and the policy K being evaluated, with u′ = K x′,
 
     A = Σ φ(z) (φ(z) − γ φ(z′))ᵀ + λ I,   b = Σ φ(z) c,   w = A⁻¹ b.
 
+With u′ = K x′ the next features factor as φ(z′) = x′² ψ(K), ψ(K) = [1, K₁, K₂, K₁², K₁K₂, K₂²],
+so A = Σ φφᵀ − γ (Σ φ x′²) ψ(K)ᵀ + λI. The learner therefore keeps three policy-independent
+running sums (Σ φφᵀ, Σ φ x′², Σ φ c), updated elementwise as each sample arrives (recursive
+LSTD-Q). That needs no sample buffer, costs O(1) per sample, and, unlike a batched reduction over
+a buffer, gives bit-identical results whatever the batch size.
+
 If H_uu of the new weights is not positive definite, the greedy step is undefined (Q not convex
 in u): the old policy is kept and the event is counted. All functions are pure and written for
-one subject; the buffer has a fixed capacity and a validity mask, so they vmap.
+one subject.
 """
 
 import jax
@@ -36,13 +42,19 @@ class LSPIParams:
 
 
 @pytree
+class Stats:
+  """Running LSTD-Q sums over a set of samples."""
+  phiphi: jax.Array  # (6, 6) Σ φ(z) φ(z)ᵀ
+  phix2: jax.Array  # (6,) Σ φ(z) x′²
+  phic: jax.Array  # (6,) Σ φ(z) c
+
+
+@pytree
 class LearnerState:
   gain: jax.Array  # (2,) K: u = K x
   weights: jax.Array  # (6,) last weights from LSTD-Q
-  x: jax.Array  # (cap,) sample buffer: state
-  u: jax.Array  # (cap, 2) applied action
-  cost: jax.Array  # (cap,) stage cost U(x, u)
-  x_next: jax.Array  # (cap,)
+  all: Stats  # every sample so far
+  window: Stats  # samples since the last policy update
   n_samples: jax.Array  # int
   n_policy_updates: jax.Array  # int, accepted
   n_rejected: jax.Array  # int, kept the old policy (H_uu not positive definite)
@@ -52,6 +64,12 @@ def features(x, u):
   """φ(z) for z = [x, u₁, u₂]: [x², x u₁, x u₂, u₁², u₁ u₂, u₂²]."""
   return jnp.stack([x * x, x * u[..., 0], x * u[..., 1], u[..., 0] ** 2, u[..., 0] * u[..., 1],
                     u[..., 1] ** 2], -1)
+
+
+def psi(gain):
+  """ψ(K) with φ(x′, K x′) = x′² ψ(K)."""
+  return jnp.stack([jnp.ones_like(gain[0]), gain[0], gain[1], gain[0] ** 2, gain[0] * gain[1],
+                    gain[1] ** 2])
 
 
 def q_matrix(w):
@@ -67,8 +85,10 @@ def greedy_gain(w):
   huu, hux = h[1:, 1:], h[1:, 0]
   det = huu[0, 0] * huu[1, 1] - huu[0, 1] ** 2
   ok = (huu[0, 0] > 0) & (det > 0)
-  safe = jnp.where(ok, huu, jnp.eye(2))
-  return -jnp.linalg.solve(safe, hux), ok
+  # Closed-form 2×2 solve.
+  k = -jnp.stack([huu[1, 1] * hux[0] - huu[0, 1] * hux[1],
+                  huu[0, 0] * hux[1] - huu[0, 1] * hux[0]]) / jnp.where(ok, det, 1.0)
+  return k, ok
 
 
 def stage_cost(params: LSPIParams, x, u):
@@ -76,23 +96,37 @@ def stage_cost(params: LSPIParams, x, u):
   return params.r_x * x * x + jnp.einsum("...i,ij,...j->...", u, params.r_u, u)
 
 
+def empty_stats() -> Stats:
+  return Stats(jnp.zeros((6, 6)), jnp.zeros(6), jnp.zeros(6))
+
+
+def accumulate(st: Stats, x, u, cost, x_next, valid=True) -> Stats:
+  """Adds one sample (x, u, c, x′) to the sums, when `valid`."""
+  phi = features(x, u) * jnp.asarray(valid, jnp.float32)
+  return Stats(st.phiphi + phi[:, None] * phi[None, :], st.phix2 + phi * x_next ** 2,
+               st.phic + phi * cost)
+
+
+def solve(st: Stats, gain, gamma, ridge):
+  """LSTD-Q weights of the policy u = gain · x from the sums."""
+  a = st.phiphi - gamma * st.phix2[:, None] * psi(gain)[None, :] + ridge * jnp.eye(6)
+  return jnp.linalg.solve(a, st.phic)
+
+
 def lstdq(x, u, cost, x_next, mask, gain, gamma, ridge):
-  """LSTD-Q weights of the policy u = gain · x from the masked samples."""
-  phi = features(x, u)
+  """LSTD-Q weights from arrays of samples (reference form; the learner uses running sums)."""
+  phi = features(x, u) * mask.astype(jnp.float32)[:, None]
   phi_next = features(x_next, x_next[:, None] * gain[None, :])
-  m = mask.astype(phi.dtype)[:, None]
-  a = (phi * m).T @ (phi - gamma * phi_next) + ridge * jnp.eye(6)
-  b = (phi * m).T @ cost
-  return jnp.linalg.solve(a, b)
+  a = phi.T @ (phi - gamma * phi_next) + ridge * jnp.eye(6)
+  return jnp.linalg.solve(a, phi.T @ cost)
 
 
-def init(params: LSPIParams, capacity: int, key) -> LearnerState:
-  """Random initial policy K ~ U(low, high) per component; empty buffer."""
+def init(params: LSPIParams, key) -> LearnerState:
+  """Random initial policy K ~ U(low, high) per component; no samples."""
   gain = jax.random.uniform(key, (2,), minval=params.init_gain_low, maxval=params.init_gain_high)
-  z = jnp.zeros(capacity)
-  return LearnerState(gain=gain, weights=jnp.zeros(6), x=z, u=jnp.zeros((capacity, 2)), cost=z,
-                      x_next=z, n_samples=jnp.zeros((), jnp.int32),
-                      n_policy_updates=jnp.zeros((), jnp.int32), n_rejected=jnp.zeros((), jnp.int32))
+  zi = jnp.zeros((), jnp.int32)
+  return LearnerState(gain=gain, weights=jnp.zeros(6), all=empty_stats(), window=empty_stats(),
+                      n_samples=zi, n_policy_updates=zi, n_rejected=zi)
 
 
 def act(params: LSPIParams, state: LearnerState, x, key):
@@ -101,36 +135,32 @@ def act(params: LSPIParams, state: LearnerState, x, key):
 
 
 def add_sample(params: LSPIParams, state: LearnerState, x, u, x_next, valid=True) -> LearnerState:
-  """Appends (x, u, U(x, u), x′) when `valid` (a mask); a full buffer overwrites the oldest."""
-  cap = state.x.shape[0]
-  i = state.n_samples % cap
-  put = lambda buf, v: buf.at[i].set(jnp.where(valid, v, buf[i]))
-  return state.replace(
-      x=put(state.x, x), u=put(state.u, u), cost=put(state.cost, stage_cost(params, x, u)),
-      x_next=put(state.x_next, x_next), n_samples=state.n_samples + jnp.asarray(valid, jnp.int32))
+  """Adds the sample (x, u, U(x, u), x′) when `valid` (a mask)."""
+  c = stage_cost(params, x, u)
+  return state.replace(all=accumulate(state.all, x, u, c, x_next, valid),
+                       window=accumulate(state.window, x, u, c, x_next, valid),
+                       n_samples=state.n_samples + jnp.asarray(valid, jnp.int32))
 
 
-def policy_update(params: LSPIParams, state: LearnerState, latest: int, iterations: int = 1,
-                  do=True) -> tuple[LearnerState, jax.Array]:
+def policy_update(params: LSPIParams, state: LearnerState, window: bool = False,
+                  iterations: int = 1, do=True) -> tuple[LearnerState, jax.Array]:
   """LSTD-Q + greedy improvement, `iterations` times on the same samples, when `do` (a mask).
 
-  `latest` > 0 uses only the latest that many samples; 0 uses every sample so far. Returns
-  (state, accepted): accepted is False where H_uu was not positive definite (old policy kept).
+  `window` uses only the samples since the last policy update, else every sample so far. The
+  window sums restart after an update. Returns (state, accepted): accepted is False where H_uu
+  was not positive definite (old policy kept).
   """
-  cap = state.x.shape[0]
-  age = (state.n_samples - 1 - jnp.arange(cap)) % cap  # 0 = newest
-  mask = jnp.arange(cap) < jnp.minimum(state.n_samples, cap)
-  if latest:
-    mask = mask & (age < latest)
+  st = state.window if window else state.all
   gain, w, ok_all = state.gain, state.weights, jnp.ones((), bool)
   for _ in range(iterations):
-    w_new = lstdq(state.x, state.u, state.cost, state.x_next, mask, gain, params.gamma, params.ridge)
-    g_new, ok = greedy_gain(w_new)
+    w = solve(st, gain, params.gamma, params.ridge)
+    g_new, ok = greedy_gain(w)
     gain = jnp.where(ok, g_new, gain)
-    w = w_new
     ok_all = ok_all & ok
   do = jnp.asarray(do, bool)
+  keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(do, a, b), new, old)
   return state.replace(
-      gain=jnp.where(do, gain, state.gain), weights=jnp.where(do, w, state.weights),
+      gain=keep(gain, state.gain), weights=keep(w, state.weights),
+      window=keep(empty_stats(), state.window),
       n_policy_updates=state.n_policy_updates + (do & ok_all).astype(jnp.int32),
       n_rejected=state.n_rejected + (do & ~ok_all).astype(jnp.int32)), do & ok_all

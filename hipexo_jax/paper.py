@@ -105,7 +105,7 @@ def table(summary: dict) -> str:
   return "\n".join(lines)
 
 
-def plot_trials(r: dict, out_dir: pathlib.Path, update_period: int) -> list[pathlib.Path]:
+def plot_trials(r: dict, out_dir: pathlib.Path) -> list[pathlib.Path]:
   """Fig. 5-style PNG per trial: peak timing, offset timing, state and stage cost per update."""
   import matplotlib
   matplotlib.use("Agg")
@@ -120,10 +120,11 @@ def plot_trials(r: dict, out_dir: pathlib.Path, update_period: int) -> list[path
     for a, (key, label) in zip(ax, series):
       a.plot(k, r[key][i, :n], lw=1.2)
       a.set_ylabel(label)
-      for j in range(update_period, n + 1, update_period):
-        a.axvline(j, color="0.7", lw=0.8, ls="--")
+      for j in r["rec_weights_at"][i]:
+        if 0 < j <= n:
+          a.axvline(j, color="0.7", lw=0.8, ls="--")
     ax[2].axhspan(-0.07, 0.07, color="g", alpha=0.1)
-    ax[-1].set_xlabel("action update")
+    ax[-1].set_xlabel("action update (dashed: policy updates)")
     status = "converged" if r["converged"][i] else "not converged (cap)"
     ax[0].set_title(f"trial {i + 1}: {status}, {n} updates, {r['assisted_time_s'][i]:.0f} s assisted")
     fig.tight_layout()
@@ -134,11 +135,11 @@ def plot_trials(r: dict, out_dir: pathlib.Path, update_period: int) -> list[path
   return paths
 
 
-def write(summary: dict, r: dict, out_dir, update_period: int) -> list[pathlib.Path]:
+def write(summary: dict, r: dict, out_dir) -> list[pathlib.Path]:
   """Writes summary.json (atomically) and the per-trial PNGs into out_dir."""
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
   tmp = out_dir / "summary.json.tmp"
   tmp.write_text(json.dumps(summary, indent=1) + "\n")
   tmp.replace(out_dir / "summary.json")
-  return [out_dir / "summary.json"] + plot_trials(r, out_dir, update_period)
+  return [out_dir / "summary.json"] + plot_trials(r, out_dir)

@@ -50,15 +50,16 @@ class ProtocolConfig:
   peak_bounds_pct: tuple = profile.PEAK_BOUNDS_PCT
   offset_bounds_pct: tuple = profile.OFFSET_BOUNDS_PCT
   min_gap_pct: float = 5.0  # t_offset − t_peak must stay at least this (keeps the fall defined)
-  # LSPI (our choices; swept by the sensitivity study).
-  gamma: float = 0.9
+  # LSPI (our choices, picked on the surrogate of sims/tune_lspi.py, where they gave the highest
+  # success rate of a 324-setting grid: 0.88, median 63.5 action updates).
+  gamma: float = 0.5
   r_x: float = 1.0
   r_u: tuple = ((1e-3, 0.0), (0.0, 1e-3))  # per %², so u of a few % costs like x of ~0.1
   ridge: float = 1e-4
-  explore_std_pct: tuple = (0.5, 0.5)
-  init_gain_low: tuple = (-5.0, -5.0)  # initial K ~ U(low, high), % per unit x
-  init_gain_high: tuple = (5.0, 5.0)
-  samples: str = "all"  # LSTD-Q uses "all" samples so far, or the latest "window" of update_period
+  explore_std_pct: tuple = (2.0, 2.0)  # enough excitation for LSTD-Q over window noise
+  init_gain_low: tuple = (-1.0, -1.0)  # initial K ~ U(low, high), % per unit x: mostly
+  init_gain_high: tuple = (1.0, 1.0)  # exploration until the first policy update
+  samples: str = "all"  # LSTD-Q uses "all" samples so far, or the "window" since the last update
   lstd_iterations: int = 1  # LSTD-Q/improvement passes per policy update (1 = online LSPI)
   capacity: int = 256  # max action updates recorded per subject (≥ 15 min / 5 cycles of 0.7 s)
   assist_sides: tuple = (True, False)  # left assisted, right zero-torque (paper)
@@ -197,7 +198,7 @@ def init(cfg: ProtocolConfig, p: ProtocolParams, key) -> ProtocolState:
       cycles_in_phase=zi, window_sum=z, window_n=zi, have_prev=jnp.zeros((), bool), x_prev=z,
       u_prev=jnp.zeros(2), timing=random_timing(p.bounds, p.min_gap_pct, k_t), in_tol=zi,
       n_updates=zi, converged=jnp.zeros((), bool), last_eta=jnp.asarray(jnp.nan),
-      learner=lspi.init(p.lspi, cap, k_l),
+      learner=lspi.init(p.lspi, k_l),
       records=Records(nan, nan, nan, jnp.full((cap, 2), jnp.nan), nan, nan, nan,
                       jnp.full((n_pol, 6), jnp.nan), jnp.full((n_pol,), -1, jnp.int32)),
       ring_zt=jnp.full((mc, 3), jnp.nan), ring_as=jnp.full((mc, 3), jnp.nan), n_zt=zi, n_as=zi)
@@ -225,8 +226,8 @@ def on_window(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, eta_bar,
   learner = lspi.add_sample(p.lspi, s.learner, s.x_prev, s.u_prev, x, valid=do & s.have_prev)
   period_done = do & s.have_prev & (learner.n_samples % cfg.update_period == 0)
   n_pol_before = learner.n_policy_updates + learner.n_rejected
-  learner, _ = lspi.policy_update(p.lspi, learner, cfg.update_period if cfg.samples == "window" else 0,
-                                  cfg.lstd_iterations, do=period_done)
+  learner, _ = lspi.policy_update(p.lspi, learner, cfg.samples == "window", cfg.lstd_iterations,
+                                  do=period_done)
   in_tol = jnp.where(jnp.abs(eta_bar - p.eta_target) <= p.stop_tol, s.in_tol + 1, 0)
   stop = in_tol >= cfg.stop_count
   u = lspi.act(p.lspi, learner, x, key)

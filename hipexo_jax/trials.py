@@ -27,14 +27,15 @@ def max_time_s(cfg: ProtocolConfig, subjects: Sequence[Subject]) -> float:
 
 def run(subjects: Sequence[Subject], cfg: ProtocolConfig | None = None, seed: int = 0,
         exo=None, ctrl=None, protocol_params: Sequence[protocol.ProtocolParams] | None = None,
-        built=None) -> dict:
-  """Runs the protocol for every subject; subject i uses stream fold_in(key(seed), i).
+        built=None, subject_ids=None) -> dict:
+  """Runs the protocol for every subject; subject i uses stream fold_in(key(seed), subject_ids[i])
+  (default ids 0..N-1).
 
   Returns NumPy arrays with a leading subject axis (records are (subject, action update)).
   """
   cfg = cfg or ProtocolConfig()
   m, in_axes, sim_params, keys = evaluate.prepare(subjects, "zero-torque", (25.0, 35.0), seed, exo,
-                                                  ctrl, cfg.assist_sides, built)
+                                                  ctrl, cfg.assist_sides, built, subject_ids)
   pp = protocol_params or [cfg.traced()] * len(subjects)
   pp = evaluate._stack(pp)
   out = _run(m, sim_params, pp, keys, cfg=cfg, axes=model.flatten_axes(in_axes),

@@ -32,9 +32,9 @@ def dare_gain():
   return -np.linalg.solve(R_U + b.T @ p @ b, b.T @ p @ a).ravel()
 
 
-def policy_iteration(key, noise, iterations=10, batch=60, latest=0):
+def policy_iteration(key, noise, iterations=10, batch=60, window=False):
   p = params()
-  state = lspi.init(p, capacity=batch * iterations, key=key)
+  state = lspi.init(p, key=key)
 
   @jax.jit
   def one_round(state, key):
@@ -45,7 +45,7 @@ def policy_iteration(key, noise, iterations=10, batch=60, latest=0):
     def add(s, smp):
       return lspi.add_sample(p, s, *smp), None
     state, _ = jax.lax.scan(add, state, (x, u, x_next))
-    return lspi.policy_update(p, state, latest=latest)
+    return lspi.policy_update(p, state, window=window)
 
   for k in jax.random.split(key, iterations):
     state, ok = one_round(state, k)
@@ -54,7 +54,7 @@ def policy_iteration(key, noise, iterations=10, batch=60, latest=0):
 
 
 def test_converges_to_dare_gain_noise_free(getkey):
-  np.testing.assert_allclose(policy_iteration(getkey(), 0.0, latest=60), dare_gain(), atol=GAIN_TOL_EXACT)
+  np.testing.assert_allclose(policy_iteration(getkey(), 0.0, window=True), dare_gain(), atol=GAIN_TOL_EXACT)
 
 
 def test_converges_to_dare_gain_noisy(getkey):
@@ -82,16 +82,30 @@ def test_lstdq_recovers_exact_quadratic_q(getkey):
   np.testing.assert_allclose(np.asarray(w), w_true, rtol=WEIGHT_TOL, atol=WEIGHT_TOL)
   k, ok = lspi.greedy_gain(jnp.asarray(w_true, jnp.float32))
   assert bool(ok)
+  # The learner's running sums give the same weights as the array form.
+  st = lspi.empty_stats()
+  for i in range(30):
+    st = lspi.accumulate(st, jnp.float32(x[i]), jnp.asarray(u[i], jnp.float32), jnp.float32(cost[i]),
+                         jnp.float32(x_next[i]))
+  w_sums = lspi.solve(st, jnp.asarray(gain, jnp.float32), GAMMA, 0.0)
+  np.testing.assert_allclose(np.asarray(w_sums), w_true, rtol=WEIGHT_TOL, atol=WEIGHT_TOL)
+
+
+def test_greedy_gain_closed_form():
+  w = jnp.array([1.0, 0.4, -0.2, 2.0, 0.6, 1.5])
+  h = np.asarray(lspi.q_matrix(w))
+  k, ok = lspi.greedy_gain(w)
+  np.testing.assert_allclose(np.asarray(k), -np.linalg.solve(h[1:, 1:], h[1:, 0]), rtol=1e-6)
 
 
 def test_indefinite_huu_keeps_old_policy():
   p = params()
-  s = lspi.init(p, 4, jax.random.key(0))
+  s = lspi.init(p, jax.random.key(0))
   # Negative costs make the fitted H_uu negative definite.
   for i in range(4):
     s = lspi.add_sample(p.replace(r_u=-jnp.eye(2), r_x=jnp.float32(-1.0)), s, jnp.float32(0.1 * i + 0.1),
                         jnp.array([1.0, -0.5]) * (i + 1), jnp.float32(0.0))
-  s2, ok = lspi.policy_update(p, s, latest=0)
+  s2, ok = lspi.policy_update(p, s)
   assert not bool(ok)
   np.testing.assert_array_equal(np.asarray(s2.gain), np.asarray(s.gain))
   assert int(s2.n_rejected) == 1 and int(s2.n_policy_updates) == 0
