@@ -101,9 +101,13 @@ def cmd_landscape(args):
 
 
 def cmd_paper(args):
-  from hipexo_jax import paper
+  from hipexo_jax import config, paper
   from hipexo_jax.protocol import ProtocolConfig
   cfg = ProtocolConfig()
+  if args.config:
+    data = config.read_toml(args.config)
+    config.check_sections(data, ("protocol",))
+    cfg = config.protocol_config(data)
   if args.trials < 1:
     raise ValueError(f"trials={args.trials!r} is not allowed: must be an integer >= 1")
   r = paper.run(args.trials, args.seed, cfg)
@@ -139,6 +143,7 @@ def parser():
   p.add_argument("--trials", type=int, default=4)
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", default="out/paper", help="folder for summary.json and plots ('' for none)")
+  p.add_argument("--config", help="TOML file with a [protocol] table (fields of ProtocolConfig)")
   p.add_argument("--json", action="store_true")
   p.set_defaults(fn=cmd_paper)
   return ap

@@ -47,3 +47,33 @@ def test_bad_input_exit_2(args, field, capsys, monkeypatch):
   assert evaluate._run._cache_size() == cache
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and err[0].startswith("hipexo: error: ") and field in err[0]
+
+
+@pytest.mark.parametrize("toml,field", [
+    ("[protocol]\ngamma = 1.5\n", "protocol.gamma"),
+    ("[protocol]\ngamma = 0.0\n", "protocol.gamma"),
+    ("[protocol]\nr_u = [[1.0, 0.0], [0.0, -2.0]]\n", "protocol.r_u"),
+    ("[protocol]\nwindow_cycles = 0\n", "protocol.window_cycles"),
+    ("[protocol]\nupdate_period = 0\n", "protocol.update_period"),
+    ("[protocol]\neta_target = 1.2\n", "protocol.eta_target"),
+    ("[protocol]\npeak_bounds_pct = [50.0, 60.0]\noffset_bounds_pct = [30.0, 52.0]\n", "protocol.offset_bounds_pct"),
+    ("[protocol]\nwindow_cycles = 2.5\n", "protocol.window_cycles"),
+    ("[protocol]\nbogus = 1\n", "protocol.bogus"),
+    ("[elsewhere]\nx = 1\n", "[elsewhere]"),
+    ("not toml = = 1\n", "config"),
+])
+def test_paper_bad_config_exit_2(toml, field, tmp_path, capsys, monkeypatch):
+  from hipexo_jax import trials
+  def no_run(*a, **k):
+    raise AssertionError("ran the protocol before validating the config")
+  monkeypatch.setattr(trials, "run", no_run)
+  f = tmp_path / "c.toml"
+  f.write_text(toml)
+  assert cli.main(["paper", "--config", str(f), "--out", ""]) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and field in err[0], err
+
+
+def test_paper_trials_zero_exit_2(capsys):
+  assert cli.main(["paper", "--trials", "0", "--out", ""]) == 2
+  assert "trials" in capsys.readouterr().err

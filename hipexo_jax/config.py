@@ -1,0 +1,73 @@
+"""Study configuration files (TOML): validated into the library's frozen config dataclasses.
+
+A file may hold a `[protocol]` table (fields of `protocol.ProtocolConfig`) and, for population
+studies, further tables read by the study runner. Unknown tables or fields, wrong types and
+out-of-range values raise ValueError naming the field, before anything is built or compiled.
+"""
+
+import dataclasses
+import pathlib
+import tomllib
+
+from hipexo_jax.protocol import ProtocolConfig
+
+
+def read_toml(path) -> dict:
+  p = pathlib.Path(path)
+  if not p.is_file():
+    raise ValueError(f"config={str(path)!r} is not allowed: no such file")
+  try:
+    return tomllib.loads(p.read_text())
+  except tomllib.TOMLDecodeError as e:
+    raise ValueError(f"config={str(path)!r} is not valid TOML: {e}") from None
+
+
+def _coerce(name, value, default):
+  """Converts TOML values to the type of the field's default (lists → tuples)."""
+  if isinstance(default, tuple):
+    if not isinstance(value, (list, tuple)):
+      raise ValueError(f"{name}={value!r} is not allowed: must be a list like {list(default)!r}")
+    return tuple(_coerce(name, v, d) for v, d in zip(value, default)) if len(value) == len(default) \
+        else tuple(value)
+  if isinstance(default, bool):
+    if not isinstance(value, bool):
+      raise ValueError(f"{name}={value!r} is not allowed: must be true or false")
+    return value
+  if isinstance(default, int):
+    if isinstance(value, bool) or not isinstance(value, int):
+      raise ValueError(f"{name}={value!r} is not allowed: must be an integer")
+    return value
+  if isinstance(default, float):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+      raise ValueError(f"{name}={value!r} is not allowed: must be a number")
+    return float(value)
+  if isinstance(default, str) and not isinstance(value, str):
+    raise ValueError(f"{name}={value!r} is not allowed: must be a string")
+  return value
+
+
+def build_dataclass(cls, table: dict, section: str):
+  """cls(**table) with unknown-field and type checks; messages name `section.field`."""
+  if not isinstance(table, dict):
+    raise ValueError(f"[{section}] is not allowed: must be a table")
+  fields = {f.name: f for f in dataclasses.fields(cls)}
+  defaults = cls()
+  kw = {}
+  for k, v in table.items():
+    if k not in fields:
+      raise ValueError(f"{section}.{k} is not allowed: unknown field (allowed: {', '.join(fields)})")
+    kw[k] = _coerce(f"{section}.{k}", v, getattr(defaults, k))
+  try:
+    return cls(**kw)
+  except ValueError as e:
+    raise ValueError(f"{section}.{e}") from None
+
+
+def protocol_config(data: dict) -> ProtocolConfig:
+  return build_dataclass(ProtocolConfig, data.get("protocol", {}), "protocol")
+
+
+def check_sections(data: dict, allowed: tuple[str, ...]):
+  for k in data:
+    if k not in allowed:
+      raise ValueError(f"[{k}] is not allowed: unknown table (allowed: {', '.join(allowed)})")
