@@ -123,6 +123,20 @@ def cmd_paper(args):
     print(f"wrote {args.out}/summary.json and {args.trials} trial plots")
 
 
+def cmd_bench(args):
+  from hipexo_jax import bench
+  r = bench.bench(args.subjects, args.seconds)
+  if args.json:
+    print(json.dumps(r))
+    return
+  print(f"device {r['device']} ({r['platform']}, {r['devices']} device(s)), {r['subjects']} subjects, "
+        f"{r['steps_per_subject']} steps each")
+  print(f"  bare MJX step   {r['bare_steps_per_s']:.3e} steps/s")
+  print(f"  full stack      {r['full_steps_per_s']:.3e} steps/s   ratio {r['ratio']:.2f}")
+  print(f"  compile         {r['compile_s']:.1f} s (bare {r['bare_compile_s']:.1f}, full {r['full_compile_s']:.1f});"
+        f" building subjects {r['build_subjects_s']:.1f} s")
+
+
 def parser():
   ap = argparse.ArgumentParser(prog="hipexo", description=__doc__)
   sub = ap.add_subparsers(dest="command", required=True)
@@ -146,6 +160,11 @@ def parser():
   p.add_argument("--config", help="TOML file with a [protocol] table (fields of ProtocolConfig)")
   p.add_argument("--json", action="store_true")
   p.set_defaults(fn=cmd_paper)
+  p = sub.add_parser("bench", help="steps/s of the bare MJX step and of the full stack")
+  p.add_argument("--subjects", type=int, default=1024)
+  p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per subject")
+  p.add_argument("--json", action="store_true")
+  p.set_defaults(fn=cmd_bench)
   return ap
 
 

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hipexo_jax import defaults, model, profile, sim, subjects as subjects_lib
+from hipexo_jax import defaults, model, profile, sharding, sim, subjects as subjects_lib
 from hipexo_jax.subjects import Subject, check_range
 
 
@@ -28,7 +28,7 @@ def _run(m, params, keys, *, axes, n_cycles, warmup_cycles, max_steps):
   in_axes = model.unflatten_axes(m, axes)
   return jax.vmap(
       lambda m_, p, k: sim.run_cycles(m_, p, k, n_cycles, warmup_cycles, max_steps),
-      in_axes=(in_axes, 0, 0))(m, params, keys)
+      in_axes=(in_axes, 0, 0))(m, params, jax.random.wrap_key_data(keys))
 
 
 def _stack(trees):
@@ -36,20 +36,34 @@ def _stack(trees):
   return jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *trees)
 
 
-def subject_keys(seed: int, subject_ids) -> jax.Array:
-  """One PRNG stream per subject, fold_in(key(seed), subject_id): independent of batching."""
+def subject_keys(seed: int, subject_ids) -> np.ndarray:
+  """Raw key data (N, 2) of one PRNG stream per subject, fold_in(key(seed), subject_id):
+  independent of batching. Wrap with `jax.random.wrap_key_data`."""
   base = jax.random.key(seed)
-  return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(subject_ids, jnp.uint32))
+  keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(subject_ids, jnp.uint32))
+  return np.asarray(jax.random.key_data(keys))
 
 
 def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=None, subject_ids=None):
-  """Validated, batched (model, in_axes, SimParams, per-subject keys) for a list of subjects.
+  """Validated, batched (model, in_axes, SimParams, per-subject key data) for a list of subjects.
 
-  `subject_ids` (default 0..N-1) name each subject's PRNG stream."""
+  `subject_ids` (default 0..N-1) name each subject's PRNG stream. With several devices the batch
+  is padded (repeating the last subject) to a multiple of the device count and placed with the
+  subject axis sharded (`sharding.py`); callers keep the first len(subjects) results."""
   n = len(subjects)
   ids = np.arange(n) if subject_ids is None else np.asarray(subject_ids)
   if ids.shape != (n,):
     raise ValueError(f"subject_ids: need one id per subject ({n}), got shape {ids.shape}")
+  n_pad = sharding.padded_size(n) if n > 0 else 0
+  if n_pad != n:
+    pad = lambda v: list(v) + [v[-1]] * (n_pad - n) if isinstance(v, (list, tuple)) else v
+    timing_pct = np.asarray(timing_pct, np.float32)
+    if timing_pct.ndim == 2:
+      timing_pct = np.concatenate([timing_pct, np.repeat(timing_pct[-1:], n_pad - n, 0)])
+    subjects, mode, exo, ctrl = pad(list(subjects)), pad(mode), pad(exo), pad(ctrl)
+    ids = np.concatenate([ids, ids.max() + 1 + np.arange(n_pad - n)])
+    built = None  # the caller's batch lacks the padding subjects
+  n = n_pad
   modes = [mode] * n if isinstance(mode, str) else list(mode)
   for md in modes:
     if md not in sim.MODES:
@@ -68,7 +82,10 @@ def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=Non
       mode=jnp.asarray([sim.MODES.index(md) for md in modes], jnp.int32),
       assist_sides=jnp.broadcast_to(jnp.asarray(assist_sides, bool), (n, 2)),
       timing_pct=jnp.asarray(timing))
-  return m, in_axes, params, subject_keys(seed, ids)
+  keys = subject_keys(seed, ids)
+  if jax.device_count() > 1:
+    m, params, keys = sharding.place(m, in_axes), sharding.place(params), sharding.place(keys)
+  return m, in_axes, params, keys
 
 
 def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=(25.0, 45.0),
@@ -89,7 +106,7 @@ def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=
   max_steps = int((warmup_cycles + n_cycles + 3) * 1.3 * max(s.stride_s for s in subjects) / 0.001)
   table = _run(m, params, keys, axes=model.flatten_axes(in_axes), n_cycles=n_cycles, warmup_cycles=warmup_cycles,
                max_steps=max_steps)
-  return {k: np.asarray(v) for k, v in vars(table).items()}
+  return {k: np.asarray(v)[:n] for k, v in vars(table).items()}
 
 
 PEAK_GRID_PCT = (15.0, 20.0, 25.0, 30.0, 35.0, 40.0)
@@ -123,7 +140,7 @@ def landscape(subject: Subject | None = None, peaks=PEAK_GRID_PCT, offsets=OFFSE
 def _trace(m, params, keys, *, axes, n_steps):
   in_axes = model.unflatten_axes(m, axes)
   return jax.vmap(lambda m_, p, k: sim.rollout(m_, p, k, n_steps), in_axes=(in_axes, 0, 0))(
-      m, params, keys)
+      m, params, jax.random.wrap_key_data(keys))
 
 
 def trace(subjects: Sequence[Subject], mode, timing_pct=(25.0, 45.0), seconds: float = 5.0,
@@ -135,4 +152,4 @@ def trace(subjects: Sequence[Subject], mode, timing_pct=(25.0, 45.0), seconds: f
   out = _trace(m, params, keys, axes=model.flatten_axes(in_axes), n_steps=int(round(seconds / 0.001)))
   flat = {f"cycle_{k}": v for k, v in vars(out.cycle).items()}
   flat.update({k: v for k, v in vars(out).items() if k != "cycle"})
-  return {k: np.asarray(v) for k, v in flat.items()}
+  return {k: np.asarray(v)[:len(subjects)] for k, v in flat.items()}

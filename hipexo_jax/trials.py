@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hipexo_jax import evaluate, model, protocol
+from hipexo_jax import evaluate, model, protocol, sharding
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.subjects import Subject
 
@@ -16,7 +16,7 @@ from hipexo_jax.subjects import Subject
 def _run(m, sim_params, proto_params, keys, *, cfg, axes, max_time_s):
   in_axes = model.unflatten_axes(m, axes)
   return jax.vmap(lambda m_, sp, pp, k: protocol.run(cfg, m_, sp, pp, k, max_time_s),
-                  in_axes=(in_axes, 0, 0, 0))(m, sim_params, proto_params, keys)
+                  in_axes=(in_axes, 0, 0, 0))(m, sim_params, proto_params, jax.random.wrap_key_data(keys))
 
 
 def max_time_s(cfg: ProtocolConfig, subjects: Sequence[Subject]) -> float:
@@ -36,10 +36,14 @@ def run(subjects: Sequence[Subject], cfg: ProtocolConfig | None = None, seed: in
   cfg = cfg or ProtocolConfig()
   m, in_axes, sim_params, keys = evaluate.prepare(subjects, "zero-torque", (25.0, 35.0), seed, exo,
                                                   ctrl, cfg.assist_sides, built, subject_ids)
-  pp = protocol_params or [cfg.traced()] * len(subjects)
-  pp = evaluate._stack(pp)
+  n = len(subjects)
+  pp = list(protocol_params or [cfg.traced()] * n)
+  n_pad = keys.shape[0]
+  pp = evaluate._stack(pp + [pp[-1]] * (n_pad - n))
+  if jax.device_count() > 1:
+    pp = sharding.place(pp)
   out = _run(m, sim_params, pp, keys, cfg=cfg, axes=model.flatten_axes(in_axes),
              max_time_s=max_time_s(cfg, subjects))
   flat = {f"rec_{k}": v for k, v in vars(out.records).items()}
   flat.update({k: v for k, v in vars(out).items() if k != "records"})
-  return {k: np.asarray(v) for k, v in flat.items()}
+  return {k: np.asarray(v)[:n] for k, v in flat.items()}

@@ -1,0 +1,40 @@
+"""The subject axis sharded over all devices (a 1-D mesh named "subjects").
+
+Every per-subject computation is independent, so sharding the leading subject axis of the
+batched inputs is all it takes: `jit` partitions the vmapped loop (GSPMD), and the only
+cross-device traffic is the loop's "anyone still running?" test. Over several hosts
+(`jax.distributed.initialize()` done by the caller), `jax.devices()` is the global list and each
+process builds the global arrays from the same deterministic host data.
+"""
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+AXIS = "subjects"
+
+
+def mesh() -> Mesh:
+  return Mesh(np.array(jax.devices()), (AXIS,))
+
+
+def padded_size(n: int, n_devices: int | None = None) -> int:
+  """The batch size, rounded up to a multiple of the device count."""
+  k = n_devices or jax.device_count()
+  return -(-n // k) * k
+
+
+def _global(x, sharding):
+  x = np.asarray(x)
+  return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+
+def place(tree, batched: bool | object = True, m: Mesh | None = None):
+  """Puts a pytree on the mesh: leaves with a subject axis (where `batched` says so: True, or an
+  in_axes tree of 0/None) are split over devices, the others replicated."""
+  m = m or mesh()
+  split, rep = NamedSharding(m, P(AXIS)), NamedSharding(m, P())
+  if batched is True:
+    return jax.tree.map(lambda x: _global(x, split), tree)
+  return jax.tree.map(lambda x, a: x if not hasattr(x, "shape") else _global(x, split if a == 0 else rep),
+                      tree, batched, is_leaf=lambda x: x is None)
