@@ -25,6 +25,16 @@ def population(n: int) -> list:
                                speed_mps=1.1 + 0.4 * ((k * 0.7548) % 1)) for k in i]
 
 
+def _rss_bytes() -> int:
+  import resource
+  return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
+
+
+def _device_peak_bytes():
+  stats = jax.devices()[0].memory_stats() or {}
+  return stats.get("peak_bytes_in_use")
+
+
 def _timed(fn, *args):
   t = time.perf_counter()
   out = fn(*args)
@@ -40,6 +50,7 @@ def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 2) -> dic
   n_steps = int(round(seconds / 0.001))
   n_steps -= n_steps % sim.BLOCK_STEPS
   bodies = population(n_subjects)
+  rss0 = _rss_bytes()
   t0 = time.perf_counter()
   built = subjects_lib.build(bodies)
   build_s = time.perf_counter() - t0
@@ -72,7 +83,12 @@ def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 2) -> dic
   _, first_full = _timed(full)
   full_s = min(_timed(full)[1] for _ in range(repeats))
   steps = n_subjects * n_steps
+  peak_dev = _device_peak_bytes()
+  peak = peak_dev if peak_dev is not None else _rss_bytes() - rss0
   return {
+      "peak_memory_bytes": peak, "peak_memory_per_subject_bytes": peak / n_subjects,
+      "peak_memory_kind": "device peak_bytes_in_use" if peak_dev is not None else
+                          "host RSS growth (includes compiled code; an upper bound)",
       "device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(),
       "devices": jax.device_count(), "subjects": n_subjects, "steps_per_subject": n_steps,
       "bare_steps_per_s": steps / bare_s, "full_steps_per_s": steps / full_s,

@@ -3,6 +3,7 @@
 import argparse
 import json
 import math
+import os
 import sys
 
 import numpy as np
@@ -135,6 +136,7 @@ def cmd_bench(args):
   print(f"  full stack      {r['full_steps_per_s']:.3e} steps/s   ratio {r['ratio']:.2f}")
   print(f"  compile         {r['compile_s']:.1f} s (bare {r['bare_compile_s']:.1f}, full {r['full_compile_s']:.1f});"
         f" building subjects {r['build_subjects_s']:.1f} s")
+  print(f"  peak memory     {r['peak_memory_per_subject_bytes'] / 1024:.1f} KiB per subject ({r['peak_memory_kind']})")
 
 
 def parser():
@@ -168,8 +170,27 @@ def parser():
   return ap
 
 
+def cache_dir() -> str | None:
+  """JAX's persistent compilation cache for the CLI: $HIPEXO_CACHE_DIR if set ('' disables it),
+  else $XDG_CACHE_HOME/hipexo_jax/jax, else ~/.cache/hipexo_jax/jax."""
+  if "HIPEXO_CACHE_DIR" in os.environ:
+    return os.environ["HIPEXO_CACHE_DIR"] or None
+  base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+  return os.path.join(base, "hipexo_jax", "jax")
+
+
+def enable_compilation_cache():
+  path = cache_dir()
+  if path:
+    import jax
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def main(argv=None):
   args = parser().parse_args(argv)
+  enable_compilation_cache()
   try:
     args.fn(args)
   except ValueError as e:

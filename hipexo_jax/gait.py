@@ -52,6 +52,30 @@ def fourier(coef, phi):
   return val, d1, d2
 
 
+def harmonics(phi, n: int):
+  """(cos 2πkφ, sin 2πkφ) for k = 1..n, shape (..., n), from one cos/sin and the angle-addition
+  recurrence (2 transcendental evaluations instead of 2n)."""
+  c1, s1 = jnp.cos(2 * jnp.pi * phi), jnp.sin(2 * jnp.pi * phi)
+  cs, ss = [c1], [s1]
+  for _ in range(n - 1):
+    c, s = cs[-1], ss[-1]
+    cs.append(c * c1 - s * s1)
+    ss.append(s * c1 + c * s1)
+  return jnp.stack(cs, -1), jnp.stack(ss, -1)
+
+
+def fourier_from(coef, c, s):
+  """Like `fourier`, from precomputed `harmonics` (c, s) with at least H entries."""
+  h = (coef.shape[-1] - 1) // 2
+  w = 2 * jnp.pi * jnp.arange(1, h + 1)
+  a, b = coef[..., 1:h + 1], coef[..., h + 1:]
+  c, s = c[..., :h], s[..., :h]
+  val = coef[..., 0] + jnp.sum(a * c + b * s, -1)
+  d1 = jnp.sum(w * (-a * s + b * c), -1)
+  d2 = jnp.sum(-(w ** 2) * (a * c + b * s), -1)
+  return val, d1, d2
+
+
 HIP_COEF = fourier_fit(np.deg2rad(HIP_DEG))
 KNEE_COEF = fourier_fit(np.deg2rad(KNEE_DEG))
 

@@ -51,10 +51,11 @@ class HumanState:
   strides: jax.Array  # completed strides (int)
 
 
-def _ref(phi, amp, rate):
+def _ref(phi, amp, rate, harm=None):
   """Reference (q, qdot) for hip and knee of one leg at phase phi, shapes (2,)."""
   coef = jnp.stack([jnp.asarray(gait.HIP_COEF), jnp.asarray(gait.KNEE_COEF)])
-  val, d1, _ = gait.fourier(coef, phi)
+  c, s = harm if harm is not None else gait.harmonics(phi, gait.HARMONICS)
+  val, d1, _ = gait.fourier_from(coef, c, s)
   mean = coef[:, 0]
   return mean + amp * (val - mean), amp * d1 * rate
 
@@ -98,8 +99,9 @@ def init(params: HumanParams, key) -> HumanState:
       strides=jnp.zeros((), jnp.int32))
 
 
-def _next_stride(params: HumanParams, key):
-  e = jnp.clip(jax.random.normal(key, (2,)), -3.0, 3.0)
+def _next_stride(params: HumanParams, noise):
+  """Next stride's rate and amplitude from two standard normal draws."""
+  e = jnp.clip(noise, -3.0, 3.0)
   return 1.0 / (params.stride_s * (1 + params.stride_cv * e[0])), 1 + params.amp_cv * e[1]
 
 
@@ -115,9 +117,10 @@ def torques(params: HumanParams, state: HumanState, qpos, qvel):
   scale = (state.rate * params.stride_s) ** 2
 
   def one_leg(phi):
-    q_ref, qd_ref = _ref(phi, state.amp, state.rate)
-    g, _, _ = gait.fourier(params.ff_gravity, phi)
-    dyn, _, _ = gait.fourier(params.ff_inertial, phi)
+    harm = gait.harmonics(phi, max(gait.HARMONICS, FF_HARMONICS))
+    q_ref, qd_ref = _ref(phi, state.amp, state.rate, harm)
+    g, _, _ = gait.fourier_from(params.ff_gravity, *harm)
+    dyn, _, _ = gait.fourier_from(params.ff_inertial, *harm)
     moment = params.load_scale * params.mass_kg * gait.stance_hip_moment(phi)
     ff = g + dyn * scale - jnp.array([1.0, 0.0]) * moment
     return q_ref, qd_ref, ff, moment
@@ -127,11 +130,12 @@ def torques(params: HumanParams, state: HumanState, qpos, qvel):
   return tau, moment, ff
 
 
-def advance(params: HumanParams, state: HumanState, dt: float, key) -> HumanState:
-  """Moves the phase on by one time step; a heel strike draws the next stride."""
+def advance(params: HumanParams, state: HumanState, dt: float, noise) -> HumanState:
+  """Moves the phase on by one time step; a heel strike draws the next stride from `noise`
+  (two standard normals)."""
   phi = state.phi + state.rate * dt
   wrap = phi >= 1.0
-  rate, amp = _next_stride(params, key)
+  rate, amp = _next_stride(params, noise)
   return HumanState(
       phi=jnp.where(wrap, phi - 1.0, phi),
       rate=jnp.where(wrap, rate, state.rate),

@@ -34,15 +34,15 @@ def cuff_torque(m, qpos, qvel):
           + m.tendon_damping * (qvel[exo] - qvel[hip]))
 
 
-def read(m, d, time_s, angle_noise_rad, torque_noise_nm, key, worn=True) -> Sensors:
-  """Noisy, quantized sensor readings of the MJX state `d` of model `m`.
+def read(m, d, time_s, angle_noise_rad, torque_noise_nm, noise, worn=True) -> Sensors:
+  """Noisy, quantized sensor readings of the MJX state `d` of model `m`; `noise` holds four
+  standard normals (angle left/right, torque left/right).
 
   When the exo is not worn (free walking) the angle is the thigh's own (as a thigh IMU would
   give it), so gait cycles are still detected; the cuff then carries no torque.
   """
-  k1, k2 = jax.random.split(key)
   joints = jnp.where(worn, jnp.array(model.EXO), jnp.array(model.HIP))
-  angle = d.qpos[joints] + angle_noise_rad * jax.random.normal(k1, (2,))
+  angle = d.qpos[joints] + angle_noise_rad * noise[:2]
   angle = jnp.round(angle / ENCODER_RAD_PER_COUNT) * ENCODER_RAD_PER_COUNT
-  torque = cuff_torque(m, d.qpos, d.qvel) + torque_noise_nm * jax.random.normal(k2, (2,))
+  torque = cuff_torque(m, d.qpos, d.qvel) + torque_noise_nm * noise[2:4]
   return Sensors(angle_rad=angle, torque_nm=torque, time_s=time_s)

@@ -91,8 +91,8 @@ def init(m: mjx.Model, params: SimParams, key) -> SimState:
   qpos, qvel = _initial_qpos(hs)
   d = mjx.make_data(m).replace(qpos=qpos, qvel=qvel)
   sens = sensors.read(with_exo(m, params.exo, params.mode != FREE), d, jnp.zeros(()),
-                      params.exo.angle_noise_rad, params.exo.torque_noise_nm, k_s,
-                      worn=params.mode != FREE)
+                      params.exo.angle_noise_rad, params.exo.torque_noise_nm,
+                      jax.random.normal(k_s, (4,)), worn=params.mode != FREE)
   ctrl = jax.vmap(lambda a: controller.init(params.ctrl, a, 0.0, params.timing_pct))(sens.angle_rad)
   z = jnp.zeros(2)
   return SimState(d=d, human=hs, ctrl=ctrl, effort_sq=z, effort_t=z, time_s=jnp.zeros(()))
@@ -100,14 +100,14 @@ def init(m: mjx.Model, params: SimParams, key) -> SimState:
 
 def step(m: mjx.Model, params: SimParams, state: SimState, key):
   """One 1 kHz step of one subject. Returns (state, StepOutputs)."""
-  k_sens, k_human = jax.random.split(key)
+  noise = jax.random.normal(key, (6,))  # 4 for the sensors, 2 for the next stride's draws
   coupled = params.mode != FREE
   m = with_exo(m, params.exo, coupled)
   d = state.d
 
   # Controller: sees only the sensors.
   sens = sensors.read(m, d, state.time_s, params.exo.angle_noise_rad, params.exo.torque_noise_nm,
-                      k_sens, worn=coupled)
+                      noise[:4], worn=coupled)
   assist_on = (params.mode == ASSIST) & params.assist_sides
   ctrl, tau_motor, cycle = jax.vmap(
       lambda s, a, t, on: controller.step(params.ctrl, s, a, t, sens.time_s, on, params.dt))(
@@ -128,7 +128,7 @@ def step(m: mjx.Model, params: SimParams, state: SimState, key):
   ev = cycle.event
   effort_rms = jnp.sqrt(state.effort_sq / jnp.maximum(state.effort_t, 1e-6))
   new = SimState(
-      d=d, human=human.advance(params.human, state.human, params.dt, k_human), ctrl=ctrl,
+      d=d, human=human.advance(params.human, state.human, params.dt, noise[4:]), ctrl=ctrl,
       effort_sq=jnp.where(ev, 0.0, state.effort_sq) + ext_sq,
       effort_t=jnp.where(ev, 0.0, state.effort_t) + params.dt,
       time_s=state.time_s + params.dt)
