@@ -7,7 +7,7 @@ Steps/s count subject-steps (subjects × 1 kHz steps) per wall second, after com
 time is the first call's wall time minus a steady call's.
 """
 
-import dataclasses
+import functools
 import time
 
 import jax
@@ -42,6 +42,34 @@ def _timed(fn, *args):
   return out, time.perf_counter() - t
 
 
+def _compiled_protocol(bodies, built, cfg, max_time_s):
+  """AOT-compiled batched protocol and its arguments: (compiled, compile_s, args)."""
+  m, in_axes, sp, keys = evaluate.prepare(bodies, "zero-torque", (25.0, 35.0), 0, None, None,
+                                          cfg.assist_sides, built)
+  pp = evaluate._stack([cfg.traced()] * keys.shape[0])
+  if jax.device_count() > 1:
+    pp = sharding.place(pp)
+  args = (m, sp, pp, keys)
+  fn = functools.partial(trials._run, cfg=cfg, axes=model.flatten_axes(in_axes), max_time_s=max_time_s)
+  compiled, compile_s = _timed(lambda: jax.jit(fn).lower(*args).compile())
+  return compiled, compile_s, args
+
+
+def protocol_walltime(n_subjects: int = 1024) -> dict:
+  """The whole paper protocol (default ProtocolConfig) for a population, timed after compiling."""
+  bodies = population(n_subjects)
+  cfg = protocol.ProtocolConfig()
+  built = subjects_lib.build(bodies)
+  compiled, compile_s, args = _compiled_protocol(bodies, built, cfg, trials.max_time_s(cfg, bodies))
+  out, wall = _timed(compiled, *args)
+  conv = np.asarray(out.converged)[:n_subjects]
+  sim_s = np.asarray(out.sim_time_s)[:n_subjects]
+  return {"device": str(jax.devices()[0].device_kind), "subjects": n_subjects,
+          "protocol_compile_s": compile_s, "protocol_wall_s": wall,
+          "max_simulated_s": float(sim_s.max()), "success_rate": float(conv.mean()),
+          "subject_steps_per_s": float(sim_s.sum() / 0.001 / wall)}
+
+
 def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 2) -> dict:
   if n_subjects < 1:
     raise ValueError(f"subjects={n_subjects!r} is not allowed: must be an integer >= 1")
@@ -57,31 +85,23 @@ def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 2) -> dic
   m, in_axes, _ = built
 
   # (a) bare MJX.
-  @jax.jit
   def bare(m):
     def one(m):
       d = mjx.make_data(m).replace(ctrl=jnp.full((6,), 1.0))
       def body(d, _):
         return mjx.step(m, d), None
-      d, _ = jax.lax.scan(body, d, None, length=n_steps)
+      d, _ = jax.lax.scan(body, d, None, length=n_steps, unroll=sim.scan_unroll())
       return d.qpos
     return jax.vmap(one, in_axes=(in_axes,))(m)
 
-  _, first = _timed(bare, m)
-  bare_s = min(_timed(bare, m)[1] for _ in range(repeats))
+  bare_c, bare_compile = _timed(lambda: jax.jit(bare).lower(m).compile())
+  bare_s = min(_timed(bare_c, m)[1] for _ in range(repeats))
 
-  # (b) full stack: the protocol, assisted after 0.1 s, learning on 2-cycle windows.
+  # (b) full stack: the protocol, assisted after 0.1 s, learning on 1-cycle windows.
   cfg = protocol.ProtocolConfig(zero_torque_s=0.1, ramp_cycles=1, window_cycles=1, update_period=3,
                                 max_assist_s=3600.0, stop_count=10 ** 6)
-  m_, _, sp, keys = evaluate.prepare(bodies, "zero-torque", (25.0, 35.0), 0, None, None,
-                                     cfg.assist_sides, built)
-  pp = evaluate._stack([cfg.traced()] * keys.shape[0])
-  if jax.device_count() > 1:
-    pp = sharding.place(pp)
-  axes = model.flatten_axes(in_axes)
-  full = lambda: trials._run(m_, sp, pp, keys, cfg=cfg, axes=axes, max_time_s=n_steps * 0.001)
-  _, first_full = _timed(full)
-  full_s = min(_timed(full)[1] for _ in range(repeats))
+  full_c, full_compile, args = _compiled_protocol(bodies, built, cfg, n_steps * 0.001)
+  full_s = min(_timed(full_c, *args)[1] for _ in range(repeats))
   steps = n_subjects * n_steps
   peak_dev = _device_peak_bytes()
   peak = peak_dev if peak_dev is not None else _rss_bytes() - rss0
@@ -92,7 +112,7 @@ def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 2) -> dic
       "device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(),
       "devices": jax.device_count(), "subjects": n_subjects, "steps_per_subject": n_steps,
       "bare_steps_per_s": steps / bare_s, "full_steps_per_s": steps / full_s,
-      "ratio": bare_s / full_s, "compile_s": (first - bare_s) + (first_full - full_s),
-      "bare_compile_s": first - bare_s, "full_compile_s": first_full - full_s,
-      "build_subjects_s": build_s, "bare_wall_s": bare_s, "full_wall_s": full_s,
+      "ratio": bare_s / full_s, "compile_s": bare_compile + full_compile,
+      "bare_compile_s": bare_compile, "full_compile_s": full_compile,
+      "build_subjects_s": build_s, "scan_unroll": sim.scan_unroll(), "bare_wall_s": bare_s, "full_wall_s": full_s,
   }

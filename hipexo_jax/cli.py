@@ -126,6 +126,13 @@ def cmd_paper(args):
 
 def cmd_bench(args):
   from hipexo_jax import bench
+  if args.protocol:
+    r = bench.protocol_walltime(args.subjects)
+    print(json.dumps(r) if args.json else
+          f"whole paper protocol, {r['subjects']} subjects on {r['device']}: {r['protocol_wall_s']:.1f} s wall "
+          f"after {r['protocol_compile_s']:.1f} s compile; {r['max_simulated_s']:.0f} s simulated; "
+          f"success {r['success_rate']:.2f}")
+    return
   r = bench.bench(args.subjects, args.seconds)
   if args.json:
     print(json.dumps(r))
@@ -165,6 +172,8 @@ def parser():
   p = sub.add_parser("bench", help="steps/s of the bare MJX step and of the full stack")
   p.add_argument("--subjects", type=int, default=1024)
   p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per subject")
+  p.add_argument("--protocol", action="store_true",
+                 help="instead: wall time of the whole paper protocol for --subjects subjects")
   p.add_argument("--json", action="store_true")
   p.set_defaults(fn=cmd_bench)
   return ap
@@ -191,6 +200,8 @@ def enable_compilation_cache():
 def main(argv=None):
   args = parser().parse_args(argv)
   enable_compilation_cache()
+  from hipexo_jax import sharding
+  sharding.initialize_distributed()
   try:
     args.fn(args)
   except ValueError as e:

@@ -106,7 +106,7 @@ def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=
   max_steps = int((warmup_cycles + n_cycles + 3) * 1.3 * max(s.stride_s for s in subjects) / 0.001)
   table = _run(m, params, keys, axes=model.flatten_axes(in_axes), n_cycles=n_cycles, warmup_cycles=warmup_cycles,
                max_steps=max_steps)
-  return {k: np.asarray(v)[:n] for k, v in vars(table).items()}
+  return {k: sharding.to_host(v)[:n] for k, v in vars(table).items()}
 
 
 PEAK_GRID_PCT = (15.0, 20.0, 25.0, 30.0, 35.0, 40.0)
@@ -152,4 +152,4 @@ def trace(subjects: Sequence[Subject], mode, timing_pct=(25.0, 45.0), seconds: f
   out = _trace(m, params, keys, axes=model.flatten_axes(in_axes), n_steps=int(round(seconds / 0.001)))
   flat = {f"cycle_{k}": v for k, v in vars(out.cycle).items()}
   flat.update({k: v for k, v in vars(out).items() if k != "cycle"})
-  return {k: np.asarray(v)[:len(subjects)] for k, v in flat.items()}
+  return {k: sharding.to_host(v)[:len(subjects)] for k, v in flat.items()}

@@ -333,7 +333,8 @@ def run(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams, ke
                 jnp.where(hit, out.effort_rms_nm[side], ev[3]))
       return (ss, new_ev), None
     ev0 = (jnp.zeros((), bool), jnp.zeros(()), jnp.zeros(()), jnp.zeros(()))
-    (ss, ev), _ = jax.lax.scan(body, (ss, ev0), jax.random.split(k_steps, sim.BLOCK_STEPS))
+    (ss, ev), _ = jax.lax.scan(body, (ss, ev0), jax.random.split(k_steps, sim.BLOCK_STEPS),
+                               unroll=sim.scan_unroll())
     ps = on_cycle(cfg, p, ps, ev[0] & (ps.phase != DONE), ev[1], ev[2], ev[3], ss.time_s, k_learn)
     return ss, ps, i + 1, key
 

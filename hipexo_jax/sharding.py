@@ -38,3 +38,19 @@ def place(tree, batched: bool | object = True, m: Mesh | None = None):
     return jax.tree.map(lambda x: _global(x, split), tree)
   return jax.tree.map(lambda x, a: x if not hasattr(x, "shape") else _global(x, split if a == 0 else rep),
                       tree, batched, is_leaf=lambda x: x is None)
+
+
+def to_host(x) -> np.ndarray:
+  """A (possibly multi-host) global array as a full NumPy array on every process."""
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+  return np.asarray(x)
+
+
+def initialize_distributed():
+  """`jax.distributed.initialize()` when $HIPEXO_DISTRIBUTED=1 (coordinator, process count and
+  id from JAX's usual environment variables or cluster auto-detection)."""
+  import os
+  if os.environ.get("HIPEXO_DISTRIBUTED") == "1":
+    jax.distributed.initialize()

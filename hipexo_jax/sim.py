@@ -9,6 +9,8 @@ Modes: `free` cuts the cuff (the human walks without the exo, motors off); `zero
 admittance loop with no assistance; `assist` assists the sides in `assist_sides`.
 """
 
+import os
+
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
@@ -19,6 +21,15 @@ from hipexo_jax._pytree import pytree, static
 MODES = ("free", "zero-torque", "assist")
 FREE, ZERO_TORQUE, ASSIST = range(3)
 BLOCK_STEPS = 50  # steps per scan block inside the trial loop
+
+
+def scan_unroll() -> int:
+  """Steps unrolled per scan iteration: on accelerators each loop iteration costs a predicate
+  round trip, so unroll; on CPU that only grows compile time. $HIPEXO_UNROLL overrides."""
+  env = os.environ.get("HIPEXO_UNROLL")
+  if env:
+    return max(1, int(env))
+  return 1 if jax.default_backend() == "cpu" else 10
 
 
 @pytree
@@ -184,7 +195,7 @@ def run_cycles(m: mjx.Model, params: SimParams, key, n_cycles: int, warmup_cycle
       table, complete = record((table, complete), out)
       return (state, table, complete), None
     (state, table, complete), _ = jax.lax.scan(
-        body, (state, table, complete), jax.random.split(sub, BLOCK_STEPS))
+        body, (state, table, complete), jax.random.split(sub, BLOCK_STEPS), unroll=scan_unroll())
     return state, table, complete, i + BLOCK_STEPS, key
 
   def cond(carry):

@@ -46,4 +46,4 @@ def run(subjects: Sequence[Subject], cfg: ProtocolConfig | None = None, seed: in
              max_time_s=max_time_s(cfg, subjects))
   flat = {f"rec_{k}": v for k, v in vars(out.records).items()}
   flat.update({k: v for k, v in vars(out).items() if k != "records"})
-  return {k: np.asarray(v)[:n] for k, v in flat.items()}
+  return {k: sharding.to_host(v)[:n] for k, v in flat.items()}
