@@ -18,9 +18,14 @@ from mujoco import mjx
 from hipexo_jax import evaluate, model, protocol, sharding, sim, subjects as subjects_lib, trials
 
 
+DISTINCT_BODIES = 512
+
+
 def population(n: int) -> list:
-  """A deterministic spread of bodies and speeds (benchmark only; not a population sampler)."""
-  i = np.arange(n)
+  """A deterministic spread of bodies and speeds (benchmark only; not a population sampler):
+  `DISTINCT_BODIES` different bodies tiled over the batch, so building 10⁵ subjects takes
+  seconds; every subject still has its own stacked model fields and its own PRNG stream."""
+  i = np.arange(n) % DISTINCT_BODIES
   return [subjects_lib.Subject(body_mass_kg=55 + 50 * ((k * 0.618) % 1), height_m=1.55 + 0.4 * ((k * 0.382) % 1),
                                speed_mps=1.1 + 0.4 * ((k * 0.7548) % 1)) for k in i]
 

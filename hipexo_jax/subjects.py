@@ -65,10 +65,18 @@ def human_params(subject: Subject, mj_model) -> human.HumanParams:
 
 
 def build(subjects: Sequence[Subject]):
-  """Per-subject MuJoCo models (stacked for MJX), vmap axes, and batched human parameters."""
+  """Per-subject MuJoCo models (stacked for MJX), vmap axes, and batched human parameters.
+
+  Each distinct subject is compiled (and its inverse dynamics computed) once; repeats share it.
+  """
   if len(subjects) == 0:
     raise ValueError("subjects: need at least 1 subject")
-  mj = [model.build_subject_model(s.body_mass_kg, s.height_m) for s in subjects]
+  cache = {}
+  for s in subjects:
+    if s not in cache:
+      m = model.build_subject_model(s.body_mass_kg, s.height_m)
+      cache[s] = (m, human_params(s, m))
+  mj = [cache[s][0] for s in subjects]
   batched, in_axes = model.stack_models(mj)
-  hp = [human_params(s, m) for s, m in zip(subjects, mj)]
+  hp = [cache[s][1] for s in subjects]
   return batched, in_axes, jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *hp)
