@@ -1,0 +1,152 @@
+"""Resumable population studies: fixed-shape chunks, atomic per-chunk files, one dataset.
+
+`run_study(spec, out_dir)` runs the protocol for `spec.subjects` subjects of a preset population
+in chunks of `spec.chunk_size` (the last chunk padded, so every chunk has one compiled shape).
+Each finished chunk is written atomically (`chunks/chunk_NNNNN.npz`, via a temporary file and
+`os.replace`), so a killed run loses at most the chunk in flight; a rerun into the same folder
+checks that the folder holds the same study (`manifest.json`) and skips finished chunks. Subject
+i always uses PRNG stream fold_in(key(seed), i), so the dataset does not depend on the chunk
+size or on interruptions. At the end the chunks are joined into `study.nc`, a self-describing
+xarray dataset over (subject, action update), with the config, seed, package version and git
+commit as attributes.
+"""
+
+import dataclasses
+import json
+import os
+import pathlib
+import time
+
+import numpy as np
+
+import hipexo_jax
+from hipexo_jax import paper, population, trials
+from hipexo_jax.protocol import ProtocolConfig
+
+PER_SUBJECT = ("converged", "action_updates", "policy_updates", "rejected_policy_updates",
+               "assisted_time_s", "t_peak", "t_offset", "eta_final", "sim_time_s")
+PER_UPDATE = ("rec_time_s", "rec_eta", "rec_x", "rec_t_peak", "rec_t_offset", "rec_cost")
+
+
+@dataclasses.dataclass(frozen=True)
+class StudySpec:
+  preset: str = "adults"
+  subjects: int = 64
+  seed: int = 0
+  chunk_size: int = 32
+  protocol: ProtocolConfig = ProtocolConfig()
+
+  def __post_init__(self):
+    if self.preset not in population.PRESETS:
+      raise ValueError(f"preset={self.preset!r} is not allowed: must be one of {', '.join(population.PRESETS)}")
+    for name in ("subjects", "chunk_size"):
+      v = getattr(self, name)
+      if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+        raise ValueError(f"{name}={v!r} is not allowed: must be an integer >= 1")
+    if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+      raise ValueError(f"seed={self.seed!r} is not allowed: must be an integer >= 0")
+
+  def manifest(self) -> dict:
+    return {"preset": self.preset, "subjects": self.subjects, "seed": self.seed,
+            "protocol": {k: v for k, v in dataclasses.asdict(self.protocol).items()},
+            "chunk_size": self.chunk_size}
+
+
+def _atomic_write_bytes(path: pathlib.Path, write):
+  tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+  write(tmp)
+  os.replace(tmp, path)
+
+
+def _savez(path, data):
+  with open(path, "wb") as f:
+    np.savez(f, **data)
+    f.flush()
+    os.fsync(f.fileno())
+
+
+def _check_manifest(out: pathlib.Path, spec: StudySpec):
+  path = out / "manifest.json"
+  want = json.loads(json.dumps(spec.manifest()))
+  if path.exists():
+    have = json.loads(path.read_text())
+    if have != want:
+      raise ValueError(f"out={str(out)!r} is not allowed: it holds a different study (manifest.json differs); "
+                       "use another folder")
+  else:
+    _atomic_write_bytes(path, lambda p: p.write_text(json.dumps(want, indent=1)))
+
+
+def run_chunk(spec: StudySpec, index: int) -> dict:
+  """The protocol for chunk `index`: arrays over the chunk's real subjects."""
+  first = index * spec.chunk_size
+  n = min(spec.chunk_size, spec.subjects - first)
+  subs, meta = population.sample(spec.preset, n, spec.seed, first_id=first)
+  ids = meta["subject_id"]
+  pad = spec.chunk_size - n
+  subs = subs + [subs[-1]] * pad
+  ids = np.concatenate([ids, np.full(pad, ids[-1])])
+  r = trials.run(subs, spec.protocol, seed=spec.seed, subject_ids=ids)
+  out = {k: np.asarray(v)[:n] for k, v in r.items() if k in PER_SUBJECT + PER_UPDATE}
+  out["assisted"] = r["assisted"][:n]
+  out["zero_torque"] = r["zero_torque"][:n]
+  out["subject_id"] = meta["subject_id"]
+  out["male"] = meta["male"]
+  for k in ("body_mass_kg", "height_m", "speed_mps", "stride_cv"):
+    out[k] = np.array([getattr(s, k) for s in subs[:n]])
+  return out
+
+
+def run_study(spec: StudySpec, out_dir, progress: bool = True) -> pathlib.Path:
+  """Runs (or resumes) a study into `out_dir`; returns the path of `study.nc`."""
+  out = pathlib.Path(out_dir)
+  (out / "chunks").mkdir(parents=True, exist_ok=True)
+  _check_manifest(out, spec)
+  n_chunks = -(-spec.subjects // spec.chunk_size)
+  todo = [i for i in range(n_chunks) if not (out / "chunks" / f"chunk_{i:05d}.npz").exists()]
+  bar = None
+  if progress:
+    from tqdm import tqdm
+    bar = tqdm(total=n_chunks, initial=n_chunks - len(todo), unit="chunk", desc="study")
+  t0 = time.time()
+  for i in todo:
+    data = run_chunk(spec, i)
+    path = out / "chunks" / f"chunk_{i:05d}.npz"
+    _atomic_write_bytes(path, lambda p: _savez(p, data))
+    if bar is not None:
+      bar.update(1)
+      bar.set_postfix(simulated_s=f"{float(np.sum(data['sim_time_s'])):.0f}", wall_s=f"{time.time() - t0:.0f}")
+  if bar is not None:
+    bar.close()
+  return assemble(spec, out)
+
+
+def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
+  """Joins the chunk files into one xarray dataset, written atomically as study.nc."""
+  import xarray as xr
+  n_chunks = -(-spec.subjects // spec.chunk_size)
+  parts = []
+  for i in range(n_chunks):
+    with np.load(out / "chunks" / f"chunk_{i:05d}.npz") as z:
+      parts.append(dict(z))
+  cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+  sid = cat.pop("subject_id")
+  data = {}
+  for k, v in cat.items():
+    if k.startswith("rec_"):
+      data[k[4:]] = (("subject", "update"), v.astype(np.float32))
+    elif k in ("assisted", "zero_torque"):
+      for j, name in enumerate(("eta", "peak_positive_power_w", "human_effort_nm")):
+        data[f"{k}_{name}"] = (("subject",), v[:, j].astype(np.float32))
+    else:
+      name = f"final_{k}" if k in ("t_peak", "t_offset") else k  # per-update t_peak is a record
+      data[name] = (("subject",), v.astype(np.int32) if v.dtype == bool else v)
+  ds = xr.Dataset(data, coords={"subject": sid.astype(np.int32),
+                                "update": np.arange(1, cat["rec_eta"].shape[1] + 1, dtype=np.int32)})
+  ds.attrs.update({"title": "hipexo_jax population study", "preset": spec.preset, "seed": spec.seed,
+                   "subjects": spec.subjects, "config": json.dumps(spec.manifest()),
+                   "version": hipexo_jax.__version__, "git_commit": paper.git_commit(),
+                   "units": "time s; timings % of gait cycle; power W; effort N·m (RMS hip extensor torque)"})
+  path = out / "study.nc"
+  _atomic_write_bytes(path, lambda p: ds.to_netcdf(p, engine="scipy"))
+  return path

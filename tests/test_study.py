@@ -1,0 +1,72 @@
+"""Population study runner: chunk-size invariance, resume after SIGKILL, dataset schema."""
+
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from hipexo_jax import protocol, study
+
+SHORT = protocol.ProtocolConfig(zero_torque_s=2.0, ramp_cycles=2, window_cycles=2, update_period=3,
+                                stop_count=3, max_assist_s=12.0, capacity=16, metrics_cycles=4)
+
+
+def spec(chunk):
+  return study.StudySpec(preset="adults", subjects=5, seed=4, chunk_size=chunk, protocol=SHORT)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+  import xarray as xr
+  out = tmp_path_factory.mktemp("ref")
+  return xr.load_dataset(study.run_study(spec(2), out, progress=False))
+
+
+def test_schema_and_attributes(reference):
+  ds = reference
+  assert ds.sizes["subject"] == 5 and ds.sizes["update"] == SHORT.capacity
+  for v in ("eta", "x", "t_peak", "t_offset", "cost", "time_s"):
+    assert ds[v].dims == ("subject", "update")
+  for v in ("converged", "action_updates", "assisted_time_s", "body_mass_kg", "zero_torque_eta"):
+    assert ds[v].dims == ("subject",)
+  for a in ("config", "seed", "version", "git_commit", "preset"):
+    assert a in ds.attrs
+  assert list(ds.subject.values) == [0, 1, 2, 3, 4]
+
+
+def test_chunk_size_invariance(reference, tmp_path):
+  import xarray as xr
+  other = xr.load_dataset(study.run_study(spec(3), tmp_path, progress=False))
+  for v in reference.data_vars:
+    np.testing.assert_array_equal(other[v].values, reference[v].values, err_msg=v)
+
+
+def test_resume_after_sigkill(reference, tmp_path):
+  import xarray as xr
+  code = ("import sys; from hipexo_jax import study; sys.path.insert(0, %r); import test_study as t; "
+          "study.run_study(t.spec(2), %r, progress=False)") % (str(pathlib.Path(__file__).parent), str(tmp_path))
+  proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
+  chunks = tmp_path / "chunks"
+  deadline = time.time() + 600
+  def finished():
+    return sorted(chunks.glob("chunk_*.npz")) if chunks.exists() else []
+  while time.time() < deadline and not finished():
+    time.sleep(0.5)
+  os.killpg(proc.pid, signal.SIGKILL)
+  proc.wait()
+  done = finished()
+  assert 1 <= len(done) < 3 and not (tmp_path / "study.nc").exists()
+  resumed = xr.load_dataset(study.run_study(spec(2), tmp_path, progress=False))
+  for v in reference.data_vars:
+    np.testing.assert_array_equal(resumed[v].values, reference[v].values, err_msg=v)
+
+
+def test_other_study_in_same_folder_refused(reference, tmp_path):
+  study.run_study(spec(2).__class__(**{**spec(2).__dict__, "subjects": 1}), tmp_path, progress=False)
+  with pytest.raises(ValueError, match="different study"):
+    study.run_study(spec(2), tmp_path, progress=False)
