@@ -4,6 +4,7 @@ import argparse
 import json
 import math
 import os
+import pathlib
 import sys
 
 import numpy as np
@@ -146,6 +147,39 @@ def cmd_bench(args):
   print(f"  peak memory     {r['peak_memory_per_subject_bytes'] / 1024:.1f} KiB per subject ({r['peak_memory_kind']})")
 
 
+def cmd_run(args):
+  import xarray as xr
+  from hipexo_jax import config, report, study
+  from hipexo_jax.protocol import ProtocolConfig
+  data = config.read_toml(args.config) if args.config else {}
+  config.check_sections(data, ("study", "protocol"))
+  table = dict(data.get("study", {}))
+  for k in ("subjects", "seed"):
+    if getattr(args, k) is not None:
+      table[k] = getattr(args, k)
+  table.setdefault("preset", "adults")
+  for k in ("protocol",):
+    if k in table:
+      raise ValueError(f"study.{k} is not allowed: use a [protocol] table")
+  spec = config.build_dataclass(study.StudySpec, table, "study")
+  spec = study.StudySpec(**{**spec.__dict__, "protocol": config.protocol_config(data)})
+  path = study.run_study(spec, args.out, progress=not args.json)
+  ds = xr.load_dataset(path)
+  summary = report.summarize(ds)
+  report.plots(ds, args.out)
+  tmp = pathlib.Path(args.out) / "summary.json.tmp"
+  tmp.write_text(json.dumps(_json_safe(summary), indent=1) + "\n")
+  tmp.replace(pathlib.Path(args.out) / "summary.json")
+  if args.json:
+    print(json.dumps(_json_safe(summary)))
+    return
+  print(f"{summary['subjects']} subjects ({spec.preset}, seed {spec.seed}): success {summary['success_rate']:.2f}, "
+        f"median {summary['median_action_updates']} action updates, median {summary['median_assisted_time_s']} s assisted")
+  for m, st in summary["by_adaptation_model"].items():
+    print(f"  {m:14s} n={st['subjects']:5d} success {st['success_rate']:.2f}")
+  print(f"wrote {path}, {args.out}/summary.json and plots")
+
+
 def parser():
   ap = argparse.ArgumentParser(prog="hipexo", description=__doc__)
   sub = ap.add_subparsers(dest="command", required=True)
@@ -169,6 +203,13 @@ def parser():
   p.add_argument("--config", help="TOML file with a [protocol] table (fields of ProtocolConfig)")
   p.add_argument("--json", action="store_true")
   p.set_defaults(fn=cmd_paper)
+  p = sub.add_parser("run", help="a population study (resumable) into --out")
+  p.add_argument("--config", help="TOML with [study] (preset, subjects, seed, chunk_size) and [protocol]")
+  p.add_argument("--subjects", type=int, default=None)
+  p.add_argument("--seed", type=int, default=None)
+  p.add_argument("--out", default="out/run")
+  p.add_argument("--json", action="store_true")
+  p.set_defaults(fn=cmd_run)
   p = sub.add_parser("bench", help="steps/s of the bare MJX step and of the full stack")
   p.add_argument("--subjects", type=int, default=1024)
   p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per subject")

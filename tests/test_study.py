@@ -70,3 +70,34 @@ def test_other_study_in_same_folder_refused(reference, tmp_path):
   study.run_study(spec(2).__class__(**{**spec(2).__dict__, "subjects": 1}), tmp_path, progress=False)
   with pytest.raises(ValueError, match="different study"):
     study.run_study(spec(2), tmp_path, progress=False)
+
+
+def test_cli_run_writes_dataset_summary_and_plots(tmp_path):
+  from hipexo_jax import cli
+  cfg = tmp_path / "study.toml"
+  cfg.write_text("[study]\npreset = 'adults'\nsubjects = 3\nchunk_size = 2\nseed = 4\n[protocol]\n"
+                 "zero_torque_s = 2.0\nramp_cycles = 2\nwindow_cycles = 2\nupdate_period = 3\n"
+                 "stop_count = 3\nmax_assist_s = 12.0\ncapacity = 16\nmetrics_cycles = 4\n")
+  out = tmp_path / "out"
+  assert cli.main(["run", "--config", str(cfg), "--out", str(out), "--json"]) == 0
+  import json
+  s = json.loads((out / "summary.json").read_text())
+  for k in ("subjects", "success_rate", "median_action_updates", "median_assisted_time_s", "by_adaptation_model"):
+    assert k in s
+  assert s["subjects"] == 3 and "none" in s["by_adaptation_model"]
+  assert (out / "study.nc").exists() and (out / "convergence.png").exists() and (out / "population.png").exists()
+
+
+@pytest.mark.parametrize("toml,field", [
+    ("[study]\nsubjects = 0\n", "study.subjects"),
+    ("[study]\npreset = 'kids'\n", "study.preset"),
+    ("[study]\nchunk = 3\n", "study.chunk"),
+    ("[protocol]\ngamma = 2.0\n", "protocol.gamma"),
+])
+def test_cli_run_bad_config(toml, field, tmp_path, capsys):
+  from hipexo_jax import cli
+  cfg = tmp_path / "c.toml"
+  cfg.write_text(toml)
+  assert cli.main(["run", "--config", str(cfg), "--out", str(tmp_path / "o")]) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and field in err[0], err

@@ -1,0 +1,75 @@
+"""Population summaries and plots from a study dataset (`study.nc`)."""
+
+import json
+import pathlib
+
+import numpy as np
+
+
+def summarize(ds) -> dict:
+  conv = ds["converged"].values.astype(bool)
+  def stats(mask):
+    c = conv[mask]
+    upd = ds["action_updates"].values[mask][c]
+    t = ds["assisted_time_s"].values[mask][c]
+    return {"subjects": int(mask.sum()), "success_rate": float(c.mean()) if mask.any() else None,
+            "median_action_updates": float(np.median(upd)) if len(upd) else None,
+            "median_assisted_time_s": float(np.median(t)) if len(t) else None}
+  everyone = np.ones_like(conv)
+  models = ds["adaptation_model"].values if "adaptation_model" in ds else np.array(["none"] * len(conv))
+  out = stats(everyone)
+  out["by_adaptation_model"] = {str(m): stats(models == m) for m in np.unique(models)}
+  out["seed"] = int(ds.attrs["seed"])
+  out["config"] = json.loads(ds.attrs["config"])
+  out["git_commit"] = ds.attrs["git_commit"]
+  return out
+
+
+def plots(ds, out_dir) -> list[pathlib.Path]:
+  """η and timings over action updates (median, 10-90 % band), updates-to-stop histogram,
+  success by body-mass and speed bins, final timings scatter."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  out = pathlib.Path(out_dir)
+  paths = []
+  k = ds["update"].values
+  fig, ax = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
+  for a, (v, label) in zip(ax, (("eta", "η (window mean)"), ("t_peak", "peak timing (%)"),
+                                ("t_offset", "offset timing (%)"))):
+    x = ds[v].values
+    n = np.sum(np.isfinite(x), 0)
+    keep = n >= max(3, 0.1 * x.shape[0])
+    with np.errstate(all="ignore"):
+      lo, med, hi = (np.nanpercentile(x[:, keep], q, 0) for q in (10, 50, 90))
+    a.fill_between(k[keep], lo, hi, alpha=0.3, label="10-90 %")
+    a.plot(k[keep], med, label="median")
+    a.set_ylabel(label)
+  ax[0].axhspan(0.15, 0.17, color="g", alpha=0.1)
+  ax[0].legend()
+  ax[-1].set_xlabel("action update (subjects still learning)")
+  fig.tight_layout()
+  paths.append(out / "convergence.png")
+  fig.savefig(paths[-1], dpi=90)
+  plt.close(fig)
+
+  conv = ds["converged"].values.astype(bool)
+  fig, ax = plt.subplots(2, 2, figsize=(10, 7))
+  ax[0, 0].hist(ds["action_updates"].values[conv], bins=20)
+  ax[0, 0].set_xlabel("action updates to stop (converged)")
+  for a, v, label in ((ax[0, 1], "body_mass_kg", "body mass (kg)"), (ax[1, 0], "speed_mps", "speed (m/s)")):
+    x = ds[v].values
+    edges = np.quantile(x, np.linspace(0, 1, 5))
+    idx = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, 3)
+    a.bar(range(4), [conv[idx == b].mean() if np.any(idx == b) else 0 for b in range(4)])
+    a.set_xticks(range(4), [f"{edges[b]:.2f}-{edges[b + 1]:.2f}" for b in range(4)], fontsize=7)
+    a.set_xlabel(label)
+    a.set_ylabel("success rate")
+  ax[1, 1].scatter(ds["final_t_peak"].values[conv], ds["final_t_offset"].values[conv], s=8)
+  ax[1, 1].set_xlabel("final t_peak (%)")
+  ax[1, 1].set_ylabel("final t_offset (%)")
+  fig.tight_layout()
+  paths.append(out / "population.png")
+  fig.savefig(paths[-1], dpi=90)
+  plt.close(fig)
+  return paths
