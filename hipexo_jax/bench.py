@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from hipexo_jax import evaluate, model, protocol, sharding, sim, subjects as subjects_lib, trials
+from hipexo_jax import protocol, sim, subjects as subjects_lib, trials
 
 
 DISTINCT_BODIES = 512
@@ -49,13 +49,8 @@ def _timed(fn, *args):
 
 def _compiled_protocol(bodies, built, cfg, max_time_s):
   """AOT-compiled batched protocol and its arguments: (compiled, compile_s, args)."""
-  m, in_axes, sp, keys = evaluate.prepare(bodies, "zero-torque", (25.0, 35.0), 0, None, None,
-                                          cfg.assist_sides, built)
-  pp = evaluate._stack([cfg.traced()] * keys.shape[0])
-  if jax.device_count() > 1:
-    pp = sharding.place(pp)
-  args = (m, sp, pp, keys)
-  fn = functools.partial(trials._run, cfg=cfg, axes=model.flatten_axes(in_axes), max_time_s=max_time_s)
+  args, axes = trials.prepare(bodies, cfg, built=built)
+  fn = functools.partial(trials._run, cfg=cfg, axes=axes, max_time_s=max_time_s)
   compiled, compile_s = _timed(lambda: jax.jit(fn).lower(*args).compile())
   return compiled, compile_s, args
 

@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 
-from hipexo_jax import evaluate, profile, sim
+from hipexo_jax import evaluate, sim
 from hipexo_jax.subjects import Subject
 
 
@@ -150,7 +150,6 @@ def cmd_bench(args):
 def cmd_run(args):
   import xarray as xr
   from hipexo_jax import config, report, study
-  from hipexo_jax.protocol import ProtocolConfig
   data = config.read_toml(args.config) if args.config else {}
   config.check_sections(data, ("study", "protocol"))
   table = dict(data.get("study", {}))
@@ -158,9 +157,8 @@ def cmd_run(args):
     if getattr(args, k) is not None:
       table[k] = getattr(args, k)
   table.setdefault("preset", "adults")
-  for k in ("protocol",):
-    if k in table:
-      raise ValueError(f"study.{k} is not allowed: use a [protocol] table")
+  if "protocol" in table:
+    raise ValueError("study.protocol is not allowed: use a [protocol] table")
   spec = config.build_dataclass(study.StudySpec, table, "study")
   spec = study.StudySpec(**{**spec.__dict__, "protocol": config.protocol_config(data)})
   path = study.run_study(spec, args.out, progress=not args.json)

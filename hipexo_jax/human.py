@@ -108,8 +108,8 @@ def _next_stride(params: HumanParams, noise):
 def torques(params: HumanParams, state: HumanState, qpos, qvel):
   """Human hip/knee torques of both legs, shape (2 legs, 2 joints), and the stance load (2,).
 
-  Returns (tau_human, tau_load, tau_ff): tau_load is the external hip torque of the stance load
-  (flexion +) that tau_ff's stance term balances.
+  Returns (tau_human, tau_load): tau_load is the external hip torque of the stance load
+  (flexion +) that the feed-forward's stance term balances.
   """
   legs_phi = jnp.mod(state.phi + jnp.array([0.0, 0.5]), 1.0)
   q = jnp.stack([qpos[jnp.array(model.HIP)], qpos[jnp.array(model.KNEE)]], -1)
@@ -127,7 +127,7 @@ def torques(params: HumanParams, state: HumanState, qpos, qvel):
 
   q_ref, qd_ref, ff, moment = jax.vmap(one_leg)(legs_phi)
   tau = ff + params.kp * (q_ref - q) + params.kd * (qd_ref - qd)
-  return tau, moment, ff
+  return tau, moment
 
 
 def advance(params: HumanParams, state: HumanState, dt: float, noise) -> HumanState:

@@ -95,8 +95,7 @@ class ProtocolConfig:
       raise ValueError(f"explore_std_pct={self.explore_std_pct!r} is not allowed: must be >= 0")
     if np.any(np.asarray(self.init_gain_low) > np.asarray(self.init_gain_high)):
       raise ValueError("init_gain_low is not allowed: must be <= init_gain_high")
-    for name, outer in (("peak_bounds_pct", profile.PEAK_BOUNDS_PCT),
-                        ("offset_bounds_pct", profile.OFFSET_BOUNDS_PCT)):
+    for name in ("peak_bounds_pct", "offset_bounds_pct"):
       lo, hi = getattr(self, name)
       if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi < 100):
         raise ValueError(f"{name}={getattr(self, name)!r} is not allowed: must be (low, high) with 0 < low < high < 100")

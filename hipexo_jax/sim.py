@@ -126,7 +126,7 @@ def step(m: mjx.Model, params: SimParams, state: SimState, key):
   tau_motor = jnp.where(coupled, tau_motor, 0.0)
 
   # Human: tracking torques and the stance load; exo joint friction.
-  tau_h, load, _ = human.torques(params.human, state.human, d.qpos, d.qvel)
+  tau_h, load = human.torques(params.human, state.human, d.qpos, d.qvel)
   ex = jnp.array(model.EXO)
   friction = -params.exo.coulomb_friction_nm * jnp.tanh(d.qvel[ex] / params.exo.friction_eps_rad_s)
   ctrl_vec = jnp.concatenate([tau_motor, tau_h.reshape(-1)])  # exo_l, exo_r, hip_l, knee_l, hip_r, knee_r

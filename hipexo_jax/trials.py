@@ -4,8 +4,6 @@ import functools
 from typing import Sequence
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
 from hipexo_jax import evaluate, model, protocol, sharding
 from hipexo_jax.protocol import ProtocolConfig
@@ -25,6 +23,19 @@ def max_time_s(cfg: ProtocolConfig, subjects: Sequence[Subject]) -> float:
   return cfg.zero_torque_s + (cfg.ramp_cycles + 2 * cfg.window_cycles + 2) * stride + cfg.max_assist_s
 
 
+def prepare(subjects, cfg: ProtocolConfig, seed: int = 0, exo=None, ctrl=None,
+            protocol_params=None, built=None, subject_ids=None):
+  """(args, axes) for `_run`: args = (model, SimParams, ProtocolParams, key data), batched,
+  padded and placed like `evaluate.prepare`; axes is the static in_axes tuple."""
+  m, in_axes, sim_params, keys = evaluate.prepare(subjects, "zero-torque", (25.0, 35.0), seed, exo,
+                                                  ctrl, cfg.assist_sides, built, subject_ids)
+  pp = list(protocol_params or [cfg.traced()] * len(subjects))
+  pp = evaluate._stack(pp + [pp[-1]] * (keys.shape[0] - len(pp)))
+  if jax.device_count() > 1:
+    pp = sharding.place(pp)
+  return (m, sim_params, pp, keys), model.flatten_axes(in_axes)
+
+
 def run(subjects: Sequence[Subject], cfg: ProtocolConfig | None = None, seed: int = 0,
         exo=None, ctrl=None, protocol_params: Sequence[protocol.ProtocolParams] | None = None,
         built=None, subject_ids=None) -> dict:
@@ -34,16 +45,9 @@ def run(subjects: Sequence[Subject], cfg: ProtocolConfig | None = None, seed: in
   Returns NumPy arrays with a leading subject axis (records are (subject, action update)).
   """
   cfg = cfg or ProtocolConfig()
-  m, in_axes, sim_params, keys = evaluate.prepare(subjects, "zero-torque", (25.0, 35.0), seed, exo,
-                                                  ctrl, cfg.assist_sides, built, subject_ids)
+  args, axes = prepare(subjects, cfg, seed, exo, ctrl, protocol_params, built, subject_ids)
+  out = _run(*args, cfg=cfg, axes=axes, max_time_s=max_time_s(cfg, subjects))
   n = len(subjects)
-  pp = list(protocol_params or [cfg.traced()] * n)
-  n_pad = keys.shape[0]
-  pp = evaluate._stack(pp + [pp[-1]] * (n_pad - n))
-  if jax.device_count() > 1:
-    pp = sharding.place(pp)
-  out = _run(m, sim_params, pp, keys, cfg=cfg, axes=model.flatten_axes(in_axes),
-             max_time_s=max_time_s(cfg, subjects))
   flat = {f"rec_{k}": v for k, v in vars(out.records).items()}
   flat.update({k: v for k, v in vars(out).items() if k != "records"})
   return {k: sharding.to_host(v)[:n] for k, v in flat.items()}

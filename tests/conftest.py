@@ -1,9 +1,8 @@
 import jax
-import numpy as np
 import pytest
 
 import hipexo_jax  # noqa: F401  (quiet mjx import)
-from hipexo_jax import evaluate, subjects
+from hipexo_jax import subjects
 
 # A small, varied population shared by tests (compiled functions are cached by shape).
 BODIES = [

@@ -1,6 +1,5 @@
 """The simulated subject with the exo: batch invariance, recompilation, finiteness, tracking."""
 
-import jax
 import numpy as np
 import pytest
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from hipexo_jax import protocol, subjects, trials
+from hipexo_jax import protocol, trials
 
 # A shortened protocol: 2 s zero-torque, 2 ramp cycles, 2-cycle windows, policy update every 3
 # samples, 40 s cap. Same code paths as the paper's settings, a few thousand times fewer steps.
