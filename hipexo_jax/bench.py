@@ -3,8 +3,10 @@
 (a) bare: `mjx.step` of the subject model with fixed controls, vmapped over subjects, in a scan;
 (b) full: the protocol loop (human, sensors, both sides' controllers, assist profile, LSPI,
     records) on the same batch, assisted from the start so LSPI runs.
-Steps/s count subject-steps (subjects × 1 kHz steps) per wall second, after compilation; compile
-time is the first call's wall time minus a steady call's.
+Steps/s count subject-steps (subjects × 1 kHz steps) per wall second, after compilation (the best
+of `repeats` calls); compile time is the ahead-of-time compile's wall time. Bare and full calls
+alternate, and the ratio is the median of the paired ratios, so a busy machine slows both sides
+of a pair alike.
 """
 
 import functools
@@ -70,7 +72,7 @@ def protocol_walltime(n_subjects: int = 1024) -> dict:
           "subject_steps_per_s": float(sim_s.sum() / 0.001 / wall)}
 
 
-def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 2) -> dict:
+def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3) -> dict:
   if n_subjects < 1:
     raise ValueError(f"subjects={n_subjects!r} is not allowed: must be an integer >= 1")
   if not 0 < seconds <= 60:
@@ -95,13 +97,13 @@ def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 2) -> dic
     return jax.vmap(one, in_axes=(in_axes,))(m)
 
   bare_c, bare_compile = _timed(lambda: jax.jit(bare).lower(m).compile())
-  bare_s = min(_timed(bare_c, m)[1] for _ in range(repeats))
 
   # (b) full stack: the protocol, assisted after 0.1 s, learning on 1-cycle windows.
   cfg = protocol.ProtocolConfig(zero_torque_s=0.1, ramp_cycles=1, window_cycles=1, update_period=3,
                                 max_assist_s=3600.0, stop_count=10 ** 6)
   full_c, full_compile, args = _compiled_protocol(bodies, built, cfg, n_steps * 0.001)
-  full_s = min(_timed(full_c, *args)[1] for _ in range(repeats))
+  pairs = np.array([(_timed(bare_c, m)[1], _timed(full_c, *args)[1]) for _ in range(repeats)])
+  bare_s, full_s = pairs.min(0)
   steps = n_subjects * n_steps
   peak_dev = _device_peak_bytes()
   peak = peak_dev if peak_dev is not None else _rss_bytes() - rss0
@@ -111,8 +113,8 @@ def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 2) -> dic
                           "host RSS growth (includes compiled code; an upper bound)",
       "device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(),
       "devices": jax.device_count(), "subjects": n_subjects, "steps_per_subject": n_steps,
-      "bare_steps_per_s": steps / bare_s, "full_steps_per_s": steps / full_s,
-      "ratio": bare_s / full_s, "compile_s": bare_compile + full_compile,
+      "bare_steps_per_s": float(steps / bare_s), "full_steps_per_s": float(steps / full_s),
+      "ratio": float(np.median(pairs[:, 0] / pairs[:, 1])), "repeats": repeats, "compile_s": bare_compile + full_compile,
       "bare_compile_s": bare_compile, "full_compile_s": full_compile,
       "build_subjects_s": build_s, "scan_unroll": sim.scan_unroll(), "bare_wall_s": bare_s, "full_wall_s": full_s,
   }
