@@ -263,6 +263,19 @@ def apply_action(cfg: ProtocolConfig, p: ProtocolParams, timing, u):
   return new, new - timing
 
 
+def _only_if(do, f, otherwise):
+  """f() where `do`, else `otherwise`, computing f only when some subject of the batch needs it.
+
+  A `lax.cond` under vmap computes both branches for every subject; a while loop of at most one
+  iteration runs, under vmap, while any subject's predicate holds, so a batch in which no
+  window closes skips f. Bayesian optimization's GP (a 48-point factorization and 489 posterior
+  points) would otherwise run every 50-step block for every subject, ~100 times per window.
+  """
+  def body(c):
+    return jnp.zeros((), bool), f()
+  return jax.lax.while_loop(lambda c: c[0], body, (jnp.asarray(do, bool), otherwise))[1]
+
+
 def on_window(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, eta_bar, time_s, key,
               do=True) -> ProtocolState:
   """One action update at the end of a window with mean ratio `eta_bar` (masked by `do`).
@@ -289,10 +302,12 @@ def on_window(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, eta_bar,
   else:
     cost = ((eta_bar - p.eta_target) / p.stop_tol) ** 2
     if cfg.personalizer == "bayesopt":
-      opt, new_timing = bayesopt.tell_ask(s.opt, p.bounds, p.min_gap_pct, s.timing, cost, window_in_tol, key,
-                                          cfg.bo_init_points, cfg.bo_length_scale, cfg.bo_noise)
+      opt, new_timing = _only_if(do, lambda: bayesopt.tell_ask(
+          s.opt, p.bounds, p.min_gap_pct, s.timing, cost, window_in_tol, key, cfg.bo_init_points,
+          cfg.bo_length_scale, cfg.bo_noise), (s.opt, s.timing))
     elif cfg.personalizer == "cmaes":
-      opt, new_timing = cmaes.tell_ask(s.opt, p.bounds, p.min_gap_pct, s.timing, cost, window_in_tol, key)
+      opt, new_timing = _only_if(do, lambda: cmaes.tell_ask(
+          s.opt, p.bounds, p.min_gap_pct, s.timing, cost, window_in_tol, key), (s.opt, s.timing))
     else:
       new_timing = s.timing
     applied = new_timing - s.timing

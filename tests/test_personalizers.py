@@ -117,3 +117,21 @@ def test_cmaes_minimizes_a_quadratic_without_noise():
 def test_bad_config(kw, field):
   with pytest.raises(ValueError, match=field):
     protocol.ProtocolConfig(**kw)
+
+
+def test_only_if_under_vmap():
+  """The batch-gated update: f's value where `do`, the old value elsewhere, and f is skipped
+  (its iteration count is zero) when no subject of the batch needs it."""
+  calls = []
+  def f(x):
+    jax.debug.callback(lambda: calls.append(1))
+    return x * 2.0 + 1.0
+  g = jax.jit(jax.vmap(lambda do, x: protocol._only_if(do, lambda: f(x), x)))
+  x = jnp.arange(4.0)
+  np.testing.assert_array_equal(g(jnp.array([True, False, True, False]), x), [1.0, 1.0, 5.0, 3.0])
+  jax.effects_barrier()
+  assert calls, "f must run when some subject needs it"
+  calls.clear()
+  np.testing.assert_array_equal(g(jnp.zeros(4, bool), x), x)
+  jax.effects_barrier()
+  assert not calls, "f ran although no subject needed it"
