@@ -68,14 +68,13 @@ def cmd_simulate(args):
   if args.json:
     print(json.dumps(_json_safe(out)))
     return
-  fmt = lambda v, f: "   -  " if v is None else format(v, f)
   print(f"mode={args.mode} subjects={args.subjects} (mean over subjects, left side)")
   print(" cycle  stride_s    eta    W+ (J)   W- (J)  Ppos_pk (W)  effort (N·m)")
   for c in per_cycle:
-    print(f" {c['cycle']:5d}  {c['stride_s']:8.3f}  {fmt(c['eta'], '6.3f')}  {fmt(c['w_pos_j'], '7.3f')}"
-          f"  {fmt(c['w_neg_j'], '7.3f')}  {fmt(c['peak_positive_power_w'], '11.1f')}  {c['human_effort']:12.2f}")
-  print(f"  mean  {out['stride_s']:8.3f}  {fmt(out['eta_mean'], '6.3f')}  {fmt(out['w_pos_j'], '7.3f')}"
-        f"  {fmt(out['w_neg_j'], '7.3f')}  {fmt(out['peak_positive_power_w'], '11.1f')}  {out['human_effort']:12.2f}")
+    print(f" {c['cycle']:5d}  {c['stride_s']:8.3f}  {_fmt(c['eta'], '6.3f')}  {_fmt(c['w_pos_j'], '7.3f')}"
+          f"  {_fmt(c['w_neg_j'], '7.3f')}  {_fmt(c['peak_positive_power_w'], '11.1f')}  {c['human_effort']:12.2f}")
+  print(f"  mean  {out['stride_s']:8.3f}  {_fmt(out['eta_mean'], '6.3f')}  {_fmt(out['w_pos_j'], '7.3f')}"
+        f"  {_fmt(out['w_neg_j'], '7.3f')}  {_fmt(out['peak_positive_power_w'], '11.1f')}  {out['human_effort']:12.2f}")
 
 
 def cmd_landscape(args):
@@ -171,12 +170,11 @@ def cmd_compare(args):
   res = compare.run(spec, args.out, args.methods, progress=not args.json)
   if _write_result(args, "compare.json", res):
     return
-  fmt = _fmt
   print(f"{spec.subjects} subjects ({spec.preset}, seed {spec.seed}, adaptation {spec.adaptation})")
   print(f"  {'method':9s} {'success':>7s} {'median time (s)':>15s} {'effort red.':>11s}")
   for m, r in res.items():
-    print(f"  {m:9s} {fmt(r['success_rate'], '7.2f')} {fmt(r['median_time_to_converge_s'], '15.0f')} "
-          f"{fmt(r['effort_reduction'], '11.3f')}")
+    print(f"  {m:9s} {_fmt(r['success_rate'], '7.2f')} {_fmt(r['median_time_to_converge_s'], '15.0f')} "
+          f"{_fmt(r['effort_reduction'], '11.3f')}")
   print(f"wrote {args.out}/compare.json, compare.png and one study per method")
 
 
@@ -190,14 +188,13 @@ def cmd_run(args):
   report.plots(ds, args.out)
   if _write_result(args, "summary.json", summary):
     return
-  fmt = _fmt
   print(f"{summary['subjects']} subjects ({spec.preset}, seed {spec.seed})")
   print(f"  {'adaptation':13s} {'n':>5s} {'success':>7s} {'median updates':>14s} {'median time (s)':>15s} "
         f"{'effort red.':>11s}")
   for m, st in [("all", summary)] + list(summary["by_adaptation_model"].items()):
-    print(f"  {m:13s} {st['subjects']:5d} {fmt(st['success_rate'], '7.2f')} "
-          f"{fmt(st['median_action_updates'], '14.1f')} {fmt(st['median_assisted_time_s'], '15.1f')} "
-          f"{fmt(st['median_effort_reduction'], '11.3f')}")
+    print(f"  {m:13s} {st['subjects']:5d} {_fmt(st['success_rate'], '7.2f')} "
+          f"{_fmt(st['median_action_updates'], '14.1f')} {_fmt(st['median_assisted_time_s'], '15.1f')} "
+          f"{_fmt(st['median_effort_reduction'], '11.3f')}")
   print(f"wrote {path}, {args.out}/summary.json and plots")
 
 
