@@ -10,6 +10,7 @@ of a pair alike.
 """
 
 import functools
+import re
 import time
 
 import jax
@@ -31,6 +32,75 @@ def population(n: int) -> list:
   return [subjects_lib.Subject(body_mass_kg=55 + 50 * ((k * 0.618) % 1), height_m=1.55 + 0.4 * ((k * 0.382) % 1),
                                speed_mps=1.1 + 0.4 * ((k * 0.7548) % 1)) for k in i]
 
+# The full-stack benchmark's protocol: assisted after 0.1 s, LSPI learning on 1-cycle windows.
+FULL_CFG = protocol.ProtocolConfig(zero_torque_s=0.1, ramp_cycles=1, window_cycles=1, update_period=3,
+                                   max_assist_s=3600.0, stop_count=10 ** 6)
+
+
+def _bare_fn(in_axes, n_steps: int):
+  """The bare MJX benchmark: `mjx.step` with fixed controls in a scan, vmapped over subjects."""
+  def bare(m):
+    def one(m):
+      d = mjx.make_data(m).replace(ctrl=jnp.full((6,), 1.0))
+      def body(d, _):
+        return mjx.step(m, d), None
+      d, _ = jax.lax.scan(body, d, None, length=n_steps, unroll=sim.scan_unroll())
+      return d.qpos
+    return jax.vmap(one, in_axes=(in_axes,))(m)
+  return bare
+
+
+_NOT_LAUNCHED = {"parameter", "get-tuple-element", "tuple", "bitcast", "constant"}
+
+
+def loop_body_ops(hlo_text: str) -> list:
+  """Per `while` loop of a compiled (optimized) HLO module: (body name, {opcode: count}) of the
+  body's top-level instructions that do work (on a GPU each fusion, copy or custom call is a
+  kernel; parameters, tuples, bitcasts and constants are not; a nested `while` counts as one item,
+  its body gets its own row). Sorted by total count, largest first."""
+  comps, cur = {}, None
+  for line in hlo_text.splitlines():
+    head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line) if line and not line[0].isspace() else None
+    if head:
+      cur = comps.setdefault(head.group(1), [])
+    elif cur is not None and line.strip() == "}":
+      cur = None
+    elif cur is not None:
+      cur.append(line.strip())
+  loops = []
+  for lines in comps.values():
+    for ins in lines:
+      w = re.search(r"\bwhile\(.*\bbody=%?([\w.\-]+)", ins)
+      if w and w.group(1) in comps:
+        ops = {}
+        for b in comps[w.group(1)]:
+          o = re.search(r"= (?:\([^=]*\)|[^ ]+) ([\w\-]+)\(", b)
+          if o and o.group(1) not in _NOT_LAUNCHED:
+            ops[o.group(1)] = ops.get(o.group(1), 0) + 1
+        loops.append((w.group(1), ops))
+  return sorted(loops, key=lambda t: -sum(t[1].values()))
+
+
+def kernel_counts(n_subjects: int = 1024) -> dict:
+  """Work items per loop iteration of the compiled bare and full-stack benchmarks (the profile
+  behind the GPU's latency floor: at small batches each sequential step costs about its number of
+  kernels times the launch gap). With `scan_unroll()` = u, a step loop's body holds u steps."""
+  _check_subjects(n_subjects)
+  bodies = population(n_subjects)
+  built = subjects_lib.build(bodies)
+  m, in_axes, _ = built
+  bare_txt = jax.jit(_bare_fn(in_axes, 100)).lower(m).compile().as_text()
+  fn, args = _protocol_fn(bodies, built, FULL_CFG, 1.0)
+  full_txt = fn.lower(*args).compile().as_text()
+  as_rows = lambda loops: [{"body": b, "items": sum(o.values()), "ops": o} for b, o in loops]
+  return {"device": str(jax.devices()[0].device_kind), "subjects": n_subjects, "scan_unroll": sim.scan_unroll(),
+          "bare_loops": as_rows(loop_body_ops(bare_txt)), "full_loops": as_rows(loop_body_ops(full_txt))}
+
+
+def _check_subjects(n):
+  if not isinstance(n, int) or n < 1:
+    raise ValueError(f"subjects={n!r} is not allowed: must be an integer >= 1")
+
 
 def _rss_bytes() -> int:
   import resource
@@ -49,16 +119,22 @@ def _timed(fn, *args):
   return out, time.perf_counter() - t
 
 
+def _protocol_fn(bodies, built, cfg, max_time_s):
+  """The batched protocol, jitted, and its arguments: (fn, args)."""
+  args, axes = trials.prepare(bodies, cfg, built=built)
+  return jax.jit(functools.partial(trials._run, cfg=cfg, axes=axes, max_time_s=max_time_s)), args
+
+
 def _compiled_protocol(bodies, built, cfg, max_time_s):
   """AOT-compiled batched protocol and its arguments: (compiled, compile_s, args)."""
-  args, axes = trials.prepare(bodies, cfg, built=built)
-  fn = functools.partial(trials._run, cfg=cfg, axes=axes, max_time_s=max_time_s)
-  compiled, compile_s = _timed(lambda: jax.jit(fn).lower(*args).compile())
+  fn, args = _protocol_fn(bodies, built, cfg, max_time_s)
+  compiled, compile_s = _timed(lambda: fn.lower(*args).compile())
   return compiled, compile_s, args
 
 
 def protocol_walltime(n_subjects: int = 1024) -> dict:
   """The whole paper protocol (default ProtocolConfig) for a population, timed after compiling."""
+  _check_subjects(n_subjects)
   bodies = population(n_subjects)
   cfg = protocol.ProtocolConfig()
   built = subjects_lib.build(bodies)
@@ -73,8 +149,7 @@ def protocol_walltime(n_subjects: int = 1024) -> dict:
 
 
 def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3) -> dict:
-  if n_subjects < 1:
-    raise ValueError(f"subjects={n_subjects!r} is not allowed: must be an integer >= 1")
+  _check_subjects(n_subjects)
   if not 0 < seconds <= 60:
     raise ValueError(f"seconds={seconds!r} is not allowed: must be in (0, 60]")
   n_steps = int(round(seconds / 0.001))
@@ -87,21 +162,11 @@ def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3) -> dic
   m, in_axes, _ = built
 
   # (a) bare MJX.
-  def bare(m):
-    def one(m):
-      d = mjx.make_data(m).replace(ctrl=jnp.full((6,), 1.0))
-      def body(d, _):
-        return mjx.step(m, d), None
-      d, _ = jax.lax.scan(body, d, None, length=n_steps, unroll=sim.scan_unroll())
-      return d.qpos
-    return jax.vmap(one, in_axes=(in_axes,))(m)
-
+  bare = _bare_fn(in_axes, n_steps)
   bare_c, bare_compile = _timed(lambda: jax.jit(bare).lower(m).compile())
 
   # (b) full stack: the protocol, assisted after 0.1 s, learning on 1-cycle windows.
-  cfg = protocol.ProtocolConfig(zero_torque_s=0.1, ramp_cycles=1, window_cycles=1, update_period=3,
-                                max_assist_s=3600.0, stop_count=10 ** 6)
-  full_c, full_compile, args = _compiled_protocol(bodies, built, cfg, n_steps * 0.001)
+  full_c, full_compile, args = _compiled_protocol(bodies, built, FULL_CFG, n_steps * 0.001)
   pairs = np.array([(_timed(bare_c, m)[1], _timed(full_c, *args)[1]) for _ in range(repeats)])
   bare_s, full_s = pairs.min(0)
   steps = n_subjects * n_steps

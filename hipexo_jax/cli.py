@@ -127,6 +127,16 @@ def cmd_bench(args):
           f"after {r['protocol_compile_s']:.1f} s compile; {r['max_simulated_s']:.0f} s simulated; "
           f"success {r['success_rate']:.2f}")
     return
+  if args.kernels:
+    r = bench.kernel_counts(args.subjects)
+    if args.json:
+      print(json.dumps(r))
+      return
+    print(f"work items per loop iteration, {r['subjects']} subjects on {r['device']}, scan unroll {r['scan_unroll']}")
+    for kind in ("bare", "full"):
+      for row in r[f"{kind}_loops"]:
+        print(f"  {kind:4s} {row['body']:32s} {row['items']:5d}  {row['ops']}")
+    return
   r = bench.bench(args.subjects, args.seconds)
   if args.json:
     print(json.dumps(r))
@@ -243,6 +253,8 @@ def parser():
   p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per subject")
   p.add_argument("--protocol", action="store_true",
                  help="instead: wall time of the whole paper protocol for --subjects subjects")
+  p.add_argument("--kernels", action="store_true",
+                 help="instead: kernels (fusions, copies, custom calls) per loop iteration of the compiled bare and full loops")
   p.add_argument("--json", action="store_true")
   p.set_defaults(fn=cmd_bench)
   return ap
