@@ -10,7 +10,6 @@ of a pair alike.
 """
 
 import functools
-import re
 import time
 
 import jax
@@ -48,53 +47,6 @@ def _bare_fn(in_axes, n_steps: int):
       return d.qpos
     return jax.vmap(one, in_axes=(in_axes,))(m)
   return bare
-
-
-_NOT_LAUNCHED = {"parameter", "get-tuple-element", "tuple", "bitcast", "constant"}
-
-
-def loop_body_ops(hlo_text: str) -> list:
-  """Per `while` loop of a compiled (optimized) HLO module: (body name, {opcode: count}) of the
-  body's top-level instructions that do work (on a GPU each fusion, copy or custom call is a
-  kernel; parameters, tuples, bitcasts and constants are not; a nested `while` counts as one item,
-  its body gets its own row). Sorted by total count, largest first."""
-  comps, cur = {}, None
-  for line in hlo_text.splitlines():
-    head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line) if line and not line[0].isspace() else None
-    if head:
-      cur = comps.setdefault(head.group(1), [])
-    elif cur is not None and line.strip() == "}":
-      cur = None
-    elif cur is not None:
-      cur.append(line.strip())
-  loops = []
-  for lines in comps.values():
-    for ins in lines:
-      w = re.search(r"\bwhile\(.*\bbody=%?([\w.\-]+)", ins)
-      if w and w.group(1) in comps:
-        ops = {}
-        for b in comps[w.group(1)]:
-          o = re.search(r"= (?:\([^=]*\)|[^ ]+) ([\w\-]+)\(", b)
-          if o and o.group(1) not in _NOT_LAUNCHED:
-            ops[o.group(1)] = ops.get(o.group(1), 0) + 1
-        loops.append((w.group(1), ops))
-  return sorted(loops, key=lambda t: -sum(t[1].values()))
-
-
-def kernel_counts(n_subjects: int = 1024) -> dict:
-  """Work items per loop iteration of the compiled bare and full-stack benchmarks (the profile
-  behind the GPU's latency floor: at small batches each sequential step costs about its number of
-  kernels times the launch gap). With `scan_unroll()` = u, a step loop's body holds u steps."""
-  _check_subjects(n_subjects)
-  bodies = population(n_subjects)
-  built = subjects_lib.build(bodies)
-  m, in_axes, _ = built
-  bare_txt = jax.jit(_bare_fn(in_axes, 100)).lower(m).compile().as_text()
-  fn, args = _protocol_fn(bodies, built, FULL_CFG, 1.0)
-  full_txt = fn.lower(*args).compile().as_text()
-  as_rows = lambda loops: [{"body": b, "items": sum(o.values()), "ops": o} for b, o in loops]
-  return {"device": str(jax.devices()[0].device_kind), "subjects": n_subjects, "scan_unroll": sim.scan_unroll(),
-          "bare_loops": as_rows(loop_body_ops(bare_txt)), "full_loops": as_rows(loop_body_ops(full_txt))}
 
 
 def _check_subjects(n):

@@ -127,15 +127,22 @@ def cmd_bench(args):
           f"after {r['protocol_compile_s']:.1f} s compile; {r['max_simulated_s']:.0f} s simulated; "
           f"success {r['success_rate']:.2f}")
     return
-  if args.kernels:
-    r = bench.kernel_counts(args.subjects)
+  if args.kernels or args.profile:
+    from hipexo_jax import profiling
+    r = profiling.kernel_counts(args.subjects) if args.kernels else profiling.trace_profile(args.subjects, args.seconds)
     if args.json:
       print(json.dumps(r))
-      return
-    print(f"work items per loop iteration, {r['subjects']} subjects on {r['device']}, scan unroll {r['scan_unroll']}")
-    for kind in ("bare", "full"):
-      for row in r[f"{kind}_loops"]:
-        print(f"  {kind:4s} {row['body']:32s} {row['items']:5d}  {row['ops']}")
+    elif args.kernels:
+      print(f"work items per loop iteration, {r['subjects']} subjects on {r['device']}, scan unroll {r['scan_unroll']}")
+      for kind in ("bare", "full"):
+        for row in r[f"{kind}_loops"]:
+          print(f"  {kind:4s} {row['body']:32s} {row['items']:5d}  {row['ops']}")
+    else:
+      print(f"full stack, {r['subjects']} subjects x {r['steps']} steps on {r['device']}: {r['leaf_time_s']:.2f} s "
+            f"of leaf operations, {100 * r['mjx_share']:.1f} % in MJX")
+      for key in ("by_file", "by_line"):
+        for row in r[key][:15]:
+          print(f"  {100 * row['share']:5.1f} %  {row['where']}")
     return
   r = bench.bench(args.subjects, args.seconds)
   if args.json:
@@ -251,10 +258,13 @@ def parser():
   p = sub.add_parser("bench", help="steps/s of the bare MJX step and of the full stack")
   p.add_argument("--subjects", type=int, default=1024)
   p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per subject")
-  p.add_argument("--protocol", action="store_true",
-                 help="instead: wall time of the whole paper protocol for --subjects subjects")
-  p.add_argument("--kernels", action="store_true",
-                 help="instead: kernels (fusions, copies, custom calls) per loop iteration of the compiled bare and full loops")
+  mode = p.add_mutually_exclusive_group()
+  mode.add_argument("--protocol", action="store_true",
+                    help="instead: wall time of the whole paper protocol for --subjects subjects")
+  mode.add_argument("--kernels", action="store_true",
+                    help="instead: kernels (fusions, copies, custom calls) per loop iteration of the compiled bare and full loops")
+  mode.add_argument("--profile", action="store_true",
+                    help="instead: where the full stack's time goes, by source file and line (one traced call of --seconds)")
   p.add_argument("--json", action="store_true")
   p.set_defaults(fn=cmd_bench)
   return ap

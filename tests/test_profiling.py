@@ -1,10 +1,10 @@
-"""Benchmark helpers: the per-loop kernel count read from compiled HLO, and bad input."""
+"""Benchmark and profiling helpers: per-loop kernel counts and source lines read from HLO text, bad input."""
 
 import jax
 import jax.numpy as jnp
 import pytest
 
-from hipexo_jax import bench, cli, subjects
+from hipexo_jax import cli, profiling, subjects
 
 # A hand-written optimized module in XLA's text format: an outer loop whose body holds a fusion, a
 # copy, a custom call, the inner loop and bookkeeping (parameter, get-tuple-element, constant,
@@ -52,20 +52,60 @@ ENTRY %main (x: f32[3]) -> (s32[], f32[3]) {
 
 
 def test_loop_body_ops_hand_written():
-  loops = dict(bench.loop_body_ops(HLO))
+  loops = dict(profiling.loop_body_ops(HLO))
   assert loops == {"outer_body": {"copy": 1, "custom-call": 1, "fusion": 1, "while": 1},
                    "inner_body": {"fusion": 2}}
-  assert [b for b, _ in bench.loop_body_ops(HLO)] == ["outer_body", "inner_body"]  # largest first
+  assert [b for b, _ in profiling.loop_body_ops(HLO)] == ["outer_body", "inner_body"]  # largest first
 
 
 def test_loop_body_ops_finds_a_compiled_scan():
   # A real module from this machine's XLA: exactly one loop, and its body launches work.
   f = jax.jit(lambda x: jax.lax.scan(lambda c, _: (jnp.sin(c) * 2 + jnp.cos(c), None), x, None, length=5)[0])
-  loops = bench.loop_body_ops(f.lower(jnp.ones(3)).compile().as_text())
+  loops = profiling.loop_body_ops(f.lower(jnp.ones(3)).compile().as_text())
   assert len(loops) == 1 and sum(loops[0][1].values()) >= 1
 
 
-@pytest.mark.parametrize("flag", ["--kernels", "--protocol", None])
+# Metadata tables as XLA writes them: frame 2 (a hipexo_jax line) is called from frame 1 (a script);
+# frame 3 is inside jax, called from frame 2.
+HLO_META = """HloModule m
+
+FileNames
+1 "/home/u/run.py"
+2 "/site-packages/hipexo_jax/sim.py"
+3 "/site-packages/jax/_src/random.py"
+
+FunctionNames
+1 "<module>"
+2 "step"
+3 "normal"
+
+FileLocations
+1 {file_name_id=1 function_name_id=1 line=10 end_line=10 column=1 end_column=5}
+2 {file_name_id=2 function_name_id=2 line=114 end_line=114 column=3 end_column=9}
+3 {file_name_id=3 function_name_id=3 line=700 end_line=700 column=3 end_column=9}
+
+StackFrames
+1 {file_location_id=1 parent_frame_id=1}
+2 {file_location_id=2 parent_frame_id=1}
+3 {file_location_id=3 parent_frame_id=2}
+
+ENTRY %main (x: f32[3]) -> f32[3] {
+  %x = f32[3]{0} parameter(0)
+  %a = f32[3]{0} fusion(%x), kind=kLoop, calls=%f, metadata={op_name="jit(f)/mul" stack_frame_id=3}
+  %b = f32[3]{0} copy(%a), metadata={op_name="jit(f)/copy" stack_frame_id=1}
+  ROOT %c = f32[3]{0} negate(%b)
+}
+"""
+
+
+def test_instruction_sources_innermost_own_frame():
+  src = profiling.instruction_sources(HLO_META)
+  assert src["a"] == ("/site-packages/hipexo_jax/sim.py", "step", 114)  # not jax's random.py
+  assert src["b"] == ("/home/u/run.py", "<module>", 10)  # no frame of ours: the innermost one
+  assert "c" not in src and "x" not in src
+
+
+@pytest.mark.parametrize("flag", ["--kernels", "--protocol", "--profile", None])
 def test_bench_bad_subjects_exit_2(flag, capsys, monkeypatch):
   def no_build(*a, **k):
     raise AssertionError("built a model before validating the input")
