@@ -113,3 +113,13 @@ def test_bench_bad_subjects_exit_2(flag, capsys, monkeypatch):
   assert cli.main(["bench", "--subjects", "0"] + ([flag] if flag else [])) == 2
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and err[0].startswith("hipexo: error: ") and "subjects" in err[0]
+
+
+@pytest.mark.parametrize("seconds", ["0", "2.5"])
+def test_profile_bad_seconds_exit_2(seconds, capsys, monkeypatch):
+  def no_build(*a, **k):
+    raise AssertionError("built a model before validating the input")
+  monkeypatch.setattr(subjects, "build", no_build)
+  assert cli.main(["bench", "--profile", "--seconds", seconds]) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and err[0].startswith("hipexo: error: ") and "seconds" in err[0]
