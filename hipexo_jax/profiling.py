@@ -5,7 +5,9 @@
   batches a GPU step costs about its number of kernels times the launch gap.
 - `trace_profile`: runs the compiled full-stack loop once under `jax.profiler`, sums the time of
   every leaf operation (thunk) in the trace, and attributes each to the source line that produced
-  it (the HLO's stack-frame metadata), grouped by file: MJX's modules and ours.
+  it (the HLO's stack-frame metadata), grouped by file: MJX's modules and ours. Written for and
+  run on the CPU, whose trace names each operation after its HLO instruction; events that match no
+  instruction are reported under "(no source: …)".
 """
 
 import collections
