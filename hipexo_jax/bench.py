@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from hipexo_jax import protocol, sim, subjects as subjects_lib, trials
+from hipexo_jax import model, protocol, sim, subjects as subjects_lib, trials
 
 
 DISTINCT_BODIES = 512
@@ -40,7 +40,7 @@ def _bare_fn(in_axes, n_steps: int):
   """The bare MJX benchmark: `mjx.step` with fixed controls in a scan, vmapped over subjects."""
   def bare(m):
     def one(m):
-      d = mjx.make_data(m).replace(ctrl=jnp.full((6,), 1.0))
+      d = model.blank_data(m).replace(ctrl=jnp.full((6,), 1.0))
       def body(d, _):
         return mjx.step(m, d), None
       d, _ = jax.lax.scan(body, d, None, length=n_steps, unroll=sim.scan_unroll())
@@ -84,24 +84,26 @@ def _compiled_protocol(bodies, built, cfg, max_time_s):
   return compiled, compile_s, args
 
 
-def protocol_walltime(n_subjects: int = 1024) -> dict:
+def protocol_walltime(n_subjects: int = 1024, impl: str = "jax") -> dict:
   """The whole paper protocol (default ProtocolConfig) for a population, timed after compiling."""
   _check_subjects(n_subjects)
+  model.check_impl(impl)
   bodies = population(n_subjects)
   cfg = protocol.ProtocolConfig()
-  built = subjects_lib.build(bodies)
+  built = subjects_lib.build(bodies, impl)
   compiled, compile_s, args = _compiled_protocol(bodies, built, cfg, trials.max_time_s(cfg, bodies))
   out, wall = _timed(compiled, *args)
   conv = np.asarray(out.converged)[:n_subjects]
   sim_s = np.asarray(out.sim_time_s)[:n_subjects]
-  return {"device": str(jax.devices()[0].device_kind), "subjects": n_subjects,
+  return {"device": str(jax.devices()[0].device_kind), "subjects": n_subjects, "impl": impl,
           "protocol_compile_s": compile_s, "protocol_wall_s": wall,
           "max_simulated_s": float(sim_s.max()), "success_rate": float(conv.mean()),
           "subject_steps_per_s": float(sim_s.sum() / 0.001 / wall)}
 
 
-def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3) -> dict:
+def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3, impl: str = "jax") -> dict:
   _check_subjects(n_subjects)
+  model.check_impl(impl)
   if not 0 < seconds <= 60:
     raise ValueError(f"seconds={seconds!r} is not allowed: must be in (0, 60]")
   n_steps = int(round(seconds / 0.001))
@@ -109,7 +111,7 @@ def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3) -> dic
   bodies = population(n_subjects)
   rss0 = _rss_bytes()
   t0 = time.perf_counter()
-  built = subjects_lib.build(bodies)
+  built = subjects_lib.build(bodies, impl)
   build_s = time.perf_counter() - t0
   m, in_axes, _ = built
 
@@ -129,7 +131,7 @@ def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3) -> dic
       "peak_memory_kind": "device peak_bytes_in_use" if peak_dev is not None else
                           "host RSS growth (includes compiled code; an upper bound)",
       "device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(),
-      "devices": jax.device_count(), "subjects": n_subjects, "steps_per_subject": n_steps,
+      "devices": jax.device_count(), "subjects": n_subjects, "impl": impl, "steps_per_subject": n_steps,
       "bare_steps_per_s": float(steps / bare_s), "full_steps_per_s": float(steps / full_s),
       "ratio": float(np.median(pairs[:, 0] / pairs[:, 1])), "repeats": repeats, "compile_s": bare_compile + full_compile,
       "bare_compile_s": bare_compile, "full_compile_s": full_compile,

@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from hipexo_jax import evaluate, protocol, sim
+from hipexo_jax import evaluate, model, protocol, sim
 from hipexo_jax.subjects import Subject
 
 
@@ -121,13 +121,16 @@ def cmd_paper(args):
 def cmd_bench(args):
   from hipexo_jax import bench
   if args.protocol:
-    r = bench.protocol_walltime(args.subjects)
+    r = bench.protocol_walltime(args.subjects, args.impl)
     print(json.dumps(r) if args.json else
           f"whole paper protocol, {r['subjects']} subjects on {r['device']}: {r['protocol_wall_s']:.1f} s wall "
           f"after {r['protocol_compile_s']:.1f} s compile; {r['max_simulated_s']:.0f} s simulated; "
           f"success {r['success_rate']:.2f}")
     return
   if args.kernels or args.profile:
+    if args.impl != "jax":
+      raise ValueError(f"impl={args.impl!r} is not allowed with --kernels/--profile: they read XLA's own "
+                       "kernels, so only impl='jax'")
     from hipexo_jax import profiling
     r = profiling.kernel_counts(args.subjects) if args.kernels else profiling.trace_profile(args.subjects, args.seconds)
     if args.json:
@@ -144,11 +147,11 @@ def cmd_bench(args):
         for row in r[key][:15]:
           print(f"  {100 * row['share']:5.1f} %  {row['where']}")
     return
-  r = bench.bench(args.subjects, args.seconds)
+  r = bench.bench(args.subjects, args.seconds, impl=args.impl)
   if args.json:
     print(json.dumps(r))
     return
-  print(f"device {r['device']} ({r['platform']}, {r['devices']} device(s)), {r['subjects']} subjects, "
+  print(f"device {r['device']} ({r['platform']}, {r['devices']} device(s)), MJX impl {r['impl']}, {r['subjects']} subjects, "
         f"{r['steps_per_subject']} steps each")
   print(f"  bare MJX step   {r['bare_steps_per_s']:.3e} steps/s")
   print(f"  full stack      {r['full_steps_per_s']:.3e} steps/s   ratio {r['ratio']:.2f}")
@@ -258,6 +261,8 @@ def parser():
   p = sub.add_parser("bench", help="steps/s of the bare MJX step and of the full stack")
   p.add_argument("--subjects", type=int, default=1024)
   p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per subject")
+  p.add_argument("--impl", default="jax", choices=model.IMPLS,
+                 help="MJX implementation of the physics step (warp needs warp-lang; not with --kernels/--profile)")
   mode = p.add_mutually_exclusive_group()
   mode.add_argument("--protocol", action="store_true",
                     help="instead: wall time of the whole paper protocol for --subjects subjects")

@@ -80,8 +80,25 @@ def _mj_field(m: mujoco.MjModel, name: str) -> np.ndarray:
   return np.asarray(obj)
 
 
-def stack_models(models: Sequence[mujoco.MjModel]) -> tuple[mjx.Model, mjx.Model]:
+IMPLS = ("jax", "warp")
+
+
+def check_impl(impl: str) -> None:
+  """One-line error for an unknown MJX implementation, or 'warp' without warp-lang installed."""
+  if impl not in IMPLS:
+    raise ValueError(f"impl={impl!r} is not allowed: must be one of {', '.join(IMPLS)}")
+  if impl == "warp":
+    from mujoco.mjx import warp as mjx_warp
+    if not mjx_warp.WARP_INSTALLED:
+      raise ValueError("impl='warp' is not available: MJX's warp backend needs warp-lang "
+                       "(pip install 'mujoco-mjx[warp]')")
+
+
+def stack_models(models: Sequence[mujoco.MjModel], impl: str = "jax") -> tuple[mjx.Model, mjx.Model]:
   """One mjx.Model for a batch of subject models, and its vmap `in_axes` tree.
+
+  `impl` is MJX's implementation: "jax" (the default) or "warp" (MuJoCo Warp kernels called
+  through XLA's FFI; batched model fields become its per-world arrays).
 
   Body-dependent leaves (see `varying_fields`) get a leading subject axis, read straight from
   each compiled MjModel; the rest are shared with the first subject's mjx.Model. (MJX keeps a
@@ -90,8 +107,9 @@ def stack_models(models: Sequence[mujoco.MjModel]) -> tuple[mjx.Model, mjx.Model
   """
   if not models:
     raise ValueError("models: need at least one subject model")
+  check_impl(impl)
   varying = set(varying_fields())
-  leaves0, treedef = jax.tree_util.tree_flatten_with_path(mjx.put_model(models[0]))
+  leaves0, treedef = jax.tree_util.tree_flatten_with_path(mjx.put_model(models[0], impl=impl))
   leaves, axes = [], []
   for path, leaf in leaves0:
     name = jax.tree_util.keystr(path)
@@ -103,6 +121,51 @@ def stack_models(models: Sequence[mujoco.MjModel]) -> tuple[mjx.Model, mjx.Model
       leaves.append(leaf)
       axes.append(None)
   return treedef.unflatten(leaves), treedef.unflatten(axes)
+
+
+@functools.cache
+def _warp_blank_host() -> mjx.Data:
+  # MJX's warp Data can only be made from a MuJoCo model, outside any trace; its shapes depend on
+  # the template's structure alone, so one serves every subject. Kept as NumPy on the host.
+  with jax.ensure_compile_time_eval():  # first call may come from inside a trace
+    d = mjx.make_data(build_subject_model(70.0, 1.75), impl="warp")
+    return jax.tree.map(np.asarray, d)
+
+
+def _warp_blank_data() -> mjx.Data:
+  # Rebuilt inside each trace (fills, a few small literals) rather than closing over cached
+  # device arrays, which jit would lift into extra inputs of an ahead-of-time compiled call.
+  def rebuild(a):
+    if a.size and (a == a.flat[0]).all():
+      return jnp.full(a.shape, a.flat[0], a.dtype)
+    return jnp.asarray(a)
+  return jax.tree.map(rebuild, _warp_blank_host())
+
+
+def blank_data(m: mjx.Model) -> mjx.Data:
+  """Zeroed `mjx.Data` for a subject model of either implementation (usable under jit/vmap)."""
+  if m.impl == mjx.Impl.WARP:
+    return _warp_blank_data()
+  return mjx.make_data(m)
+
+
+# Warp Data leaves shared by all worlds (no per-world axis): the contact buffer and its counters.
+# Contacts are disabled, so they keep their blank values.
+_WARP_SHARED = ("plugin_state", "cdof_tri_col", "cdof_tri_row", "nacon", "ncollision")
+
+
+def unbatch_shared(d: mjx.Data) -> mjx.Data:
+  """`d` with warp's all-worlds leaves reset to the blank Data's (unbatched) values.
+
+  A `lax.while_loop` under vmap batches its whole carry, so those leaves come back with a
+  subject axis, which the warp step refuses. For the jax implementation this is the identity."""
+  if d.impl != mjx.Impl.WARP:
+    return d
+  blank = _warp_blank_data()
+  def pick(path, x, b):
+    leaf = jax.tree_util.keystr(path, simple=True, separator=".").split(".")[-1]
+    return b if leaf in _WARP_SHARED or leaf.startswith("contact__") else x
+  return jax.tree_util.tree_map_with_path(pick, d, blank)
 
 
 def flatten_axes(in_axes: mjx.Model) -> tuple:

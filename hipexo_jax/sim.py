@@ -100,7 +100,7 @@ def init(m: mjx.Model, params: SimParams, key) -> SimState:
   k_h, k_s = jax.random.split(key)
   hs = human.init(params.human, k_h)
   qpos, qvel = _initial_qpos(hs)
-  d = mjx.make_data(m).replace(qpos=qpos, qvel=qvel)
+  d = model.blank_data(m).replace(qpos=qpos, qvel=qvel)
   sens = sensors.read(with_exo(m, params.exo, params.mode != FREE), d, jnp.zeros(()),
                       params.exo.angle_noise_rad, params.exo.torque_noise_nm,
                       jax.random.normal(k_s, (4,)), worn=params.mode != FREE)
@@ -132,7 +132,7 @@ def step(m: mjx.Model, params: SimParams, state: SimState, key):
   ctrl_vec = jnp.concatenate([tau_motor, tau_h.reshape(-1)])  # exo_l, exo_r, hip_l, knee_l, hip_r, knee_r
   qfrc = jnp.zeros(6).at[jnp.array(model.HIP)].set(load).at[ex].set(friction)
   tau_int = sensors.cuff_torque(m, d.qpos, d.qvel)
-  d = mjx.step(m, d.replace(ctrl=ctrl_vec, qfrc_applied=qfrc))
+  d = mjx.step(m, model.unbatch_shared(d.replace(ctrl=ctrl_vec, qfrc_applied=qfrc)))
 
   # Scoring (simulator truth): the human's extensor effort per detected cycle of each side.
   ext_sq = metrics.extensor_torque(tau_h[:, 0]) ** 2 * params.dt

@@ -100,13 +100,15 @@ def human_params(subject: Subject, mj_model, ff=None) -> human.HumanParams:
       load_after=f((subject.body_mass_kg + subject.event_load_kg) / subject.body_mass_kg))
 
 
-def build(subjects: Sequence[Subject]):
-  """Per-subject MuJoCo models (stacked for MJX), vmap axes, and batched human parameters.
+def build(subjects: Sequence[Subject], impl: str = "jax"):
+  """Per-subject MuJoCo models (stacked for MJX with implementation `impl`), vmap axes, and
+  batched human parameters.
 
   Each distinct subject is compiled (and its inverse dynamics computed) once; repeats share it.
   """
   if len(subjects) == 0:
     raise ValueError("subjects: need at least 1 subject")
+  model.check_impl(impl)
   bodies, hp = {}, []
   for s in subjects:
     body = (s.body_mass_kg, s.height_m, s.speed_mps)  # what the model and inverse dynamics need
@@ -115,5 +117,5 @@ def build(subjects: Sequence[Subject]):
       bodies[body] = (m, human.feedforward_coefficients(m, s.stride_s))
     hp.append(human_params(s, *bodies[body]))
   mj = [bodies[(s.body_mass_kg, s.height_m, s.speed_mps)][0] for s in subjects]
-  batched, in_axes = model.stack_models(mj)
+  batched, in_axes = model.stack_models(mj, impl)
   return batched, in_axes, jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *hp)
