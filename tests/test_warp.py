@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from mujoco.mjx import warp as mjx_warp
 
-from hipexo_jax import evaluate, model, sim, subjects
+from hipexo_jax import evaluate, sim, subjects
 
 warp_only = pytest.mark.skipif(not mjx_warp.WARP_INSTALLED, reason="warp-lang not installed")
 
