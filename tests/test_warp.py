@@ -42,7 +42,7 @@ def test_warp_step_matches_jax(bodies):
 def test_warp_in_trial_loop(bodies):
   """A whole trial (a while loop under vmap batches its entire carry, including warp's shared
   contact buffers): the recorded cycles match the jax implementation's."""
-  kw = dict(mode="zero-torque", n_cycles=2, warmup_cycles=1, exo=EXO)
+  kw = {"mode": "zero-torque", "n_cycles": 2, "warmup_cycles": 1, "exo": EXO}
   a = evaluate.simulate(bodies, built=subjects.build(bodies, "jax"), **kw)
   b = evaluate.simulate(bodies, built=subjects.build(bodies, "warp"), **kw)
   np.testing.assert_allclose(b["duration_s"], a["duration_s"], atol=2e-3)  # ≤ 2 steps
