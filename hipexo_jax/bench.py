@@ -84,9 +84,10 @@ def _compiled_protocol(bodies, built, cfg, max_time_s):
   return compiled, compile_s, args
 
 
-def protocol_walltime(n_subjects: int = 1024, impl: str = "jax") -> dict:
+def protocol_walltime(n_subjects: int = 1024, impl: str | None = None) -> dict:
   """The whole paper protocol (default ProtocolConfig) for a population, timed after compiling."""
   _check_subjects(n_subjects)
+  impl = impl or model.default_impl()
   model.check_impl(impl)
   bodies = population(n_subjects)
   cfg = protocol.ProtocolConfig()
@@ -101,8 +102,9 @@ def protocol_walltime(n_subjects: int = 1024, impl: str = "jax") -> dict:
           "subject_steps_per_s": float(sim_s.sum() / 0.001 / wall)}
 
 
-def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3, impl: str = "jax") -> dict:
+def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3, impl: str | None = None) -> dict:
   _check_subjects(n_subjects)
+  impl = impl or model.default_impl()
   model.check_impl(impl)
   if not 0 < seconds <= 60:
     raise ValueError(f"seconds={seconds!r} is not allowed: must be in (0, 60]")

@@ -128,8 +128,8 @@ def cmd_bench(args):
           f"success {r['success_rate']:.2f}")
     return
   if args.kernels or args.profile:
-    if args.impl != "jax":
-      raise ValueError(f"impl={args.impl!r} is not allowed with --kernels/--profile: they read XLA's own "
+    if (args.impl or model.default_impl()) != "jax":
+      raise ValueError("impl='warp' is not allowed with --kernels/--profile: they read XLA's own "
                        "kernels, so only impl='jax'")
     from hipexo_jax import profiling
     r = profiling.kernel_counts(args.subjects) if args.kernels else profiling.trace_profile(args.subjects, args.seconds)
@@ -261,8 +261,9 @@ def parser():
   p = sub.add_parser("bench", help="steps/s of the bare MJX step and of the full stack")
   p.add_argument("--subjects", type=int, default=1024)
   p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per subject")
-  p.add_argument("--impl", default="jax", choices=model.IMPLS,
-                 help="MJX implementation of the physics step (warp needs warp-lang; not with --kernels/--profile)")
+  p.add_argument("--impl", default=None, choices=model.IMPLS,
+                 help="MJX implementation of the physics step (default $HIPEXO_IMPL or jax; warp needs "
+                      "warp-lang; not with --kernels/--profile)")
   mode = p.add_mutually_exclusive_group()
   mode.add_argument("--protocol", action="store_true",
                     help="instead: wall time of the whole paper protocol for --subjects subjects")
@@ -299,6 +300,7 @@ def main(argv=None):
   from hipexo_jax import sharding
   sharding.initialize_distributed()
   try:
+    model.default_impl()  # a bad $HIPEXO_IMPL fails here, before anything is built or written
     args.fn(args)
   except ValueError as e:
     print(f"hipexo: error: {e}", file=sys.stderr)

@@ -8,6 +8,7 @@ vmapped over the batch.
 """
 
 import functools
+import os
 from importlib import resources
 from typing import Sequence
 
@@ -83,6 +84,14 @@ def _mj_field(m: mujoco.MjModel, name: str) -> np.ndarray:
 IMPLS = ("jax", "warp")
 
 
+def default_impl() -> str:
+  """MJX implementation used where none is named: $HIPEXO_IMPL, else "jax"."""
+  impl = os.environ.get("HIPEXO_IMPL") or "jax"
+  if impl not in IMPLS:
+    raise ValueError(f"HIPEXO_IMPL={impl!r} is not allowed: must be one of {', '.join(IMPLS)}")
+  return impl
+
+
 def check_impl(impl: str) -> None:
   """One-line error for an unknown MJX implementation, or 'warp' without warp-lang installed."""
   if impl not in IMPLS:
@@ -94,11 +103,11 @@ def check_impl(impl: str) -> None:
                        "(pip install 'mujoco-mjx[warp]')")
 
 
-def stack_models(models: Sequence[mujoco.MjModel], impl: str = "jax") -> tuple[mjx.Model, mjx.Model]:
+def stack_models(models: Sequence[mujoco.MjModel], impl: str | None = None) -> tuple[mjx.Model, mjx.Model]:
   """One mjx.Model for a batch of subject models, and its vmap `in_axes` tree.
 
-  `impl` is MJX's implementation: "jax" (the default) or "warp" (MuJoCo Warp kernels called
-  through XLA's FFI; batched model fields become its per-world arrays).
+  `impl` is MJX's implementation: "jax" or "warp" (MuJoCo Warp kernels called through XLA's
+  FFI; batched model fields become its per-world arrays); None: `default_impl()`.
 
   Body-dependent leaves (see `varying_fields`) get a leading subject axis, read straight from
   each compiled MjModel; the rest are shared with the first subject's mjx.Model. (MJX keeps a
@@ -107,6 +116,7 @@ def stack_models(models: Sequence[mujoco.MjModel], impl: str = "jax") -> tuple[m
   """
   if not models:
     raise ValueError("models: need at least one subject model")
+  impl = impl or default_impl()
   check_impl(impl)
   varying = set(varying_fields())
   leaves0, treedef = jax.tree_util.tree_flatten_with_path(mjx.put_model(models[0], impl=impl))

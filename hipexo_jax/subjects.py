@@ -100,14 +100,15 @@ def human_params(subject: Subject, mj_model, ff=None) -> human.HumanParams:
       load_after=f((subject.body_mass_kg + subject.event_load_kg) / subject.body_mass_kg))
 
 
-def build(subjects: Sequence[Subject], impl: str = "jax"):
-  """Per-subject MuJoCo models (stacked for MJX with implementation `impl`), vmap axes, and
-  batched human parameters.
+def build(subjects: Sequence[Subject], impl: str | None = None):
+  """Per-subject MuJoCo models (stacked for MJX with implementation `impl`, default
+  `model.default_impl()`), vmap axes, and batched human parameters.
 
   Each distinct subject is compiled (and its inverse dynamics computed) once; repeats share it.
   """
   if len(subjects) == 0:
     raise ValueError("subjects: need at least 1 subject")
+  impl = impl or model.default_impl()
   model.check_impl(impl)
   bodies, hp = {}, []
   for s in subjects:

@@ -58,3 +58,13 @@ def test_unknown_impl_is_refused():
 def test_warp_without_warp_lang_is_refused():
   with pytest.raises(ValueError, match=r"impl='warp' is not available: .*warp-lang"):
     subjects.build([subjects.Subject()], "warp")
+
+
+def test_bad_impl_environment_is_refused(monkeypatch, tmp_path, capsys):
+  from hipexo_jax import cli
+  monkeypatch.setenv("HIPEXO_IMPL", "cuda")
+  out = tmp_path / "study"
+  assert cli.main(["run", "--subjects", "2", "--out", str(out)]) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert err == ["hipexo: error: HIPEXO_IMPL='cuda' is not allowed: must be one of jax, warp"]
+  assert not out.exists()
