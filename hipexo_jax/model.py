@@ -101,6 +101,9 @@ def check_impl(impl: str) -> None:
     if not mjx_warp.WARP_INSTALLED:
       raise ValueError("impl='warp' is not available: MJX's warp backend needs warp-lang "
                        "(pip install 'mujoco-mjx[warp]')")
+    import warp
+    # Warp logs its start-up and every module load on stdout at info level (breaks --json).
+    warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
 
 
 def stack_models(models: Sequence[mujoco.MjModel], impl: str | None = None) -> tuple[mjx.Model, mjx.Model]:

@@ -68,3 +68,15 @@ def test_bad_impl_environment_is_refused(monkeypatch, tmp_path, capsys):
   err = capsys.readouterr().err.strip().splitlines()
   assert err == ["hipexo: error: HIPEXO_IMPL='cuda' is not allowed: must be one of jax, warp"]
   assert not out.exists()
+
+
+@warp_only
+def test_bench_json_stays_json_with_warp(capsys):
+  """Warp logs its start-up and module loads on stdout unless told not to: `--json` must still
+  print exactly one JSON object."""
+  import json
+
+  from hipexo_jax import cli
+  assert cli.main(["bench", "--impl", "warp", "--subjects", "2", "--seconds", "0.05", "--json"]) == 0
+  r = json.loads(capsys.readouterr().out)
+  assert r["impl"] == "warp" and r["subjects"] == 2 and r["full_steps_per_s"] > 0
