@@ -87,8 +87,7 @@ def _compiled_protocol(bodies, built, cfg, max_time_s):
 def protocol_walltime(n_subjects: int = 1024, impl: str | None = None) -> dict:
   """The whole paper protocol (default ProtocolConfig) for a population, timed after compiling."""
   _check_subjects(n_subjects)
-  impl = impl or model.default_impl()
-  model.check_impl(impl)
+  impl = model.resolve_impl(impl)
   bodies = population(n_subjects)
   cfg = protocol.ProtocolConfig()
   built = subjects_lib.build(bodies, impl)
@@ -104,8 +103,7 @@ def protocol_walltime(n_subjects: int = 1024, impl: str | None = None) -> dict:
 
 def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3, impl: str | None = None) -> dict:
   _check_subjects(n_subjects)
-  impl = impl or model.default_impl()
-  model.check_impl(impl)
+  impl = model.resolve_impl(impl)
   if not 0 < seconds <= 60:
     raise ValueError(f"seconds={seconds!r} is not allowed: must be in (0, 60]")
   n_steps = int(round(seconds / 0.001))

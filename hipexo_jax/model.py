@@ -92,8 +92,10 @@ def default_impl() -> str:
   return impl
 
 
-def check_impl(impl: str) -> None:
-  """One-line error for an unknown MJX implementation, or 'warp' without warp-lang installed."""
+def resolve_impl(impl: str | None = None) -> str:
+  """The MJX implementation to use (`impl`, else `default_impl()`), checked: a one-line error
+  for an unknown one, or for 'warp' without warp-lang installed."""
+  impl = impl or default_impl()
   if impl not in IMPLS:
     raise ValueError(f"impl={impl!r} is not allowed: must be one of {', '.join(IMPLS)}")
   if impl == "warp":
@@ -104,6 +106,7 @@ def check_impl(impl: str) -> None:
     import warp
     # Warp logs its start-up and every module load on stdout at info level (breaks --json).
     warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
+  return impl
 
 
 def stack_models(models: Sequence[mujoco.MjModel], impl: str | None = None) -> tuple[mjx.Model, mjx.Model]:
@@ -119,8 +122,7 @@ def stack_models(models: Sequence[mujoco.MjModel], impl: str | None = None) -> t
   """
   if not models:
     raise ValueError("models: need at least one subject model")
-  impl = impl or default_impl()
-  check_impl(impl)
+  impl = resolve_impl(impl)
   varying = set(varying_fields())
   leaves0, treedef = jax.tree_util.tree_flatten_with_path(mjx.put_model(models[0], impl=impl))
   leaves, axes = [], []

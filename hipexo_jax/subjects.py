@@ -108,8 +108,7 @@ def build(subjects: Sequence[Subject], impl: str | None = None):
   """
   if len(subjects) == 0:
     raise ValueError("subjects: need at least 1 subject")
-  impl = impl or model.default_impl()
-  model.check_impl(impl)
+  impl = model.resolve_impl(impl)
   bodies, hp = {}, []
   for s in subjects:
     body = (s.body_mass_kg, s.height_m, s.speed_mps)  # what the model and inverse dynamics need
