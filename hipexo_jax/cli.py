@@ -128,7 +128,7 @@ def cmd_bench(args):
           f"success {r['success_rate']:.2f}")
     return
   if args.kernels or args.profile:
-    if (args.impl or model.default_impl()) != "jax":
+    if model.resolve_impl(args.impl) != "jax":
       raise ValueError("impl='warp' is not allowed with --kernels/--profile: they read XLA's own "
                        "kernels, so only impl='jax'")
     from hipexo_jax import profiling
