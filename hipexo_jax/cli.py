@@ -9,7 +9,7 @@ import sys
 import numpy as np
 
 from hipexo_jax import evaluate, model, protocol, sim
-from hipexo_jax.subjects import Subject
+from hipexo_jax.subjects import Subject, check_range
 
 
 def _mean(x):
@@ -40,7 +40,8 @@ def cmd_simulate(args):
     raise ValueError(f"subjects={args.subjects!r} is not allowed: must be an integer >= 1")
   evaluate.check_timing(args.peak, args.offset)
   r = evaluate.simulate([subject] * args.subjects, args.mode, timing_pct=(args.peak, args.offset),
-                        n_cycles=args.cycles, seed=args.seed)
+                        n_cycles=args.cycles, seed=args.seed, ctrl=_ctrl_overrides(args),
+                        true_power=True)
   worn = args.mode != "free"
   left = {k: v[:, 0] for k, v in r.items() if k != "recorded"}  # (subjects, cycles), assisted side
   per_cycle = [
@@ -57,6 +58,8 @@ def cmd_simulate(args):
       "t_offset_pct": args.offset if args.mode == "assist" else None,
       "cycles_recorded_min": int(r["recorded"][:, 0].min()),
       "eta_mean": _mean(left["eta"]) if worn else None,
+      "eta_true_mean": _mean(left["eta_true"]) if worn else None,
+      "velocity_cutoff_hz": args.velocity_cutoff_hz,
       "w_pos_j": _mean(left["w_pos_j"]) if worn else None,
       "w_neg_j": _mean(left["w_neg_j"]) if worn else None,
       "peak_positive_power_w": _mean(left["peak_power_w"]) if worn else None,
@@ -77,9 +80,17 @@ def cmd_simulate(args):
         f"  {_fmt(out['w_neg_j'], '7.3f')}  {_fmt(out['peak_positive_power_w'], '11.1f')}  {out['human_effort']:12.2f}")
 
 
+def _ctrl_overrides(args) -> dict:
+  """Controller settings given on the command line (validated before anything is built)."""
+  if args.velocity_cutoff_hz is None:
+    return {}
+  check_range("velocity_cutoff_hz", args.velocity_cutoff_hz, 1.0, 500.0)
+  return {"velocity_cutoff_hz": args.velocity_cutoff_hz}
+
+
 def cmd_landscape(args):
   subject = _subject(args)
-  land = evaluate.landscape(subject, n_cycles=args.cycles, seed=args.seed)
+  land = evaluate.landscape(subject, n_cycles=args.cycles, seed=args.seed, ctrl=_ctrl_overrides(args))
   out = {k: (np.asarray(v).tolist() if k not in ("peak_pct", "offset_pct") else v) for k, v in land.items()}
   if args.out:
     with open(args.out, "w") as f:
@@ -87,7 +98,8 @@ def cmd_landscape(args):
   if args.json:
     print(json.dumps(_json_safe(out)))
     return
-  for key, title in (("eta", "eta"), ("peak_positive_power_w", "peak positive power (W)"),
+  for key, title in (("eta", "eta"), ("eta_true", "eta from the true torque and velocity"),
+                     ("peak_positive_power_w", "peak positive power (W)"),
                      ("human_effort", "human effort (N·m)")):
     print(f"{title}: rows t_peak %, columns t_offset %")
     print("        " + "".join(f"{o:8.0f}" for o in land["offset_pct"]))
@@ -226,6 +238,12 @@ def _add_study_args(p, out: str):
   p.add_argument("--out", default=out)
 
 
+def _add_velocity_arg(p):
+  p.add_argument("--velocity-cutoff-hz", dest="velocity_cutoff_hz", type=float, default=None,
+                 help="cut-off of the encoder-velocity filter behind the power and eta, Hz (1-500; "
+                      "default 40, the device's)")
+
+
 def parser():
   ap = argparse.ArgumentParser(prog="hipexo", description=__doc__)
   sub = ap.add_subparsers(dest="command", required=True)
@@ -236,11 +254,13 @@ def parser():
   p.add_argument("--subjects", type=int, default=1)
   p.add_argument("--cycles", type=int, default=10)
   _add_subject_args(p)
+  _add_velocity_arg(p)
   p.set_defaults(fn=cmd_simulate)
   p = sub.add_parser("landscape", help="assisted eta, power and effort over the (peak, offset) grid")
   p.add_argument("--cycles", type=int, default=10)
   p.add_argument("--out", help="also write the grid to this JSON file")
   _add_subject_args(p)
+  _add_velocity_arg(p)
   p.set_defaults(fn=cmd_landscape)
   p = sub.add_parser("paper", help="the paper's LSPI experiment on its nominal subject")
   p.add_argument("--trials", type=int, default=4)

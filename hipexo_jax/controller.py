@@ -68,10 +68,10 @@ class CycleRecord:
   peak_power_w: jax.Array
 
 
-def init(params: ControllerParams, angle, time_s, timing_pct) -> ControllerState:
+def init(params: ControllerParams, angle, torque, time_s, timing_pct) -> ControllerState:
   z = jnp.zeros(())
   return ControllerState(
-      det=detection.init(params.detector, angle, time_s),
+      det=detection.init(params.detector, angle, torque, time_s),
       timing_pct=jnp.asarray(timing_pct, jnp.float32), theta_d=jnp.asarray(angle, jnp.float32),
       omega_d=z, angle_prev=jnp.asarray(angle, jnp.float32), omega=z,
       assist_cycles=jnp.zeros((), jnp.int32), w_pos=z, w_neg=z, peak_power=z)
@@ -81,7 +81,7 @@ def step(params: ControllerParams, state: ControllerState, angle, torque, time_s
   """One 1 kHz sample of one side. `angle`, `torque`, `time_s` are that side's sensor readings;
   `assist_on` (bool) switches assistance on (else zero-torque mode). Returns (state, motor
   torque command N·m, CycleRecord)."""
-  det, event, duration = detection.update(params.detector, state.det, angle, time_s, dt)
+  det, event, duration = detection.update(params.detector, state.det, angle, torque, time_s, dt)
   # Encoder velocity: finite difference through a first-order low-pass.
   a = 1.0 - jnp.exp(-2 * jnp.pi * params.velocity_cutoff_hz * dt)
   omega = state.omega + a * ((angle - state.angle_prev) / dt - state.omega)

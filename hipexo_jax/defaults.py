@@ -32,11 +32,17 @@ CONTROLLER = dict(
     torque_ff_gain=1.0,
     friction_comp_nm=1.0,
     friction_eps_rad_s=0.05,
+    # Encoder velocity behind P = τ·ω and η (eq. 4): a first-order low-pass of the finite
+    # difference of the encoder angle. 40 Hz keeps the quantized, noisy encoder's velocity
+    # usable at 1 kHz (a real device filters it; unfiltered, the noise rectified by max(P, 0)
+    # inflates W+ and |W-|); it lowers |W-| against the true τ·ω (README: how much).
     velocity_cutoff_hz=40.0,
     torque_limit_nm=model.TORQUE_LIMIT_NM,
     ramp_cycles=3.0,
 )
-DETECTOR = detection.DEFAULTS
+# The detector's nominal cuff stiffness is the device's spec value (what the controller believes);
+# the simulated cuff's true stiffness is `ExoParams.cuff_stiffness_nm_rad` and may differ.
+DETECTOR = {**detection.DEFAULTS, "cuff_stiffness_est_nm_rad": EXO["cuff_stiffness_nm_rad"]}
 
 
 @functools.cache

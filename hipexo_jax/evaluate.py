@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hipexo_jax import defaults, model, profile, sharding, sim, subjects as subjects_lib
+from hipexo_jax import defaults, detection, gait, model, profile, sharding, sim, subjects as subjects_lib
 from hipexo_jax.subjects import Subject, check_range
 
 
@@ -23,11 +23,11 @@ def check_timing(t_peak_pct: float, t_offset_pct: float):
     raise ValueError(f"t_offset={t_offset_pct!r} is not allowed: must be greater than t_peak={t_peak_pct!r}")
 
 
-@functools.partial(jax.jit, static_argnames=("axes", "n_cycles", "warmup_cycles", "max_steps"))
-def _run(m, params, keys, *, axes, n_cycles, warmup_cycles, max_steps):
+@functools.partial(jax.jit, static_argnames=("axes", "n_cycles", "warmup_cycles", "max_steps", "true_power"))
+def _run(m, params, keys, *, axes, n_cycles, warmup_cycles, max_steps, true_power=False):
   in_axes = model.unflatten_axes(m, axes)
   return jax.vmap(
-      lambda m_, p, k: sim.run_cycles(m_, p, k, n_cycles, warmup_cycles, max_steps),
+      lambda m_, p, k: sim.run_cycles(m_, p, k, n_cycles, warmup_cycles, max_steps, true_power),
       in_axes=(in_axes, 0, 0))(m, params, jax.random.wrap_key_data(keys))
 
 
@@ -91,8 +91,10 @@ def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=Non
 def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=(25.0, 45.0),
              n_cycles: int = 20, warmup_cycles: int = 5, seed: int = 0,
              exo: Sequence[dict] | dict | None = None, ctrl: Sequence[dict] | dict | None = None,
-             assist_sides=(True, False), built=None) -> dict:
+             assist_sides=(True, False), built=None, true_power: bool = False) -> dict:
   """Runs each subject for `n_cycles` recorded cycles; returns per-cycle NumPy arrays.
+
+  `true_power` also scores η from the true torque × velocity (`eta_true`; `sim.run_cycles`).
 
   `mode`, `timing_pct` (shape (2,) or (N, 2)), `exo` and `ctrl` (override dicts) may be given per
   subject. Subject i uses PRNG stream fold_in(key(seed), i).
@@ -105,7 +107,7 @@ def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=
   m, in_axes, params, keys = prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built)
   max_steps = int((warmup_cycles + n_cycles + 3) * 1.3 * max(s.stride_s for s in subjects) / 0.001)
   table = _run(m, params, keys, axes=model.flatten_axes(in_axes), n_cycles=n_cycles, warmup_cycles=warmup_cycles,
-               max_steps=max_steps)
+               max_steps=max_steps, true_power=true_power)
   return {k: sharding.to_host(v)[:n] for k, v in vars(table).items()}
 
 
@@ -125,12 +127,13 @@ def landscape(subject: Subject | None = None, peaks=PEAK_GRID_PCT, offsets=OFFSE
   subject = subject or Subject()
   pts = [(p, o) for p in peaks for o in offsets if o > p]
   r = simulate([subject] * len(pts), "assist", timing_pct=np.array(pts), n_cycles=n_cycles,
-               seed=seed, exo=exo, ctrl=ctrl)
+               seed=seed, exo=exo, ctrl=ctrl, true_power=True)
   out = {k: np.full((len(peaks), len(offsets)), np.nan)
-         for k in ("eta", "peak_positive_power_w", "human_effort")}
+         for k in ("eta", "eta_true", "peak_positive_power_w", "human_effort")}
   for j, (p, o) in enumerate(pts):
     i, k = list(peaks).index(p), list(offsets).index(o)
     out["eta"][i, k] = np.nanmean(r["eta"][j, 0])
+    out["eta_true"][i, k] = np.nanmean(r["eta_true"][j, 0])
     out["peak_positive_power_w"][i, k] = np.nanmean(r["peak_power_w"][j, 0])
     out["human_effort"][i, k] = np.nanmean(r["effort_rms_nm"][j, 0])
   return {"peak_pct": list(peaks), "offset_pct": list(offsets), **out}
@@ -153,3 +156,41 @@ def trace(subjects: Sequence[Subject], mode, timing_pct=(25.0, 45.0), seconds: f
   flat = {f"cycle_{k}": v for k, v in vars(out.cycle).items()}
   flat.update({k: v for k, v in vars(out).items() if k != "cycle"})
   return {k: sharding.to_host(v)[:len(subjects)] for k, v in flat.items()}
+
+
+@functools.partial(jax.jit, static_argnames=("axes", "n_steps"))
+def _events(m, params, keys, *, axes, n_steps):
+  in_axes = model.unflatten_axes(m, axes)
+  def one(m_, p, k):
+    k0, k1 = jax.random.split(k)
+    def body(s, kk):
+      s, out = sim.step(m_, p, s, kk)
+      return s, (out.cycle.event, out.gait_phase, out.qpos[jnp.array(model.HIP)])
+    return jax.lax.scan(body, sim.init(m_, p, k0), jax.random.split(k1, n_steps))[1]
+  return jax.vmap(one, in_axes=(in_axes, 0, 0))(m, params, jax.random.wrap_key_data(keys))
+
+
+def detection_check(subjects: Sequence[Subject], mode, timing_pct=(25.0, 35.0), seconds=None,
+                    seed: int = 0, exo=None, ctrl=None, assist_sides=(True, True)) -> list[dict]:
+  """Scores the gait-cycle detector against the simulator's truth, per subject and side
+  (`detection.score_starts`): each subject walks `seconds` (default: 12 of the longest
+  stride); returns one dict per subject with `stride_s` and a score per side."""
+  n = len(subjects)
+  if n < 1:
+    raise ValueError("subjects: need at least 1 subject")
+  seconds = seconds or 12 * max(s.stride_s for s in subjects)
+  m, in_axes, params, keys = prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides)
+  ev, phase, thigh = _events(m, params, keys, axes=model.flatten_axes(in_axes),
+                             n_steps=int(round(seconds / 0.001)))
+  ev, phase, thigh = (sharding.to_host(x)[:n] for x in (ev, phase, thigh))
+  cutoff = sharding.to_host(params.ctrl.detector.cutoff_hz)[:n]
+  out = []
+  for i, s in enumerate(subjects):
+    lag = 2.0 / (2 * np.pi * float(cutoff[i]))  # the detector dates its starts back by its lag
+    row = {"subject": i, "stride_s": s.stride_s}
+    for side, name in enumerate(("left", "right")):
+      det = np.nonzero(ev[i, :, side])[0] * 0.001 - lag
+      row[name] = detection.score_starts(det, phase[i, :, side], thigh[i, :, side], 0.001,
+                                         gait.MAX_FLEXION_PHASE)
+    out.append(row)
+  return out

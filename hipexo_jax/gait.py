@@ -95,3 +95,14 @@ def stride_duration_s(height_m, speed_mps):
   height_m, speed_mps = np.asarray(height_m, float), np.asarray(speed_mps, float)
   stride_m = 2 * STEP_LENGTH_PER_HEIGHT * height_m * np.sqrt(speed_mps / REFERENCE_SPEED_MPS)
   return stride_m / speed_mps
+
+
+def _max_flexion_phase() -> float:
+  phi = np.arange(100000) / 100000
+  k = np.arange(1, HARMONICS + 1)
+  val = HIP_COEF[0] + np.cos(2 * np.pi * np.outer(phi, k)) @ HIP_COEF[1:HARMONICS + 1] \
+      + np.sin(2 * np.pi * np.outer(phi, k)) @ HIP_COEF[HARMONICS + 1:]
+  return float(phi[np.argmax(val)])
+
+
+MAX_FLEXION_PHASE = _max_flexion_phase()  # heel-strike phase of the reference's maximum hip flexion

@@ -19,8 +19,22 @@ LSTD-Q). That needs no sample buffer, costs O(1) per sample, and, unlike a batch
 a buffer, gives bit-identical results whatever the batch size.
 
 If H_uu of the new weights is not positive definite, the greedy step is undefined (Q not convex
-in u): the old policy is kept and the event is counted. All functions are pure and written for
-one subject.
+in u): the old policy is kept and the event is counted.
+
+Guarding against a destabilizing gain (our addition; the paper does not discuss it). A greedy
+gain can be accepted that makes the closed loop unstable; the samples of that policy then give
+an indefinite H_uu from then on (its discounted cost-to-go is unbounded once γ (a + bᵀK)² ≥ 1),
+every later update is rejected, and the learner freezes on the bad gain. Two rules prevent it:
+
+- the same samples fit a one-step model x′ ≈ a x + bᵀu (least squares, running sums Σ z zᵀ and
+  Σ z x′ over z = [x, u₁, u₂], ridge λ), and a greedy gain whose estimated closed loop
+  |a + bᵀK| is >= 1 is rejected (`check_stability`; counted in `n_unstable`);
+- after `fallback_after` policy updates rejected in a row (for either reason), the learner falls
+  back to the exploring policy K = 0 (u = exploration noise only), whose Q-function is bounded
+  whenever γ a² < 1, so the next LSTD-Q pass can produce a usable gain (counted in `n_fallbacks`;
+  0 disables the fallback).
+
+All functions are pure and written for one subject.
 """
 
 import jax
@@ -39,6 +53,8 @@ class LSPIParams:
   explore_std_pct: jax.Array  # (2,) std of Gaussian exploration noise on u, %
   init_gain_low: jax.Array  # (2,) initial gain K ~ U(low, high), % per unit of x
   init_gain_high: jax.Array
+  check_stability: jax.Array  # bool: reject greedy gains whose estimated closed loop is unstable
+  fallback_after: jax.Array  # int: rejections in a row before falling back to K = 0 (0: never)
 
 
 @pytree
@@ -47,6 +63,8 @@ class Stats:
   phiphi: jax.Array  # (6, 6) Σ φ(z) φ(z)ᵀ
   phix2: jax.Array  # (6,) Σ φ(z) x′²
   phic: jax.Array  # (6,) Σ φ(z) c
+  zz: jax.Array  # (3, 3) Σ z zᵀ, z = [x, u₁, u₂] (one-step model fit)
+  zx: jax.Array  # (3,) Σ z x′
 
 
 @pytree
@@ -58,6 +76,9 @@ class LearnerState:
   n_samples: jax.Array  # int
   n_policy_updates: jax.Array  # int, accepted
   n_rejected: jax.Array  # int, kept the old policy (H_uu not positive definite)
+  n_unstable: jax.Array  # int, kept the old policy (greedy gain destabilizes the fitted loop)
+  n_fallbacks: jax.Array  # int, fell back to the exploring policy K = 0
+  rejected_in_row: jax.Array  # int, policy updates rejected since the last accepted one
 
 
 def features(x, u):
@@ -97,14 +118,23 @@ def stage_cost(params: LSPIParams, x, u):
 
 
 def empty_stats() -> Stats:
-  return Stats(jnp.zeros((6, 6)), jnp.zeros(6), jnp.zeros(6))
+  return Stats(jnp.zeros((6, 6)), jnp.zeros(6), jnp.zeros(6), jnp.zeros((3, 3)), jnp.zeros(3))
 
 
 def accumulate(st: Stats, x, u, cost, x_next, valid=True) -> Stats:
   """Adds one sample (x, u, c, x′) to the sums, when `valid`."""
-  phi = features(x, u) * jnp.asarray(valid, jnp.float32)
+  v = jnp.asarray(valid, jnp.float32)
+  phi = features(x, u) * v
+  z = jnp.concatenate([jnp.reshape(x, (1,)), u]) * v
   return Stats(st.phiphi + phi[:, None] * phi[None, :], st.phix2 + phi * x_next ** 2,
-               st.phic + phi * cost)
+               st.phic + phi * cost, st.zz + z[:, None] * z[None, :], st.zx + z * x_next)
+
+
+def closed_loop(st: Stats, gain, ridge):
+  """a + bᵀK of the one-step model x′ ≈ a x + bᵀu fitted to the samples (ridge λ): the
+  estimated closed-loop factor of the policy u = K x (stable when its magnitude is < 1)."""
+  theta = jnp.linalg.solve(st.zz + ridge * jnp.eye(3), st.zx)
+  return theta[0] + theta[1:] @ gain
 
 
 def solve(st: Stats, gain, gamma, ridge):
@@ -126,7 +156,8 @@ def init(params: LSPIParams, key) -> LearnerState:
   gain = jax.random.uniform(key, (2,), minval=params.init_gain_low, maxval=params.init_gain_high)
   zi = jnp.zeros((), jnp.int32)
   return LearnerState(gain=gain, weights=jnp.zeros(6), all=empty_stats(), window=empty_stats(),
-                      n_samples=zi, n_policy_updates=zi, n_rejected=zi)
+                      n_samples=zi, n_policy_updates=zi, n_rejected=zi, n_unstable=zi,
+                      n_fallbacks=zi, rejected_in_row=zi)
 
 
 def act(params: LSPIParams, state: LearnerState, x, key):
@@ -147,20 +178,34 @@ def policy_update(params: LSPIParams, state: LearnerState, window: bool = False,
   """LSTD-Q + greedy improvement, `iterations` times on the same samples, when `do` (a mask).
 
   `window` uses only the samples since the last policy update, else every sample so far. The
-  window sums restart after an update. Returns (state, accepted): accepted is False where H_uu
-  was not positive definite (old policy kept).
+  window sums restart after an update. A greedy gain is rejected (old policy kept) where H_uu
+  is not positive definite, or, with `check_stability`, where the fitted closed loop is unstable
+  (module docstring); after `fallback_after` rejections in a row the gain falls back to 0.
+  Returns (state, accepted).
   """
   st = state.window if window else state.all
-  gain, w, ok_all = state.gain, state.weights, jnp.ones((), bool)
+  gain, w = state.gain, state.weights
+  pd_all, stable_all = jnp.ones((), bool), jnp.ones((), bool)
   for _ in range(iterations):
     w = solve(st, gain, params.gamma, params.ridge)
-    g_new, ok = greedy_gain(w)
+    g_new, pd = greedy_gain(w)
+    stable = ~params.check_stability | (jnp.abs(closed_loop(st, g_new, params.ridge)) < 1.0)
+    ok = pd & stable
     gain = jnp.where(ok, g_new, gain)
-    ok_all = ok_all & ok
+    pd_all, stable_all = pd_all & pd, stable_all & (stable | ~pd)
+  accepted = pd_all & stable_all
+  in_row = jnp.where(accepted, 0, state.rejected_in_row + 1)
+  fallback = ~accepted & (params.fallback_after > 0) & (in_row >= params.fallback_after)
+  gain = jnp.where(fallback, 0.0, gain)
+  in_row = jnp.where(fallback, 0, in_row)
   do = jnp.asarray(do, bool)
   keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(do, a, b), new, old)
+  count = lambda flag: (do & flag).astype(jnp.int32)
   return state.replace(
       gain=keep(gain, state.gain), weights=keep(w, state.weights),
       window=keep(empty_stats(), state.window),
-      n_policy_updates=state.n_policy_updates + (do & ok_all).astype(jnp.int32),
-      n_rejected=state.n_rejected + (do & ~ok_all).astype(jnp.int32)), do & ok_all
+      n_policy_updates=state.n_policy_updates + count(accepted),
+      n_rejected=state.n_rejected + count(~pd_all),
+      n_unstable=state.n_unstable + count(pd_all & ~stable_all),
+      n_fallbacks=state.n_fallbacks + count(fallback),
+      rejected_in_row=keep(in_row, state.rejected_in_row)), do & accepted

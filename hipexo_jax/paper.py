@@ -59,6 +59,8 @@ def summarize(r: dict, seed: int, cfg: ProtocolConfig) -> dict:
   trials = [{"converged": bool(conv[i]), "action_updates": int(r["action_updates"][i]),
              "policy_updates": int(r["policy_updates"][i]),
              "rejected_policy_updates": int(r["rejected_policy_updates"][i]),
+             "unstable_policy_updates": int(r["unstable_policy_updates"][i]),
+             "policy_fallbacks": int(r["policy_fallbacks"][i]),
              "assisted_time_s": f(r["assisted_time_s"][i]), "t_peak": f(r["t_peak"][i]),
              "t_offset": f(r["t_offset"][i]), "eta_final": f(r["eta_final"][i]),
              "initial_t_peak": f(r["initial_timing"][i, 0]), "initial_t_offset": f(r["initial_timing"][i, 1])}

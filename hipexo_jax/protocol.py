@@ -62,6 +62,11 @@ class ProtocolConfig:
   init_gain_high: tuple = (1.0, 1.0)  # exploration until the first policy update
   samples: str = "all"  # LSTD-Q uses "all" samples so far, or the "window" since the last update
   lstd_iterations: int = 1  # LSTD-Q/improvement passes per policy update (1 = online LSPI)
+  # Guards against freezing on a destabilizing gain (`lspi.py`; our addition): reject greedy
+  # gains whose closed loop, fitted from the samples, is unstable; fall back to the exploring
+  # policy K = 0 after this many rejected policy updates in a row (0: never).
+  stability_check: bool = True
+  fallback_after: int = 2
   capacity: int = 256  # max action updates recorded per subject (≥ 15 min / 5 cycles of 0.7 s)
   assist_sides: tuple = (True, False)  # left assisted, right zero-torque (paper)
   metrics_cycles: int = 20  # cycles averaged for the power/effort/η summaries (paper: 20)
@@ -88,9 +93,9 @@ class ProtocolConfig:
     check_range("ridge", self.ridge, 0.0, 1e3)
     check_range("min_gap_pct", self.min_gap_pct, 0.0, 25.0)
     for name in ("window_cycles", "update_period", "stop_count", "ramp_cycles", "lstd_iterations",
-                 "capacity", "metrics_cycles"):
+                 "capacity", "metrics_cycles", "fallback_after"):
       v = getattr(self, name)
-      lo = 0 if name == "ramp_cycles" else 1
+      lo = 0 if name in ("ramp_cycles", "fallback_after") else 1
       if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
         raise ValueError(f"{name}={v!r} is not allowed: must be an integer >= {lo}")
     check_range("r_x", self.r_x, 0.0, 1e6, lo_open=True)
@@ -113,6 +118,8 @@ class ProtocolConfig:
     if self.offset_bounds_pct[1] - self.peak_bounds_pct[0] < self.min_gap_pct:
       raise ValueError("offset_bounds_pct is not allowed: no timing satisfies t_offset - t_peak >= "
                        f"min_gap_pct={self.min_gap_pct} inside the bounds (empty)")
+    if not isinstance(self.stability_check, (bool, np.bool_)):
+      raise ValueError(f"stability_check={self.stability_check!r} is not allowed: must be true or false")
     if self.out_of_bounds not in ("keep", "clip"):
       raise ValueError(f"out_of_bounds={self.out_of_bounds!r} is not allowed: must be 'keep' or 'clip'")
     if self.samples not in ("all", "window"):
@@ -143,7 +150,9 @@ class ProtocolConfig:
     f = lambda v: np.asarray(v, np.float32)
     return lspi.LSPIParams(gamma=f(self.gamma), r_x=f(self.r_x), r_u=f(self.r_u), ridge=f(self.ridge),
                            explore_std_pct=f(self.explore_std_pct), init_gain_low=f(self.init_gain_low),
-                           init_gain_high=f(self.init_gain_high))
+                           init_gain_high=f(self.init_gain_high),
+                           check_stability=np.asarray(self.stability_check, bool),
+                           fallback_after=np.asarray(self.fallback_after, np.int32))
 
   def static(self) -> "ProtocolConfig":
     """This config with its traced fields (`TRACED_FIELDS`, carried by `traced()`) at their
@@ -162,7 +171,7 @@ class ProtocolConfig:
 
 TRACED_FIELDS = ("alpha", "eta_target", "stop_tol", "max_assist_s", "zero_torque_s", "peak_bounds_pct",
                  "offset_bounds_pct", "min_gap_pct", "gamma", "r_x", "r_u", "ridge", "explore_std_pct",
-                 "init_gain_low", "init_gain_high")
+                 "init_gain_low", "init_gain_high", "stability_check", "fallback_after")
 
 
 @pytree
@@ -287,7 +296,7 @@ def on_window(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, eta_bar,
   """
   do = jnp.asarray(do, bool)
   x = p.alpha * (eta_bar - p.eta_target)  # eq. 3
-  n_pol_before = s.learner.n_policy_updates + s.learner.n_rejected
+  n_pol_before = s.learner.n_policy_updates + s.learner.n_rejected + s.learner.n_unstable
   window_in_tol = jnp.abs(eta_bar - p.eta_target) <= p.stop_tol
   in_tol = jnp.where(window_in_tol, s.in_tol + 1, 0)
   stop = in_tol >= cfg.stop_count
@@ -368,7 +377,9 @@ class TrialResult:
   converged: jax.Array
   action_updates: jax.Array
   policy_updates: jax.Array
-  rejected_policy_updates: jax.Array
+  rejected_policy_updates: jax.Array  # H_uu not positive definite
+  unstable_policy_updates: jax.Array  # greedy gain rejected: fitted closed loop unstable
+  policy_fallbacks: jax.Array  # fell back to the exploring policy K = 0
   assisted_time_s: jax.Array
   t_peak: jax.Array
   t_offset: jax.Array
@@ -425,6 +436,7 @@ def run(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams, ke
   return TrialResult(
       records=ps.records, converged=ps.converged, action_updates=ps.n_updates,
       policy_updates=ps.learner.n_policy_updates, rejected_policy_updates=ps.learner.n_rejected,
+      unstable_policy_updates=ps.learner.n_unstable, policy_fallbacks=ps.learner.n_fallbacks,
       assisted_time_s=jnp.where(ps.phase == DONE, ps.t_stop, ss.time_s) - ps.t_assist_start,
       t_peak=ps.timing[0], t_offset=ps.timing[1], eta_final=ps.last_eta,
       initial_timing=initial, initial_gain=gain0, final_gain=ps.learner.gain,

@@ -70,10 +70,12 @@ class SimState:
 class StepOutputs:
   cycle: controller.CycleRecord  # (2,) per side
   effort_rms_nm: jax.Array  # (2,) extensor RMS of the cycle that closes at an event
+  power_true_w: jax.Array  # (2,) true τ_int × true exo ω, W (scoring only; see run_cycles)
   tau_int_nm: jax.Array  # (2,) true interaction torque
   tau_motor_nm: jax.Array  # (2,)
   tau_human_hip_nm: jax.Array  # (2,)
   qpos: jax.Array
+  gait_phase: jax.Array  # (2,) true phase of each leg, cycles since heel strike (scoring only)
 
 
 def with_exo(m: mjx.Model, exo: ExoParams, coupled) -> mjx.Model:
@@ -104,7 +106,8 @@ def init(m: mjx.Model, params: SimParams, key) -> SimState:
   sens = sensors.read(with_exo(m, params.exo, params.mode != FREE), d, jnp.zeros(()),
                       params.exo.angle_noise_rad, params.exo.torque_noise_nm,
                       jax.random.normal(k_s, (4,)), worn=params.mode != FREE)
-  ctrl = jax.vmap(lambda a: controller.init(params.ctrl, a, 0.0, params.timing_pct))(sens.angle_rad)
+  ctrl = jax.vmap(lambda a, t: controller.init(params.ctrl, a, t, 0.0, params.timing_pct))(
+      sens.angle_rad, sens.torque_nm)
   z = jnp.zeros(2)
   return SimState(d=d, human=hs, ctrl=ctrl, effort_sq=z, effort_t=z, time_s=jnp.zeros(()))
 
@@ -132,6 +135,7 @@ def step(m: mjx.Model, params: SimParams, state: SimState, key):
   ctrl_vec = jnp.concatenate([tau_motor, tau_h.reshape(-1)])  # exo_l, exo_r, hip_l, knee_l, hip_r, knee_r
   qfrc = jnp.zeros(6).at[jnp.array(model.HIP)].set(load).at[ex].set(friction)
   tau_int = sensors.cuff_torque(m, d.qpos, d.qvel)
+  d_prev_qvel_exo = d.qvel[ex]
   d = mjx.step(m, model.unbatch_shared(d.replace(ctrl=ctrl_vec, qfrc_applied=qfrc)))
 
   # Scoring (simulator truth): the human's extensor effort per detected cycle of each side.
@@ -143,8 +147,13 @@ def step(m: mjx.Model, params: SimParams, state: SimState, key):
       effort_sq=jnp.where(ev, 0.0, state.effort_sq) + ext_sq,
       effort_t=jnp.where(ev, 0.0, state.effort_t) + params.dt,
       time_s=state.time_s + params.dt)
-  out = StepOutputs(cycle=cycle, effort_rms_nm=effort_rms, tau_int_nm=tau_int,
-                    tau_motor_nm=tau_motor, tau_human_hip_nm=tau_h[:, 0], qpos=state.d.qpos)
+  # The power from the true torque and velocity: the reference for η (eq. 4) against which the
+  # controller's filtered-velocity measurement is biased. Accumulated only where it is scored
+  # (run_cycles), so the protocol loop does not compute it.
+  out = StepOutputs(cycle=cycle, effort_rms_nm=effort_rms, power_true_w=tau_int * d_prev_qvel_exo,
+                    tau_int_nm=tau_int,
+                    tau_motor_nm=tau_motor, tau_human_hip_nm=tau_h[:, 0], qpos=state.d.qpos,
+                    gait_phase=jnp.mod(state.human.phi + jnp.array([0.0, 0.5]), 1.0))
   return new, out
 
 
@@ -157,22 +166,32 @@ class CycleTable:
   w_neg_j: jax.Array
   peak_power_w: jax.Array
   effort_rms_nm: jax.Array
+  eta_true: jax.Array  # η from the true torque × velocity (scoring only)
   recorded: jax.Array  # (2,) int
 
 
 def run_cycles(m: mjx.Model, params: SimParams, key, n_cycles: int, warmup_cycles: int,
-               max_steps: int) -> CycleTable:
+               max_steps: int, true_power: bool = False) -> CycleTable:
   """Simulates one subject until `n_cycles` whole cycles past `warmup_cycles` are recorded on
-  both sides, or `max_steps`. One compiled loop; `n_cycles`, `warmup_cycles`, `max_steps` static."""
+  both sides, or `max_steps`. One compiled loop; `n_cycles`, `warmup_cycles`, `max_steps` static.
+
+  `true_power` (static) also scores each cycle's η from the true torque and velocity
+  (`eta_true`, else NaN). It is off by default because it changes how XLA fuses the measured
+  torque's arithmetic, and with it the last bits of the measured η."""
   key, k0 = jax.random.split(key)
   state = init(m, params, k0)
   nan = jnp.full((2, n_cycles), jnp.nan)
-  table = CycleTable(nan, nan, nan, nan, nan, nan, jnp.zeros(2, jnp.int32))
+  table = CycleTable(nan, nan, nan, nan, nan, nan, nan, jnp.zeros(2, jnp.int32))
   complete = jnp.zeros(2, jnp.int32)
+  true_w0 = jnp.zeros((2, 2))  # true W+, W- of each side's current cycle, J
 
   def record(carry, out: StepOutputs):
-    table, complete = carry
+    table, complete, true_w = carry
     c = out.cycle
+    eta_true = metrics.eta(true_w[:, 0], true_w[:, 1])
+    p = out.power_true_w if true_power else jnp.full((2,), jnp.nan)
+    true_w = jnp.where(c.event[:, None], 0.0, true_w) + params.dt * jnp.stack(
+        [jnp.maximum(p, 0.0), jnp.minimum(p, 0.0)], -1)
     idx = complete - warmup_cycles
     write = c.complete & (idx >= 0) & (idx < n_cycles)
     col = jnp.clip(idx, 0, n_cycles - 1)
@@ -183,26 +202,27 @@ def run_cycles(m: mjx.Model, params: SimParams, key, n_cycles: int, warmup_cycle
         w_pos_j=put(table.w_pos_j, c.w_pos_j), w_neg_j=put(table.w_neg_j, c.w_neg_j),
         peak_power_w=put(table.peak_power_w, c.peak_power_w),
         effort_rms_nm=put(table.effort_rms_nm, out.effort_rms_nm),
+        eta_true=put(table.eta_true, eta_true),
         recorded=table.recorded + write.astype(jnp.int32))
-    return table, complete + c.complete.astype(jnp.int32)
+    return table, complete + c.complete.astype(jnp.int32), true_w
 
   def block(carry):
-    state, table, complete, i, key = carry
+    state, table, complete, true_w, i, key = carry
     key, sub = jax.random.split(key)
     def body(c, k):
-      state, table, complete = c
+      state, table, complete, true_w = c
       state, out = step(m, params, state, k)
-      table, complete = record((table, complete), out)
-      return (state, table, complete), None
-    (state, table, complete), _ = jax.lax.scan(
-        body, (state, table, complete), jax.random.split(sub, BLOCK_STEPS), unroll=scan_unroll())
-    return state, table, complete, i + BLOCK_STEPS, key
+      table, complete, true_w = record((table, complete, true_w), out)
+      return (state, table, complete, true_w), None
+    (state, table, complete, true_w), _ = jax.lax.scan(
+        body, (state, table, complete, true_w), jax.random.split(sub, BLOCK_STEPS), unroll=scan_unroll())
+    return state, table, complete, true_w, i + BLOCK_STEPS, key
 
   def cond(carry):
-    _, table, _, i, _ = carry
+    _, table, _, _, i, _ = carry
     return jnp.any(table.recorded < n_cycles) & (i < max_steps)
 
-  _, table, _, _, _ = jax.lax.while_loop(cond, block, (state, table, complete, 0, key))
+  _, table, _, _, _, _ = jax.lax.while_loop(cond, block, (state, table, complete, true_w0, 0, key))
   return table
 
 

@@ -25,6 +25,7 @@ from hipexo_jax import paper, population, trials
 from hipexo_jax.protocol import ProtocolConfig
 
 PER_SUBJECT = ("converged", "action_updates", "policy_updates", "rejected_policy_updates",
+               "unstable_policy_updates", "policy_fallbacks",
                "assisted_time_s", "t_peak", "t_offset", "eta_final", "sim_time_s")
 PER_UPDATE = ("rec_time_s", "rec_eta", "rec_x", "rec_t_peak", "rec_t_offset", "rec_cost")
 

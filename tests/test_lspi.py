@@ -1,11 +1,14 @@
 """LSPI against closed forms: the discounted LQR gain (DARE) and the exact Q of a linear policy."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
 from hipexo_jax import lspi
+from hipexo_jax.protocol import ProtocolConfig, apply_action
 
 A = 1.0  # x' = A x + B u: an integrator, like timing changes moving eta
 B = np.array([0.5, -0.3])
@@ -21,7 +24,8 @@ def params():
   return lspi.LSPIParams(
       gamma=jnp.float32(GAMMA), r_x=jnp.float32(R_X), r_u=jnp.asarray(R_U, jnp.float32),
       ridge=jnp.float32(1e-6), explore_std_pct=jnp.full(2, 0.5, jnp.float32),
-      init_gain_low=jnp.array([-0.5, 0.2], jnp.float32), init_gain_high=jnp.array([-0.5, 0.2], jnp.float32))
+      init_gain_low=jnp.array([-0.5, 0.2], jnp.float32), init_gain_high=jnp.array([-0.5, 0.2], jnp.float32),
+      check_stability=jnp.asarray(True), fallback_after=jnp.asarray(2, jnp.int32))
 
 
 def dare_gain():
@@ -108,3 +112,90 @@ def test_indefinite_huu_keeps_old_policy():
   assert not bool(ok)
   np.testing.assert_array_equal(np.asarray(s2.gain), np.asarray(s.gain))
   assert int(s2.n_rejected) == 1 and int(s2.n_policy_updates) == 0
+
+
+# A system on which the naive learner freezes, built like the protocol: timings I inside the
+# paper's bounds (an out-of-bound proposal keeps the old timing and records u = 0,
+# `protocol.apply_action`), η linear in I with the calibrated landscape's slopes (≈ −0.002 per %
+# of t_peak, −0.003 per % of t_offset), x = α(η − η_t) plus the window noise measured in MJX
+# (σ_η = 0.0025), the protocol's LSPI settings, and a learner that starts from a destabilizing
+# gain K0 (closed loop 1 + α gᵀK0 = 3.1). The naive learner keeps rejecting (H_uu indefinite)
+# and stays on K0; the guarded one falls back to K = 0 and learns a stabilizing gain.
+SLOPE = np.array([-0.002, -0.003])
+K_BAD = np.array([-60.0, -60.0])
+FREEZE_SEEDS = 8
+
+
+def freeze_params(guarded: bool):
+  return dataclasses.replace(ProtocolConfig(), stability_check=guarded,
+                             fallback_after=2 if guarded else 0).lspi_params()
+
+
+@jax.jit
+def freeze_run(p, key):
+  """10 windows of 15 samples, a policy update after each; returns the final state, whether
+  each update was accepted and the true closed-loop factor 1 + α gᵀK after it."""
+  cfg = ProtocolConfig()
+  pp = cfg.traced()
+  k0, k1 = jax.random.split(key)
+  s = lspi.init(p, k0).replace(gain=jnp.asarray(K_BAD, jnp.float32))
+  g, alpha = jnp.asarray(SLOPE, jnp.float32), cfg.alpha
+  x_of = lambda t: alpha * g @ (t - jnp.array([25.0, 40.0]))  # η_t at (25, 40) %
+  def window(c, k):
+    def sample(c, kk):
+      s, t, x = c
+      ka, kn = jax.random.split(kk)
+      t_new, u = apply_action(cfg, pp, t, lspi.act(p, s, x, ka))
+      x_new = x_of(t_new) + alpha * 0.0025 * jax.random.normal(kn)
+      return (lspi.add_sample(p, s, x, u, x_new), t_new, x_new), None
+    (s, t, x), _ = jax.lax.scan(sample, c, jax.random.split(k, 15))
+    s, ok = lspi.policy_update(p, s)
+    return (s, t, x), (ok, 1.0 + alpha * g @ s.gain)
+  t0 = jnp.array([35.0, 50.0])
+  (s, _, _), (ok, loop) = jax.lax.scan(window, (s, t0, x_of(t0)), jax.random.split(k1, 10))
+  return s, ok, loop
+
+
+def test_naive_learner_freezes_and_guarded_one_recovers():
+  keys = jax.random.split(jax.random.key(7), FREEZE_SEEDS)
+  run = jax.vmap(freeze_run, in_axes=(None, 0))
+  naive, ok_n, loop_n = run(freeze_params(False), keys)
+  # The naive learner, every seed: never accepts an update, keeps the destabilizing gain.
+  assert not np.asarray(ok_n).any()
+  np.testing.assert_allclose(np.asarray(loop_n), 1.0 + 7.0 * SLOPE @ K_BAD, rtol=1e-5)
+  assert np.all(np.asarray(naive.n_rejected) == 10) and not np.asarray(naive.n_fallbacks).any()
+  guarded, ok_g, loop_g = run(freeze_params(True), keys)
+  ok_g, loop_g = np.asarray(ok_g), np.asarray(loop_g)
+  # The guarded one, every seed: falls back (counted), then accepts updates to the end with a
+  # stabilizing gain for the true system.
+  assert np.all(np.asarray(guarded.n_fallbacks) >= 1)
+  assert ok_g[:, -5:].all() and np.all(np.abs(loop_g[:, -5:]) < 1.0)
+  # Every accepted gain is stabilizing, and every update is counted once.
+  assert np.all(np.abs(loop_g[ok_g]) < 1.0)
+  counted = guarded.n_policy_updates + guarded.n_rejected + guarded.n_unstable
+  assert np.all(np.asarray(counted) == 10)
+
+
+def test_closed_loop_fit_and_unstable_gain_rejected(getkey):
+  """x′ = a x + bᵀu: the fitted closed loop matches a + bᵀK; a gain whose greedy successor is
+  destabilizing is rejected and counted (`n_unstable`) by the guarded update only."""
+  a, b = 1.0, np.array([0.5, -0.3])
+  x = np.asarray(jax.random.uniform(getkey(), (40,), minval=-1, maxval=1))
+  u = np.asarray(jax.random.normal(getkey(), (40, 2)))
+  x_next = a * x + u @ b + 0.01 * np.asarray(jax.random.normal(getkey(), (40,)))
+  p = params()
+  s = lspi.init(p, getkey())
+  for xi, ui, xn in zip(x, u, x_next):
+    s = lspi.add_sample(p, s, jnp.float32(xi), jnp.asarray(ui, jnp.float32), jnp.float32(xn))
+  for gain in ([0.0, 0.0], [-0.6, 0.4], [3.0, -3.0]):
+    est = float(lspi.closed_loop(s.all, jnp.asarray(gain, jnp.float32), p.ridge))
+    np.testing.assert_allclose(est, a + b @ np.array(gain), atol=0.02)
+  # Make the closed-loop test fail on purpose: pretend the samples came from x′ = 3x + bᵀu.
+  fake = s.all.replace(zx=s.all.zx + 2.0 * s.all.zz[:, 0])
+  bad = s.replace(all=fake)
+  for guarded in (False, True):
+    pg = p.replace(check_stability=jnp.asarray(guarded))
+    s2, ok = lspi.policy_update(pg, bad)
+    k = np.asarray(lspi.greedy_gain(lspi.solve(fake, bad.gain, p.gamma, p.ridge))[0])
+    assert abs(float(lspi.closed_loop(fake, jnp.asarray(k), p.ridge))) >= 1.0
+    assert bool(ok) == (not guarded) and int(s2.n_unstable) == int(guarded)

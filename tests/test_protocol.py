@@ -71,7 +71,8 @@ def test_policy_updates_every_fifteen_samples():
   states = scripted(CFG, etas, explore=(1.0, 1.0))
   n_samples = [int(s.learner.n_samples) for s in states]
   assert n_samples[:3] == [0, 1, 2] and n_samples[-1] == 49
-  attempts = [int(s.learner.n_policy_updates + s.learner.n_rejected) for s in states]
+  attempts = [int(s.learner.n_policy_updates + s.learner.n_rejected + s.learner.n_unstable)
+              for s in states]
   # Policy updates at action updates 16, 31, 46 (samples 15, 30, 45).
   changes = [i + 1 for i in range(1, len(attempts)) if attempts[i] != attempts[i - 1]]
   assert changes == [16, 31, 46]
