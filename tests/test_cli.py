@@ -23,6 +23,8 @@ def test_simulate_json_keys():
     assert k in out, k
   assert out["mode"] == "zero-torque" and out["cycles"] == 2 and len(out["per_cycle"]) == 2
   assert 0 <= out["eta_mean"] <= 1 and 0.9 < out["stride_s"] < 1.3
+  # The device's measured η sits below η from the true torque and velocity (the 40 Hz filter).
+  assert out["eta_mean"] < out["eta_true_mean"] < out["eta_mean"] + 0.05
 
 
 @pytest.mark.parametrize("args,field", [
@@ -35,6 +37,8 @@ def test_simulate_json_keys():
     (["--mode", "assist", "--offset", "60"], "t_offset"),
     (["--subjects", "0"], "subjects"),
     (["--cycles", "0"], "cycles"),
+    (["--velocity-cutoff-hz", "0"], "velocity_cutoff_hz"),
+    (["--velocity-cutoff-hz", "1e4"], "velocity_cutoff_hz"),
 ])
 def test_bad_input_exit_2(args, field, capsys, monkeypatch):
   # In-process: validation must fail before any model is built or anything compiled.

@@ -84,6 +84,7 @@ def test_policy_updates_every_fifteen_samples():
     (dict(gamma=0.0), "gamma"), (dict(gamma=1.5), "gamma"), (dict(gamma=float("nan")), "gamma"),
     (dict(r_u=((1.0, 0.0), (0.0, -1.0))), "r_u"), (dict(r_u=((1.0, 2.0), (2.0, 1.0))), "r_u"),
     (dict(r_x=0.0), "r_x"), (dict(window_cycles=0), "window_cycles"),
+    (dict(fallback_after=-1), "fallback_after"), (dict(stability_check=1), "stability_check"),
     (dict(update_period=0), "update_period"), (dict(eta_target=1.0), "eta_target"),
     (dict(eta_target=0.0), "eta_target"), (dict(peak_bounds_pct=(40.0, 15.0)), "peak_bounds_pct"),
     (dict(peak_bounds_pct=(50.0, 60.0), offset_bounds_pct=(30.0, 52.0)), "offset_bounds_pct"),
