@@ -80,11 +80,16 @@ def cmd_simulate(args):
         f"  {_fmt(out['w_neg_j'], '7.3f')}  {_fmt(out['peak_positive_power_w'], '11.1f')}  {out['human_effort']:12.2f}")
 
 
+VELOCITY_CUTOFF_HZ = (10.0, 500.0)  # accepted by --velocity-cutoff-hz
+
+
 def _ctrl_overrides(args) -> dict:
   """Controller settings given on the command line (validated before anything is built)."""
   if args.velocity_cutoff_hz is None:
     return {}
-  check_range("velocity_cutoff_hz", args.velocity_cutoff_hz, 1.0, 500.0)
+    # The filtered velocity also damps the admittance loop's motor: below ~10 Hz its lag breaks the
+  # loop, and the detected cycles with it (measured: 5 Hz fails for the nominal subject).
+  check_range("velocity_cutoff_hz", args.velocity_cutoff_hz, VELOCITY_CUTOFF_HZ[0], VELOCITY_CUTOFF_HZ[1])
   return {"velocity_cutoff_hz": args.velocity_cutoff_hz}
 
 
@@ -240,7 +245,7 @@ def _add_study_args(p, out: str):
 
 def _add_velocity_arg(p):
   p.add_argument("--velocity-cutoff-hz", dest="velocity_cutoff_hz", type=float, default=None,
-                 help="cut-off of the encoder-velocity filter behind the power and eta, Hz (1-500; "
+                 help="cut-off of the encoder-velocity filter behind the power and eta, Hz (10-500; "
                       "default 40, the device's)")
 
 

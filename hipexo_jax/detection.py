@@ -19,9 +19,9 @@ previous start:
 
 - armed (amplitude hysteresis): the filtered angle has risen by `arm_fraction` of the thigh's
   peak-to-peak range above its lowest value since the last start. The range is measured over
-  each detected cycle (`init_range_rad` before the first). A walking thigh moves ~35–40° peak to
+  each detected cycle (`init_range_rad` before the first). A walking thigh moves ~40° peak to
   peak; a residual spring-back (a mis-set k̂, the cuff's damping term) or a bump from the human's
-  reaction to the assist is a few degrees, so it cannot arm the detector.
+  reaction to the assist is estimated at a few degrees, so it cannot arm the detector.
 - refractory: `refractory` × the stride estimate, but never less than `min_stride_s` (walking
   strides of the bodies and speeds this package accepts are >= 0.62 s), so that a spurious short
   cycle cannot shorten the refractory period, and with it the next cycle, into a lock at a few
@@ -34,6 +34,7 @@ time since the start over the mean of the last `HISTORY` detected cycle duration
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hipexo_jax._pytree import pytree
 
@@ -134,6 +135,11 @@ def update(params: DetectorParams, state: DetectorState, angle, torque, time_s, 
   return new, event, since
 
 
+# Acceptance of a score (`passes`): starts within 8 % of the stride of the thigh's maximum,
+# durations within 5 % of the human's stride, the first start within 2 strides.
+TIMING_TOL_OF_STRIDE = 0.08
+DURATION_TOL = 0.05
+
 
 def score_starts(detected_s, gait_phase, thigh_rad, dt, phase_at_start):
   """Host-side scoring of detected cycle starts against the simulator's truth for one leg.
@@ -146,7 +152,6 @@ def score_starts(detected_s, gait_phase, thigh_rad, dt, phase_at_start):
   thigh's true maximum flexion in its window (`thigh_rad`, the true hip angle, one sample per
   `dt`); `max_duration_error` the largest |detected − true| / true stride duration over pairs
   of consecutive windows. `first_s` is the first detected start."""
-  import numpy as np
   det = np.asarray(detected_s, float)
   phase, thigh = np.asarray(gait_phase, float), np.asarray(thigh_rad, float)
   rel = np.mod(phase - phase_at_start, 1.0)
@@ -179,3 +184,10 @@ def score_starts(detected_s, gait_phase, thigh_rad, dt, phase_at_start):
       out["max_duration_error"] = max(out["max_duration_error"], abs((t - prev[1]) - true_d) / true_d)
     prev = (k, t)
   return out
+
+
+def passes(score: dict, stride_s: float) -> bool:
+  """Whether a `score_starts` score is right: no spurious or missed start, and the tolerances."""
+  return (score["spurious"] == 0 and score["missed"] == 0 and score["first_s"] <= 2 * stride_s
+          and score["max_timing_error_s"] <= TIMING_TOL_OF_STRIDE * stride_s
+          and score["max_duration_error"] <= DURATION_TOL)

@@ -160,13 +160,12 @@ def trace(subjects: Sequence[Subject], mode, timing_pct=(25.0, 45.0), seconds: f
 
 @functools.partial(jax.jit, static_argnames=("axes", "n_steps"))
 def _events(m, params, keys, *, axes, n_steps):
+  """`sim.rollout` keeping only the events, the true phase and the true hip angle (XLA drops the
+  other traces)."""
   in_axes = model.unflatten_axes(m, axes)
   def one(m_, p, k):
-    k0, k1 = jax.random.split(k)
-    def body(s, kk):
-      s, out = sim.step(m_, p, s, kk)
-      return s, (out.cycle.event, out.gait_phase, out.qpos[jnp.array(model.HIP)])
-    return jax.lax.scan(body, sim.init(m_, p, k0), jax.random.split(k1, n_steps))[1]
+    out = sim.rollout(m_, p, k, n_steps)
+    return out.cycle.event, out.gait_phase, out.qpos[:, jnp.array(model.HIP)]
   return jax.vmap(one, in_axes=(in_axes, 0, 0))(m, params, jax.random.wrap_key_data(keys))
 
 

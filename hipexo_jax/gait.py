@@ -30,14 +30,17 @@ STEP_LENGTH_PER_HEIGHT = 0.415
 REFERENCE_SPEED_MPS = 1.3
 
 
+def _basis(phi: np.ndarray, harmonics: int) -> np.ndarray:
+  """Host-side Fourier basis [1, cos 2πkφ, sin 2πkφ] (k = 1..harmonics), one row per phase."""
+  k = np.arange(1, harmonics + 1)
+  return np.concatenate(
+      [np.ones((len(phi), 1)), np.cos(2 * np.pi * np.outer(phi, k)), np.sin(2 * np.pi * np.outer(phi, k))], 1)
+
+
 def fourier_fit(samples: np.ndarray, harmonics: int = HARMONICS) -> np.ndarray:
   """Least-squares Fourier coefficients [a0, a1..aH, b1..bH] of samples equally spaced over a cycle."""
   n = len(samples)
-  phi = np.arange(n) / n
-  k = np.arange(1, harmonics + 1)
-  basis = np.concatenate(
-      [np.ones((n, 1)), np.cos(2 * np.pi * np.outer(phi, k)), np.sin(2 * np.pi * np.outer(phi, k))], 1)
-  return np.linalg.lstsq(basis, samples, rcond=None)[0]
+  return np.linalg.lstsq(_basis(np.arange(n) / n, harmonics), samples, rcond=None)[0]
 
 
 def fourier(coef, phi):
@@ -98,11 +101,8 @@ def stride_duration_s(height_m, speed_mps):
 
 
 def _max_flexion_phase() -> float:
-  phi = np.arange(100000) / 100000
-  k = np.arange(1, HARMONICS + 1)
-  val = HIP_COEF[0] + np.cos(2 * np.pi * np.outer(phi, k)) @ HIP_COEF[1:HARMONICS + 1] \
-      + np.sin(2 * np.pi * np.outer(phi, k)) @ HIP_COEF[HARMONICS + 1:]
-  return float(phi[np.argmax(val)])
+  phi = np.arange(100000) / 100000  # on the host, so importing the module starts no JAX backend
+  return float(phi[np.argmax(_basis(phi, HARMONICS) @ HIP_COEF)])
 
 
 MAX_FLEXION_PHASE = _max_flexion_phase()  # heel-strike phase of the reference's maximum hip flexion

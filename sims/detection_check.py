@@ -4,7 +4,7 @@
 10 modes (free, zero-torque, and assisted at eight timings: the corners of the bounds, the
 steepest allowed falls, and the nominal), both sides assisted, 12 of the slowest stride each
 (`evaluate.detection_check`, `detection.score_starts`). Prints one line per case that fails
-the tests' tolerances and writes a JSON summary (worst spurious/missed counts, timing error
+the tolerances of `detection.passes` and writes a JSON summary (worst spurious/missed counts, timing error
 against the thigh's true maximum flexion, duration error against the human's stride).
 
     python sims/detection_check.py [--out results/detection_check.json]   (~2 min, 2-core CPU)
@@ -15,13 +15,12 @@ import itertools
 import json
 import time
 
-from hipexo_jax import evaluate, subjects
+from hipexo_jax import detection, evaluate, subjects
 
 MASSES, HEIGHTS, SPEEDS = (30.0, 60.0, 100.0, 150.0, 200.0), (1.2, 1.7, 2.2), (0.4, 1.3, 2.0)
 MODES = [("free", (25.0, 35.0)), ("zero-torque", (25.0, 35.0))] + [
     ("assist", t) for t in ((15.0, 30.0), (25.0, 30.0), (35.0, 40.0), (40.0, 45.0), (15.0, 55.0),
                             (40.0, 55.0), (25.0, 35.0), (30.0, 35.0))]
-TIMING_TOL, DURATION_TOL = 0.08, 0.05  # as in tests/test_detection.py
 
 
 def main():
@@ -42,8 +41,7 @@ def main():
         worst["missed"] = max(worst["missed"], s["missed"])
         worst["timing_error_of_stride"] = max(worst["timing_error_of_stride"], rel)
         worst["duration_error"] = max(worst["duration_error"], float(s["max_duration_error"]))
-        bad = (s["spurious"] or s["missed"] or rel > TIMING_TOL or s["max_duration_error"] > DURATION_TOL
-               or s["first_s"] > 2 * b.stride_s)
+        bad = not detection.passes(s, b.stride_s)
         failures += bool(bad)
         if bad:
           print("FAIL", mode, timing, b.body_mass_kg, b.height_m, b.speed_mps, side, s)
@@ -52,7 +50,8 @@ def main():
                      **{k: float(v) for k, v in s.items()}})
     print(f"{mode:12s} {timing}  worst so far {worst}  ({time.time() - t0:.0f} s)", flush=True)
   summary = {"cases": len(rows), "failures": failures, "worst": worst,
-             "tolerances": {"timing_of_stride": TIMING_TOL, "duration": DURATION_TOL}, "rows": rows}
+             "tolerances": {"timing_of_stride": detection.TIMING_TOL_OF_STRIDE,
+                            "duration": detection.DURATION_TOL}, "rows": rows}
   with open(args.out, "w") as f:
     json.dump(summary, f, indent=0)
   print(f"{len(rows)} side-cases, {failures} failures; worst {worst}")

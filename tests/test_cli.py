@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from hipexo_jax import cli
@@ -38,6 +39,7 @@ def test_simulate_json_keys():
     (["--subjects", "0"], "subjects"),
     (["--cycles", "0"], "cycles"),
     (["--velocity-cutoff-hz", "0"], "velocity_cutoff_hz"),
+    (["--velocity-cutoff-hz", "5"], "velocity_cutoff_hz"),
     (["--velocity-cutoff-hz", "1e4"], "velocity_cutoff_hz"),
 ])
 def test_bad_input_exit_2(args, field, capsys, monkeypatch):
@@ -111,3 +113,22 @@ def test_compare_json_has_every_method(tmp_path, capsys):
     for k in ("success_rate", "median_time_to_converge_s", "effort_reduction", "by_adaptation_model"):
       assert k in r
   assert (tmp_path / "o" / "compare.json").exists() and (tmp_path / "o" / "compare.png").exists()
+
+
+def test_velocity_cutoff_corners_work():
+  """The accepted cut-offs' ends (10 and 500 Hz) on the nominal body and two corners of the body
+  range: one detected cycle per stride, η a ratio, and the measured η closer to the true-power
+  η at 500 Hz than at 10 Hz (the filter's bias)."""
+  from hipexo_jax import evaluate, subjects
+  bodies = [subjects.Subject(), subjects.Subject(30.0, 1.2, 2.0), subjects.Subject(200.0, 2.2, 0.4)]
+  lo, hi = cli.VELOCITY_CUTOFF_HZ
+  r = evaluate.simulate(bodies * 2, "assist", timing_pct=(40.0, 45.0), n_cycles=4, warmup_cycles=2,
+                        ctrl=[{"velocity_cutoff_hz": c} for c in (lo, lo, lo, hi, hi, hi)],
+                        true_power=True)
+  eta, true = r["eta"][:, 0], r["eta_true"][:, 0]
+  assert np.all(r["recorded"] == 4)
+  stride = np.array([b.stride_s for b in bodies * 2])[:, None]
+  np.testing.assert_allclose(r["duration_s"][:, 0], np.broadcast_to(stride, (6, 4)), rtol=0.08)
+  assert np.all((eta >= 0) & (eta <= 1)) and np.all(np.isfinite(true))
+  bias = np.abs(np.mean(eta - true, axis=1))
+  assert np.all(bias[3:] < bias[:3])

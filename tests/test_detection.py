@@ -14,7 +14,7 @@ DT = 1e-3
 DURATION_REL_TOL = 0.01  # synthetic signals: detected durations within 1 %
 # Physics: a detected start within 8 % of the stride of the thigh's true maximum flexion, and
 # detected durations within 5 % of the human's stride. Over the 45-body × 10-mode grid of
-# `sims/detection_check.py` the worst cases were 5.9 % and 3.1 % (README); consecutive strides
+# `sims/detection_check.py` the worst cases were 5.4 % and 2.7 % (docs/detection.md); consecutive strides
 # themselves differ by ~3 % (stride CV 2 %).
 TIMING_TOL = 0.08
 DURATION_TOL = 0.05
