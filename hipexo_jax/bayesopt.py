@@ -7,23 +7,28 @@ the same minimizer, without the heavy tail far from the target that a stationary
 JAX GP library we could vet fits a masked, fixed-shape, vmapped loop):
 
 - inputs: timings normalized to [0, 1]² over the bounds; squared-exponential kernel
-  k(a, b) = s² exp(−|a − b|² / 2ℓ²) with ℓ = `bo_length_scale` and s² the variance of the
-  observed costs (at least 1), plus a noise variance `bo_noise` (both in units of tol²);
+  k(a, b) = s² exp(−|a − b|² / 2ℓ²) with ℓ = `length_scale` and s² the variance of the
+  observed costs (at least 1), plus a noise variance `noise` (both in units of tol²);
   prior mean the mean observed cost;
-- observations: the last `bo_max_points` windows (a sliding buffer, which also lets the model
+- observations: the last `max_points` windows (a sliding buffer, which also lets the model
   follow a human who adapts);
-- candidates: the first `bo_init_points` are the shared initial timing then uniform random valid
+- candidates: the first `init_points` are the shared initial timing then uniform random valid
   timings; afterwards the maximizer of expected improvement over the posterior-mean incumbent,
   on a 21 × 21 grid of valid timings (t_offset − t_peak >= min gap);
 - holding: when the window just measured was inside the tolerance, the same timing is walked
   again, so a found optimum can meet the stopping rule (the rule the other methods face).
 """
 
+import dataclasses
+from typing import ClassVar
+
 import jax
 import jax.numpy as jnp
 from jax.scipy.stats import norm
 
 from hipexo_jax._pytree import pytree
+from hipexo_jax.personalizer import Personalizer, Problem, Window, only_if
+from hipexo_jax.validation import Integer, Range, check_fields, field
 
 GRID = 21
 
@@ -97,3 +102,33 @@ def tell_ask(s: BOState, bounds, min_gap, timing, cost, in_tol, key, init_points
   nxt = jnp.where(s.n < init_points, pick, jnp.argmax(ei))
   proposal = denormalize(bounds, u[nxt])
   return s, jnp.where(in_tol, timing, proposal)
+
+
+@dataclasses.dataclass(frozen=True)
+class BOConfig:
+  """Bayesian optimization of the timing (module docstring); all fields static."""
+  init_points: int = field(4, Integer(1))  # random initial design (the first is the shared initial timing)
+  max_points: int = field(48, Integer(1))  # sliding buffer of observations in the GP
+  length_scale: float = field(0.2, Range(0.0, 10.0, lo_open=True))  # kernel length scale, normalized timing
+  noise: float = field(0.1, Range(0.0, 1e3, lo_open=True))  # observation noise variance, units of tol² of cost
+
+  name: ClassVar[str] = "bayesopt"
+  TRACED: ClassVar[tuple] = ()
+
+  def __post_init__(self):
+    check_fields(self)
+
+  def traced(self):
+    return ()
+
+  def make(self) -> Personalizer:
+    n0, m, ls, noise = self.init_points, self.max_points, self.length_scale, self.noise
+
+    def init_fn(params, problem: Problem, timing0, key):
+      return init(m), timing0
+
+    def tell_ask_fn(params, problem: Problem, s: BOState, w: Window, key):
+      return only_if(w.do, lambda: tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, w.cost,
+                                             w.in_tol, key, n0, ls, noise), (s, w.timing))
+
+    return Personalizer(self.name, init_fn, tell_ask_fn, lambda s: {"observations": s.n})

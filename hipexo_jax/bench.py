@@ -32,11 +32,11 @@ def population(n: int) -> list:
                                speed_mps=1.1 + 0.4 * ((k * 0.7548) % 1)) for k in i]
 
 # The full-stack benchmark's protocol: assisted after 0.1 s, LSPI learning on 1-cycle windows.
-FULL_CFG = protocol.ProtocolConfig(zero_torque_s=0.1, ramp_cycles=1, window_cycles=1, update_period=3,
-                                   max_assist_s=3600.0, stop_count=10 ** 6)
+FULL_CFG = protocol.ProtocolConfig(zero_torque_s=0.1, ramp_cycles=1, window_cycles=1, max_assist_s=3600.0,
+                                   stop_count=10 ** 6).replace(update_period=3)
 
 
-def _bare_fn(in_axes, n_steps: int):
+def bare_fn(in_axes, n_steps: int):
   """The bare MJX benchmark: `mjx.step` with fixed controls in a scan, vmapped over subjects."""
   def bare(m):
     def one(m):
@@ -49,7 +49,7 @@ def _bare_fn(in_axes, n_steps: int):
   return bare
 
 
-def _check_subjects(n):
+def check_subjects(n):
   if not isinstance(n, int) or n < 1:
     raise ValueError(f"subjects={n!r} is not allowed: must be an integer >= 1")
 
@@ -71,22 +71,22 @@ def _timed(fn, *args):
   return out, time.perf_counter() - t
 
 
-def _protocol_fn(bodies, built, cfg, max_time_s):
+def protocol_fn(bodies, built, cfg, max_time_s):
   """The batched protocol, jitted, and its arguments: (fn, args)."""
-  args, axes = trials.prepare(bodies, cfg, built=built)
-  return jax.jit(functools.partial(trials._run, cfg=cfg, axes=axes, max_time_s=max_time_s)), args
+  b = trials.prepare(bodies, cfg, built=built)
+  return jax.jit(functools.partial(trials.run_batch, cfg=cfg.static(), max_time_s=max_time_s)), (b,)
 
 
 def _compiled_protocol(bodies, built, cfg, max_time_s):
   """AOT-compiled batched protocol and its arguments: (compiled, compile_s, args)."""
-  fn, args = _protocol_fn(bodies, built, cfg, max_time_s)
+  fn, args = protocol_fn(bodies, built, cfg, max_time_s)
   compiled, compile_s = _timed(lambda: fn.lower(*args).compile())
   return compiled, compile_s, args
 
 
 def protocol_walltime(n_subjects: int = 1024, impl: str | None = None) -> dict:
   """The whole paper protocol (default ProtocolConfig) for a population, timed after compiling."""
-  _check_subjects(n_subjects)
+  check_subjects(n_subjects)
   impl = model.resolve_impl(impl)
   bodies = population(n_subjects)
   cfg = protocol.ProtocolConfig()
@@ -102,7 +102,7 @@ def protocol_walltime(n_subjects: int = 1024, impl: str | None = None) -> dict:
 
 
 def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3, impl: str | None = None) -> dict:
-  _check_subjects(n_subjects)
+  check_subjects(n_subjects)
   impl = model.resolve_impl(impl)
   if not 0 < seconds <= 60:
     raise ValueError(f"seconds={seconds!r} is not allowed: must be in (0, 60]")
@@ -116,7 +116,7 @@ def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3, impl: 
   m, in_axes, _ = built
 
   # (a) bare MJX.
-  bare = _bare_fn(in_axes, n_steps)
+  bare = bare_fn(in_axes, n_steps)
   bare_c, bare_compile = _timed(lambda: jax.jit(bare).lower(m).compile())
 
   # (b) full stack: the protocol, assisted after 0.1 s, learning on 1-cycle windows.

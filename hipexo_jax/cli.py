@@ -2,14 +2,14 @@
 
 import argparse
 import json
-import os
 import pathlib
 import sys
 
 import numpy as np
 
-from hipexo_jax import evaluate, model, protocol, sim
-from hipexo_jax.subjects import Subject, check_range
+from hipexo_jax import evaluate, model, personalizers, runtime, sim
+from hipexo_jax.subjects import Subject
+from hipexo_jax.validation import check_range
 
 
 def _mean(x):
@@ -125,7 +125,7 @@ def cmd_paper(args):
   r = paper.run(args.trials, args.seed, cfg)
   summary = paper.summarize(r, args.seed, cfg)
   if args.out:
-    paper.write(summary, r, args.out)
+    paper.write(summary, r, args.out, cfg)
   if args.json:
     print(json.dumps(_json_safe(summary)))
     return
@@ -280,7 +280,7 @@ def parser():
   p.set_defaults(fn=cmd_run)
   p = sub.add_parser("compare", help="LSPI vs Bayesian optimization, CMA-ES and a fixed timing, same subjects")
   _add_study_args(p, "out/compare")
-  p.add_argument("--methods", nargs="+", default=list(protocol.PERSONALIZERS), choices=protocol.PERSONALIZERS)
+  p.add_argument("--methods", nargs="+", default=list(personalizers.NAMES), choices=personalizers.NAMES)
   p.add_argument("--json", action="store_true")
   p.set_defaults(fn=cmd_compare)
   p = sub.add_parser("bench", help="steps/s of the bare MJX step and of the full stack")
@@ -301,27 +301,9 @@ def parser():
   return ap
 
 
-def cache_dir() -> str | None:
-  """JAX's persistent compilation cache for the CLI: $HIPEXO_CACHE_DIR if set ('' disables it),
-  else $XDG_CACHE_HOME/hipexo_jax/jax, else ~/.cache/hipexo_jax/jax."""
-  if "HIPEXO_CACHE_DIR" in os.environ:
-    return os.environ["HIPEXO_CACHE_DIR"] or None
-  base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-  return os.path.join(base, "hipexo_jax", "jax")
-
-
-def enable_compilation_cache():
-  path = cache_dir()
-  if path:
-    import jax
-    os.makedirs(path, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
 def main(argv=None):
   args = parser().parse_args(argv)
-  enable_compilation_cache()
+  runtime.enable_compilation_cache()
   from hipexo_jax import sharding
   sharding.initialize_distributed()
   try:

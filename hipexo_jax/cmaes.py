@@ -5,19 +5,23 @@ by Zhang et al. (2017, Science 356:1280).
 
 Each candidate is walked for one measurement window and scored by the cost
 ((η̄ − η_t) / tol)². Search space: timings normalized to [0, 1]² over the bounds; the mean
-starts at the shared initial timing with step size `cmaes_sigma0`. Candidates outside the
+starts at the shared initial timing with step size `sigma0`. Candidates outside the
 bounds or the minimum gap are repaired (clipped) and the repaired point enters the update.
 Holding: when the window just measured was inside the tolerance, the same timing is walked again
 (not a new evaluation), so a found optimum can meet the stopping rule.
 (evosax would give the same algorithm; a 2-D CMA-ES is short enough to own and test here.)
 """
 
+import dataclasses
 import math
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 
 from hipexo_jax._pytree import pytree
+from hipexo_jax.personalizer import Personalizer, Problem, Window, only_if
+from hipexo_jax.validation import Range, check_fields, field
 
 N = 2
 LAMBDA = 4 + int(3 * math.log(N))  # 6
@@ -55,7 +59,7 @@ def _repair(bounds, min_gap, u):
   return (jnp.stack([peak, off]) - lo) / (hi - lo)
 
 
-def _sample(bounds, min_gap, mean, sigma, cov, key):
+def sample(bounds, min_gap, mean, sigma, cov, key):
   vals, vecs = jnp.linalg.eigh(cov)
   z = jax.random.normal(key, (LAMBDA, N))
   y = (z * jnp.sqrt(jnp.maximum(vals, 1e-12))) @ vecs.T
@@ -65,7 +69,7 @@ def _sample(bounds, min_gap, mean, sigma, cov, key):
 def init(bounds, min_gap, timing0, sigma0, key) -> CMAState:
   mean = (timing0 - bounds[:, 0]) / (bounds[:, 1] - bounds[:, 0])
   cov = jnp.eye(N)
-  cand = _sample(bounds, min_gap, mean, sigma0, cov, key).at[0].set(mean)  # first walk: the start
+  cand = sample(bounds, min_gap, mean, sigma0, cov, key).at[0].set(mean)  # first walk: the start
   return CMAState(mean=mean, sigma=jnp.asarray(sigma0, jnp.float32), cov=cov, p_sigma=jnp.zeros(N),
                   p_c=jnp.zeros(N), cand=cand, fit=jnp.zeros(LAMBDA), k=jnp.zeros((), jnp.int32),
                   generation=jnp.zeros((), jnp.int32))
@@ -100,8 +104,36 @@ def tell_ask(s: CMAState, bounds, min_gap, timing, cost, in_tol, key):
   told = s.replace(fit=fit, k=s.k + 1)
   done = told.k >= LAMBDA
   upd = update(told)
-  nxt = upd.replace(cand=_sample(bounds, min_gap, upd.mean, upd.sigma, upd.cov, key), k=jnp.zeros((), jnp.int32))
+  nxt = upd.replace(cand=sample(bounds, min_gap, upd.mean, upd.sigma, upd.cov, key), k=jnp.zeros((), jnp.int32))
   told = jax.tree.map(lambda a, b: jnp.where(done, a, b), nxt, told)
   s = jax.tree.map(lambda a, b: jnp.where(in_tol, a, b), s, told)  # a hold is not an evaluation
   proposal = lo + told.cand[told.k] * (hi - lo)
   return s, jnp.where(in_tol, timing, proposal)
+
+
+@dataclasses.dataclass(frozen=True)
+class CMAESConfig:
+  """CMA-ES over the timing (module docstring); all fields static."""
+  sigma0: float = field(0.25, Range(0.0, 1.0, lo_open=True))  # initial step size, normalized timing
+
+  name: ClassVar[str] = "cmaes"
+  TRACED: ClassVar[tuple] = ()
+
+  def __post_init__(self):
+    check_fields(self)
+
+  def traced(self):
+    return ()
+
+  def make(self) -> Personalizer:
+    sigma0 = self.sigma0
+
+    def init_fn(params, problem: Problem, timing0, key):
+      return init(problem.bounds, problem.min_gap_pct, timing0, sigma0, jax.random.fold_in(key, 1)), timing0
+
+    def tell_ask_fn(params, problem: Problem, s: CMAState, w: Window, key):
+      return only_if(w.do, lambda: tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, w.cost,
+                                             w.in_tol, key), (s, w.timing))
+
+    return Personalizer(self.name, init_fn, tell_ask_fn,
+                        lambda s: {"generations": s.generation, "final_sigma": s.sigma})

@@ -3,14 +3,15 @@
 Every method runs the same population (same subjects, adaptation models, PRNG streams and shared
 initial timing) through the same protocol: the same windows of η̄, the same bounds, the same
 stopping rule (|η̄ − η_t| <= tol for `stop_count` consecutive windows) and the same 15-min cap;
-only `ProtocolConfig.personalizer` differs. Why this is fair to each method:
+only `ProtocolConfig.personalizer` differs (the base config's own where it is that method, else the
+method's default config, `personalizers.config`). Why this is fair to each method:
 
 - one window (5 cycles) per decision for all: LSPI's sample and action update, one BO candidate,
   one CMA-ES candidate (Ding et al. 2018 walked 2 min per candidate, but their metabolic cost
   needed it; η is measured per cycle, so a window is the same measurement budget for all);
 - BO and CMA-ES optimize ((η̄ − η_t)/tol)², whose minimizer is the set LSPI drives to, and may
   hold a timing that measured inside the tolerance (`bayesopt.py`, `cmaes.py`);
-- `fixed` walks `fixed_timing_pct` (the nominal subject's η ≈ η_t timing) and never adapts.
+- `fixed` walks its `timing_pct` (the nominal subject's η ≈ η_t timing) and never adapts.
 
 Each method is a resumable study in OUT/<method>/ (`study.run_sweep`); `compare.json` holds per
 method: success rate, median walking time to reach and hold the tolerance (assisted time at the
@@ -23,9 +24,9 @@ import pathlib
 
 import numpy as np
 
-from hipexo_jax import protocol, report, study
+from hipexo_jax import personalizers, protocol, report, study
 
-METHODS = protocol.PERSONALIZERS
+METHODS = personalizers.NAMES
 
 
 def method_summary(ds) -> dict:
@@ -44,8 +45,9 @@ def run(base: study.StudySpec, out_dir, methods=METHODS, progress: bool = True) 
   for m in methods:
     if m not in METHODS:
       raise ValueError(f"methods={m!r} is not allowed: must be among {', '.join(METHODS)}")
-  settings = [(m, dataclasses.replace(base, protocol=dataclasses.replace(base.protocol, personalizer=m)))
-              for m in methods]
+  own = base.protocol.personalizer
+  settings = [(m, dataclasses.replace(base, protocol=base.protocol.replace(
+      personalizer=own if own.name == m else personalizers.config(m)))) for m in methods]
   _, studies = study.run_sweep(settings, out_dir, progress=progress)
   plots(studies, pathlib.Path(out_dir), base.protocol)
   return {m: method_summary(ds) for m, ds in studies.items()}

@@ -1,7 +1,9 @@
 """Study configuration files (TOML): validated into the library's frozen config dataclasses.
 
-A file may hold a `[protocol]` table (fields of `protocol.ProtocolConfig`) and, for population
-studies, further tables read by the study runner. Unknown tables or fields, wrong types and
+A file may hold a `[protocol]` table (fields of `protocol.ProtocolConfig`) with its
+personalizer either named (`personalizer = "bayesopt"`: that method's defaults) or given as a
+`[protocol.personalizer]` table (`method = "lspi"` and that method's fields, e.g. `gamma`), and,
+for population studies, a `[study]` table read by the study runner. Unknown tables or fields, wrong types and
 out-of-range values raise ValueError naming the field, before anything is built or compiled.
 """
 
@@ -9,6 +11,7 @@ import dataclasses
 import pathlib
 import tomllib
 
+from hipexo_jax import personalizers
 from hipexo_jax.protocol import ProtocolConfig
 
 
@@ -63,8 +66,42 @@ def build_dataclass(cls, table: dict, section: str):
     raise ValueError(f"{section}.{e}") from None
 
 
+def personalizer_config(value, section: str = "protocol.personalizer"):
+  """A personalizer config from a method name or a table {"method": name, **fields}."""
+  if isinstance(value, str):
+    return personalizers.config(value) if value in personalizers.METHODS else _unknown_method(section, value)
+  if not isinstance(value, dict):
+    raise ValueError(f"{section}={value!r} is not allowed: a method name or a table with `method`")
+  table = dict(value)
+  method = table.pop("method", "lspi")
+  if method not in personalizers.METHODS:
+    _unknown_method(f"{section}.method", method)
+  return build_dataclass(personalizers.METHODS[method], table, section)
+
+
+def _unknown_method(name, value):
+  raise ValueError(f"{name}={value!r} is not allowed: must be one of {', '.join(personalizers.NAMES)}")
+
+
 def protocol_config(data: dict) -> ProtocolConfig:
-  return build_dataclass(ProtocolConfig, data.get("protocol", {}), "protocol")
+  table = dict(data.get("protocol", {}))
+  if not isinstance(table, dict):
+    raise ValueError("[protocol] is not allowed: must be a table")
+  fields = {f.name for f in dataclasses.fields(ProtocolConfig)}
+  owners = {f.name: c.name for c in personalizers.METHODS.values() for f in dataclasses.fields(c)}
+  for k in table:
+    if k not in fields and k in owners:
+      raise ValueError(f"protocol.{k} is not allowed here: it is a setting of the {owners[k]!r} "
+                       "personalizer; put it in a [protocol.personalizer] table with method = "
+                       f"{owners[k]!r}")
+  pz = personalizer_config(table.pop("personalizer")) if "personalizer" in table else None
+  cfg = build_dataclass(ProtocolConfig, table, "protocol")
+  if pz is None:
+    return cfg
+  try:
+    return dataclasses.replace(cfg, personalizer=pz)
+  except ValueError as e:
+    raise ValueError(f"protocol.{e}") from None
 
 
 def check_sections(data: dict, allowed: tuple[str, ...]):

@@ -39,13 +39,20 @@ class ControllerParams:
   velocity_cutoff_hz: jax.Array
   torque_limit_nm: jax.Array
   peak_nm: jax.Array  # assist peak torque (0.3 N·m/kg × body mass by default)
-  ramp_cycles: jax.Array  # cycles over which the assist ramps from 0 to peak
+
+
+@pytree
+class Command:
+  """What the controller's caller sets, per sample: its only owner is the caller (the protocol's
+  state, or the fixed mode of `evaluate`); the controller never stores it."""
+  assist_on: jax.Array  # bool: assistance on (else zero-torque mode)
+  timing_pct: jax.Array  # (2,) t_peak, t_offset, % of the gait cycle (eq. 1)
+  ramp_cycles: jax.Array  # detected cycles over which the assist ramps from 0 to its peak
 
 
 @pytree
 class ControllerState:
   det: detection.DetectorState
-  timing_pct: jax.Array  # (2,) t_peak, t_offset in percent of the cycle
   theta_d: jax.Array  # admittance reference angle, rad
   omega_d: jax.Array  # admittance reference velocity, rad/s
   angle_prev: jax.Array  # last encoder reading, rad
@@ -68,19 +75,19 @@ class CycleRecord:
   peak_power_w: jax.Array
 
 
-def init(params: ControllerParams, angle, torque, time_s, timing_pct) -> ControllerState:
+def init(params: ControllerParams, angle, torque, time_s) -> ControllerState:
   z = jnp.zeros(())
   return ControllerState(
-      det=detection.init(params.detector, angle, torque, time_s),
-      timing_pct=jnp.asarray(timing_pct, jnp.float32), theta_d=jnp.asarray(angle, jnp.float32),
+      det=detection.init(params.detector, angle, torque, time_s), theta_d=jnp.asarray(angle, jnp.float32),
       omega_d=z, angle_prev=jnp.asarray(angle, jnp.float32), omega=z,
       assist_cycles=jnp.zeros((), jnp.int32), w_pos=z, w_neg=z, peak_power=z)
 
 
-def step(params: ControllerParams, state: ControllerState, angle, torque, time_s, assist_on, dt):
+def step(params: ControllerParams, state: ControllerState, angle, torque, time_s, command: Command, dt):
   """One 1 kHz sample of one side. `angle`, `torque`, `time_s` are that side's sensor readings;
-  `assist_on` (bool) switches assistance on (else zero-torque mode). Returns (state, motor
-  torque command N·m, CycleRecord)."""
+  `command` is the caller's (assistance on, timing, ramp). Returns (state, motor torque command
+  N·m, CycleRecord)."""
+  assist_on = command.assist_on
   det, event, duration = detection.update(params.detector, state.det, angle, torque, time_s, dt)
   # Encoder velocity: finite difference through a first-order low-pass.
   a = 1.0 - jnp.exp(-2 * jnp.pi * params.velocity_cutoff_hz * dt)
@@ -98,9 +105,9 @@ def step(params: ControllerParams, state: ControllerState, angle, torque, time_s
   assist_cycles = jnp.where(assist_on, state.assist_cycles + event.astype(jnp.int32), 0)
 
   # Assist profile on the estimated phase, ramped in.
-  ramp = jnp.clip(assist_cycles / jnp.maximum(params.ramp_cycles, 1.0), 0.0, 1.0)
-  tau_assist = profile.assist_torque(detection.phase_pct(det, time_s), state.timing_pct[0],
-                                     state.timing_pct[1], params.peak_nm)
+  ramp = jnp.clip(assist_cycles / jnp.maximum(command.ramp_cycles, 1.0), 0.0, 1.0)
+  tau_assist = profile.assist_torque(detection.phase_pct(det, time_s), command.timing_pct[0],
+                                     command.timing_pct[1], params.peak_nm)
   tau_des = -jnp.where(assist_on, ramp * tau_assist, 0.0)
 
   # Admittance: virtual dynamics driven by the torque error, tracked by the motor.
@@ -113,6 +120,6 @@ def step(params: ControllerParams, state: ControllerState, angle, torque, time_s
   tau_m = jnp.clip(tau_m, -params.torque_limit_nm, params.torque_limit_nm)
 
   new = ControllerState(
-      det=det, timing_pct=state.timing_pct, theta_d=theta_d, omega_d=omega_d, angle_prev=angle,
+      det=det, theta_d=theta_d, omega_d=omega_d, angle_prev=angle,
       omega=omega, assist_cycles=assist_cycles, w_pos=w_pos, w_neg=w_neg, peak_power=peak_power)
   return new, tau_m, record

@@ -38,7 +38,6 @@ CONTROLLER = dict(
     # inflates W+ and |W-|); it lowers |W-| against the true τ·ω (README: how much).
     velocity_cutoff_hz=40.0,
     torque_limit_nm=model.TORQUE_LIMIT_NM,
-    ramp_cycles=3.0,
 )
 # The detector's nominal cuff stiffness is the device's spec value (what the controller believes);
 # the simulated cuff's true stiffness is `ExoParams.cuff_stiffness_nm_rad` and may differ.

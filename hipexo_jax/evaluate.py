@@ -1,7 +1,7 @@
 """Batch evaluation: many subjects (or many parameter sets) through `sim.run_cycles` at once.
 
-Host-side glue used by the CLI and the calibration: builds and validates inputs, broadcasts
-per-subject parameters, and vmaps the one-subject trial once, at the outside.
+Host-side glue used by the CLI and the calibration: validates the fixed-mode inputs, builds the
+subject batch (`batch.build`), and vmaps the one-subject trial once, at the outside.
 """
 
 import functools
@@ -11,8 +11,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hipexo_jax import defaults, detection, gait, model, profile, sharding, sim, subjects as subjects_lib
-from hipexo_jax.subjects import Subject, check_range
+from hipexo_jax import batch as batch_lib, detection, gait, model, profile, sharding, sim
+from hipexo_jax.subjects import Subject
+from hipexo_jax.validation import check_range
 
 
 def check_timing(t_peak_pct: float, t_offset_pct: float):
@@ -23,69 +24,35 @@ def check_timing(t_peak_pct: float, t_offset_pct: float):
     raise ValueError(f"t_offset={t_offset_pct!r} is not allowed: must be greater than t_peak={t_peak_pct!r}")
 
 
-@functools.partial(jax.jit, static_argnames=("axes", "n_cycles", "warmup_cycles", "max_steps", "true_power"))
-def _run(m, params, keys, *, axes, n_cycles, warmup_cycles, max_steps, true_power=False):
-  in_axes = model.unflatten_axes(m, axes)
+RAMP_CYCLES = 3.0  # assist ramp of fixed-mode evaluations, detected cycles (inside their warm-up)
+
+
+@functools.partial(jax.jit, static_argnames=("n_cycles", "warmup_cycles", "max_steps", "true_power"))
+def run_batch(b: batch_lib.SubjectBatch, u: sim.SimInputs, *, n_cycles, warmup_cycles, max_steps, true_power=False):
   return jax.vmap(
-      lambda m_, p, k: sim.run_cycles(m_, p, k, n_cycles, warmup_cycles, max_steps, true_power),
-      in_axes=(in_axes, 0, 0))(m, params, jax.random.wrap_key_data(keys))
+      lambda b, u: sim.run_cycles(b.model, b.sim, u, b.key(), n_cycles, warmup_cycles, max_steps, true_power),
+      in_axes=(b.in_axes(), 0))(b, u)
 
 
-def _stack(trees):
-  """Stacks per-subject pytrees of NumPy leaves into one batch of device arrays."""
-  return jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *trees)
+def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=None, subject_ids=None,
+            ramp_cycles: float = RAMP_CYCLES):
+  """Validated (SubjectBatch, batched SimInputs) for a list of subjects in fixed modes.
 
-
-def subject_keys(seed: int, subject_ids) -> np.ndarray:
-  """Raw key data (N, 2) of one PRNG stream per subject, fold_in(key(seed), subject_id):
-  independent of batching. Wrap with `jax.random.wrap_key_data`."""
-  base = jax.random.key(seed)
-  keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(subject_ids, jnp.uint32))
-  return np.asarray(jax.random.key_data(keys))
-
-
-def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=None, subject_ids=None):
-  """Validated, batched (model, in_axes, SimParams, per-subject key data) for a list of subjects.
-
-  `subject_ids` (default 0..N-1) name each subject's PRNG stream. With several devices the batch
-  is padded (repeating the last subject) to a multiple of the device count and placed with the
-  subject axis sharded (`sharding.py`); callers keep the first len(subjects) results."""
+  `mode` and `timing_pct` ((2,) or (N, 2)) once or per subject; the batch is padded and placed
+  like `batch.build`, and the inputs with it."""
   n = len(subjects)
-  ids = np.arange(n) if subject_ids is None else np.asarray(subject_ids)
-  if ids.shape != (n,):
-    raise ValueError(f"subject_ids: need one id per subject ({n}), got shape {ids.shape}")
-  n_pad = sharding.padded_size(n) if n > 0 else 0
-  if n_pad != n:
-    pad = lambda v: list(v) + [v[-1]] * (n_pad - n) if isinstance(v, (list, tuple)) else v
-    timing_pct = np.asarray(timing_pct, np.float32)
-    if timing_pct.ndim == 2:
-      timing_pct = np.concatenate([timing_pct, np.repeat(timing_pct[-1:], n_pad - n, 0)])
-    subjects, mode, exo, ctrl = pad(list(subjects)), pad(mode), pad(exo), pad(ctrl)
-    ids = np.concatenate([ids, ids.max() + 1 + np.arange(n_pad - n)])
-    built = None  # the caller's batch lacks the padding subjects
-  n = n_pad
   modes = [mode] * n if isinstance(mode, str) else list(mode)
+  if len(modes) != n:
+    raise ValueError(f"mode: need one mode per subject ({n}), got {len(modes)}")
   for md in modes:
     if md not in sim.MODES:
       raise ValueError(f"mode={md!r} is not allowed: must be one of {', '.join(sim.MODES)}")
   timing = np.broadcast_to(np.asarray(timing_pct, np.float32), (n, 2))
   for tp, to in timing:
     check_timing(float(tp), float(to))
-  exo = [exo or {}] * n if exo is None or isinstance(exo, dict) else list(exo)
-  ctrl = [ctrl or {}] * n if ctrl is None or isinstance(ctrl, dict) else list(ctrl)
-
-  m, in_axes, hp = built if built is not None else subjects_lib.build(subjects)
-  params = sim.SimParams(
-      human=hp,
-      exo=_stack([defaults.exo_params(**e) for e in exo]),
-      ctrl=_stack([defaults.controller_params(s.body_mass_kg, **c) for s, c in zip(subjects, ctrl)]),
-      mode=jnp.asarray([sim.MODES.index(md) for md in modes], jnp.int32),
-      assist_sides=jnp.broadcast_to(jnp.asarray(assist_sides, bool), (n, 2)),
-      timing_pct=jnp.asarray(timing))
-  keys = subject_keys(seed, ids)
-  if jax.device_count() > 1:
-    m, params, keys = sharding.place(m, in_axes), sharding.place(params), sharding.place(keys)
-  return m, in_axes, params, keys
+  b = batch_lib.build(subjects, seed, exo, ctrl, subject_ids, built=built)
+  return b, batch_lib.inputs(batch_lib.pad(modes, b.size), batch_lib.pad(list(timing), b.size),
+                             assist_sides, ramp_cycles)
 
 
 def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=(25.0, 45.0),
@@ -104,10 +71,10 @@ def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=
     raise ValueError("subjects: need at least 1 subject")
   if n_cycles < 1:
     raise ValueError(f"cycles={n_cycles!r} is not allowed: must be an integer >= 1")
-  m, in_axes, params, keys = prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built)
+  b, u = prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built)
   max_steps = int((warmup_cycles + n_cycles + 3) * 1.3 * max(s.stride_s for s in subjects) / 0.001)
-  table = _run(m, params, keys, axes=model.flatten_axes(in_axes), n_cycles=n_cycles, warmup_cycles=warmup_cycles,
-               max_steps=max_steps, true_power=true_power)
+  table = run_batch(b, u, n_cycles=n_cycles, warmup_cycles=warmup_cycles, max_steps=max_steps,
+               true_power=true_power)
   return {k: sharding.to_host(v)[:n] for k, v in vars(table).items()}
 
 
@@ -139,11 +106,9 @@ def landscape(subject: Subject | None = None, peaks=PEAK_GRID_PCT, offsets=OFFSE
   return {"peak_pct": list(peaks), "offset_pct": list(offsets), **out}
 
 
-@functools.partial(jax.jit, static_argnames=("axes", "n_steps"))
-def _trace(m, params, keys, *, axes, n_steps):
-  in_axes = model.unflatten_axes(m, axes)
-  return jax.vmap(lambda m_, p, k: sim.rollout(m_, p, k, n_steps), in_axes=(in_axes, 0, 0))(
-      m, params, jax.random.wrap_key_data(keys))
+@functools.partial(jax.jit, static_argnames=("n_steps",))
+def _trace(b: batch_lib.SubjectBatch, u: sim.SimInputs, *, n_steps):
+  return jax.vmap(lambda b, u: sim.rollout(b.model, b.sim, u, b.key(), n_steps), in_axes=(b.in_axes(), 0))(b, u)
 
 
 def trace(subjects: Sequence[Subject], mode, timing_pct=(25.0, 45.0), seconds: float = 5.0,
@@ -151,22 +116,21 @@ def trace(subjects: Sequence[Subject], mode, timing_pct=(25.0, 45.0), seconds: f
   """1 kHz traces (NumPy, (subject, step, ...)) for a few subjects, for plots and checks."""
   if not 0 < seconds <= 120:
     raise ValueError(f"seconds={seconds!r} is not allowed: must be in (0, 120]")
-  m, in_axes, params, keys = prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides)
-  out = _trace(m, params, keys, axes=model.flatten_axes(in_axes), n_steps=int(round(seconds / 0.001)))
+  b, u = prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides)
+  out = _trace(b, u, n_steps=int(round(seconds / 0.001)))
   flat = {f"cycle_{k}": v for k, v in vars(out.cycle).items()}
   flat.update({k: v for k, v in vars(out).items() if k != "cycle"})
   return {k: sharding.to_host(v)[:len(subjects)] for k, v in flat.items()}
 
 
-@functools.partial(jax.jit, static_argnames=("axes", "n_steps"))
-def _events(m, params, keys, *, axes, n_steps):
+@functools.partial(jax.jit, static_argnames=("n_steps",))
+def _events(b: batch_lib.SubjectBatch, u: sim.SimInputs, *, n_steps):
   """`sim.rollout` keeping only the events, the true phase and the true hip angle (XLA drops the
   other traces)."""
-  in_axes = model.unflatten_axes(m, axes)
-  def one(m_, p, k):
-    out = sim.rollout(m_, p, k, n_steps)
+  def one(b, u):
+    out = sim.rollout(b.model, b.sim, u, b.key(), n_steps)
     return out.cycle.event, out.gait_phase, out.qpos[:, jnp.array(model.HIP)]
-  return jax.vmap(one, in_axes=(in_axes, 0, 0))(m, params, jax.random.wrap_key_data(keys))
+  return jax.vmap(one, in_axes=(b.in_axes(), 0))(b, u)
 
 
 def detection_check(subjects: Sequence[Subject], mode, timing_pct=(25.0, 35.0), seconds=None,
@@ -178,11 +142,10 @@ def detection_check(subjects: Sequence[Subject], mode, timing_pct=(25.0, 35.0), 
   if n < 1:
     raise ValueError("subjects: need at least 1 subject")
   seconds = seconds or 12 * max(s.stride_s for s in subjects)
-  m, in_axes, params, keys = prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides)
-  ev, phase, thigh = _events(m, params, keys, axes=model.flatten_axes(in_axes),
-                             n_steps=int(round(seconds / 0.001)))
+  b, u = prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides)
+  ev, phase, thigh = _events(b, u, n_steps=int(round(seconds / 0.001)))
   ev, phase, thigh = (sharding.to_host(x)[:n] for x in (ev, phase, thigh))
-  cutoff = sharding.to_host(params.ctrl.detector.cutoff_hz)[:n]
+  cutoff = sharding.to_host(b.sim.ctrl.detector.cutoff_hz)[:n]
   out = []
   for i, s in enumerate(subjects):
     lag = 2.0 / (2 * np.pi * float(cutoff[i]))  # the detector dates its starts back by its lag

@@ -100,7 +100,7 @@ class AdaptInput:
   basis: jax.Array  # (2 legs, ADAPT_COEFS) projection weights [1, 2cos, 2sin] at each leg's phase
 
 
-def _ref(phi, amp, rate, harm=None):
+def reference(phi, amp, rate, harm=None):
   """Reference (q, qdot) for hip and knee of one leg at phase phi, shapes (2,)."""
   coef = jnp.stack([jnp.asarray(gait.HIP_COEF), jnp.asarray(gait.KNEE_COEF)])
   c, s = harm if harm is not None else gait.harmonics(phi, gait.HARMONICS)
@@ -193,7 +193,7 @@ def torques(params: HumanParams, state: HumanState, qpos, qvel):
 
   def one_leg(phi, x):
     harm = gait.harmonics(phi, max(gait.HARMONICS, FF_HARMONICS))
-    q_ref, qd_ref = _ref(phi, state.amp, state.rate, harm)
+    q_ref, qd_ref = reference(phi, state.amp, state.rate, harm)
     g, _, _ = gait.fourier_from(params.ff_gravity, *harm)
     dyn, _, _ = gait.fourier_from(params.ff_inertial, *harm)
     adapt, _, _ = gait.fourier_from(x, *harm)

@@ -37,10 +37,16 @@ every later update is rejected, and the learner freezes on the bad gain. Two rul
 All functions are pure and written for one subject.
 """
 
+import dataclasses
+from typing import ClassVar
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hipexo_jax._pytree import pytree
+from hipexo_jax.personalizer import Personalizer, Problem, Window, apply_action
+from hipexo_jax.validation import Flag, Integer, Numbers, OneOf, Range, SPDMatrix, check_fields, field
 
 
 @pytree
@@ -209,3 +215,94 @@ def policy_update(params: LSPIParams, state: LearnerState, window: bool = False,
       n_unstable=state.n_unstable + count(pd_all & ~stable_all),
       n_fallbacks=state.n_fallbacks + count(fallback),
       rejected_in_row=keep(in_row, state.rejected_in_row)), do & accepted
+
+
+# --- LSPI as a personalizer (`personalizer.py`): the paper's learner on the protocol's windows.
+
+@pytree
+class PersonalizerState:
+  learner: LearnerState
+  have_prev: jax.Array  # bool: a previous window exists (its x, u pair with this window's x′)
+  x_prev: jax.Array
+  u_prev: jax.Array  # (2,) the action applied after the previous window, %
+  n_windows: jax.Array  # int: windows seen (= action updates)
+  initial_gain: jax.Array  # (2,)
+  weights: jax.Array  # (P, 6) weights after each policy update
+  weights_at: jax.Array  # (P,) action update (1-based) of that policy update; -1: none
+
+
+@dataclasses.dataclass(frozen=True)
+class LSPIConfig:
+  """The paper's LSPI (Sec. II.B). The paper does not give γ, R_x, R_u, exploration, the initial
+  policies or the ridge: these are our choices, picked on the surrogate of sims/tune_lspi.py,
+  where they gave the highest success rate of a 324-setting grid (0.88, median 63.5 action
+  updates). Fields in `TRACED` are traced (sweepable as lanes of one compiled loop)."""
+  gamma: float = field(0.5, Range(0.0, 1.0, lo_open=True))
+  r_x: float = field(1.0, Range(0.0, 1e6, lo_open=True))
+  r_u: tuple = field(((1e-3, 0.0), (0.0, 1e-3)), SPDMatrix(2))  # per %², so u of a few % costs like x of ~0.1
+  ridge: float = field(1e-4, Range(0.0, 1e3))
+  explore_std_pct: tuple = field((2.0, 2.0), Numbers(2, lo=0.0))  # excitation for LSTD-Q over window noise
+  init_gain_low: tuple = field((-1.0, -1.0), Numbers(2))  # initial K ~ U(low, high), % per unit x:
+  init_gain_high: tuple = field((1.0, 1.0), Numbers(2))  # mostly exploration until the first update
+  # Guards against freezing on a destabilizing gain (module docstring; our addition).
+  stability_check: bool = field(True, Flag())
+  fallback_after: int = field(2, Integer(0))
+  update_period: int = field(15, Integer(1))  # samples (windows) per policy update
+  samples: str = field("all", OneOf(("all", "window")))  # LSTD-Q on all samples, or since the last update
+  lstd_iterations: int = field(1, Integer(1))  # LSTD-Q/improvement passes per policy update (1: online)
+  out_of_bounds: str = field("keep", OneOf(("keep", "clip")))  # "keep" (paper, Trial 3) or "clip"
+  max_policy_updates: int = field(18, Integer(1))  # weights recorded (15 min / 15 windows of 3.5 s)
+
+  name: ClassVar[str] = "lspi"
+  TRACED: ClassVar[tuple] = ("gamma", "r_x", "r_u", "ridge", "explore_std_pct", "init_gain_low",
+                             "init_gain_high", "stability_check", "fallback_after")
+
+  def __post_init__(self):
+    check_fields(self)
+    if np.any(np.asarray(self.init_gain_low) > np.asarray(self.init_gain_high)):
+      raise ValueError("init_gain_low is not allowed: must be <= init_gain_high")
+
+  def traced(self) -> LSPIParams:
+    f = lambda v: np.asarray(v, np.float32)
+    return LSPIParams(gamma=f(self.gamma), r_x=f(self.r_x), r_u=f(self.r_u), ridge=f(self.ridge),
+                      explore_std_pct=f(self.explore_std_pct), init_gain_low=f(self.init_gain_low),
+                      init_gain_high=f(self.init_gain_high),
+                      check_stability=np.asarray(self.stability_check, bool),
+                      fallback_after=np.asarray(self.fallback_after, np.int32))
+
+  def make(self) -> Personalizer:
+    """The Personalizer of this config's static fields (the traced ones come as `params`)."""
+    period, window, iters = self.update_period, self.samples == "window", self.lstd_iterations
+    oob, n_pol = self.out_of_bounds, self.max_policy_updates
+
+    def init_fn(params: LSPIParams, problem: Problem, timing0, key):
+      learner = init(params, key)
+      z = jnp.zeros(())
+      return PersonalizerState(
+          learner=learner, have_prev=jnp.zeros((), bool), x_prev=z, u_prev=jnp.zeros(2),
+          n_windows=jnp.zeros((), jnp.int32), initial_gain=learner.gain,
+          weights=jnp.full((n_pol, 6), jnp.nan), weights_at=jnp.full((n_pol,), -1, jnp.int32)), timing0
+
+    def tell_ask(params: LSPIParams, problem: Problem, s: PersonalizerState, w: Window, key):
+      n_pol_before = s.learner.n_policy_updates + s.learner.n_rejected + s.learner.n_unstable
+      learner = add_sample(params, s.learner, s.x_prev, s.u_prev, w.x, valid=w.do & s.have_prev)
+      period_done = w.do & s.have_prev & (learner.n_samples % period == 0)
+      learner, _ = policy_update(params, learner, window, iters, do=period_done)
+      u = act(params, learner, w.x, key)
+      new_timing, applied = apply_action(problem, w.timing, u, oob)
+      pi = jnp.clip(n_pol_before, 0, n_pol - 1)
+      return s.replace(
+          learner=learner, have_prev=jnp.ones((), bool), x_prev=w.x, u_prev=applied,
+          n_windows=s.n_windows + 1,
+          weights=s.weights.at[pi].set(jnp.where(period_done, learner.weights, s.weights[pi])),
+          weights_at=s.weights_at.at[pi].set(jnp.where(period_done, s.n_windows + 1, s.weights_at[pi]))
+      ), new_timing
+
+    def report(s: PersonalizerState) -> dict:
+      lr = s.learner
+      return {"policy_updates": lr.n_policy_updates, "rejected_policy_updates": lr.n_rejected,
+              "unstable_policy_updates": lr.n_unstable, "policy_fallbacks": lr.n_fallbacks,
+              "initial_gain": s.initial_gain, "final_gain": lr.gain,
+              "weights": s.weights, "weights_at": s.weights_at}
+
+    return Personalizer(self.name, init_fn, tell_ask, report)

@@ -12,9 +12,20 @@ flexion positive. Extensor torque is what the assistance replaces and what glute
 produces.
 """
 
+import jax
 import jax.numpy as jnp
 
+from hipexo_jax._pytree import pytree
+
 EPS_J = 1e-9
+
+
+@pytree
+class CycleMetrics:
+  """The per-cycle summaries every study reports, by name (any common leading shape)."""
+  eta: jax.Array  # transferred work ratio (eq. 4)
+  peak_positive_power_w: jax.Array  # max transferred power in the cycle, W
+  human_effort_nm: jax.Array  # RMS hip extensor torque of the human over the cycle, N·m
 
 
 def eta(w_pos_j, w_neg_j):

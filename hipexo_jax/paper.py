@@ -6,12 +6,12 @@ paper's results; `summary.json`; one Fig. 5-style PNG per trial.
 """
 
 import pathlib
-import subprocess
 
 import numpy as np
 
 import hipexo_jax
-from hipexo_jax import trials as trials_lib
+from hipexo_jax import lspi, trials as trials_lib
+from hipexo_jax.runtime import git_commit
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.subjects import Subject
 
@@ -31,19 +31,6 @@ PAPER = {
 }
 
 
-def git_commit() -> str:
-  """HEAD of the package's checkout, with "+dirty" when tracked files differ from it."""
-  here = pathlib.Path(__file__).parent
-  try:
-    git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=here, timeout=10).stdout
-    head = git("rev-parse", "HEAD").strip()
-    if not head:
-      return "unknown"
-    return head + ("+dirty" if git("status", "--porcelain", "--untracked-files=no").strip() else "")
-  except (OSError, subprocess.SubprocessError):
-    return "unknown"
-
-
 def run(n_trials: int = 4, seed: int = 0, cfg: ProtocolConfig | None = None) -> dict:
   if n_trials < 1:
     raise ValueError(f"trials={n_trials!r} is not allowed: must be an integer >= 1")
@@ -51,16 +38,19 @@ def run(n_trials: int = 4, seed: int = 0, cfg: ProtocolConfig | None = None) -> 
   return trials_lib.run([Subject()] * n_trials, cfg, seed=seed)
 
 
+METRICS = ("eta", "peak_positive_power_w", "human_effort_nm")
+
+
 def summarize(r: dict, seed: int, cfg: ProtocolConfig) -> dict:
+  """The paper-style summary of `run`'s trials (LSPI's counts where the personalizer reports them)."""
   conv = r["converged"].astype(bool)
   sel = conv if conv.any() else np.ones_like(conv)
-  effort_red = 1 - r["assisted"][:, 2] / r["zero_torque"][:, 2]
+  effort_red = 1 - r["assisted_human_effort_nm"] / r["zero_torque_human_effort_nm"]
   f = lambda v: float(v)
+  counts = [k for k in ("policy_updates", "rejected_policy_updates", "unstable_policy_updates",
+                        "policy_fallbacks") if k in r]
   trials = [{"converged": bool(conv[i]), "action_updates": int(r["action_updates"][i]),
-             "policy_updates": int(r["policy_updates"][i]),
-             "rejected_policy_updates": int(r["rejected_policy_updates"][i]),
-             "unstable_policy_updates": int(r["unstable_policy_updates"][i]),
-             "policy_fallbacks": int(r["policy_fallbacks"][i]),
+             **{k: int(r[k][i]) for k in counts},
              "assisted_time_s": f(r["assisted_time_s"][i]), "t_peak": f(r["t_peak"][i]),
              "t_offset": f(r["t_offset"][i]), "eta_final": f(r["eta_final"][i]),
              "initial_t_peak": f(r["initial_timing"][i, 0]), "initial_t_offset": f(r["initial_timing"][i, 1])}
@@ -71,15 +61,11 @@ def summarize(r: dict, seed: int, cfg: ProtocolConfig) -> dict:
       "success_rate": f(conv.mean()),
       "median_action_updates": med("action_updates"),
       "median_assisted_time_s": med("assisted_time_s"),
-      "zero_torque": {"eta": f(np.mean(r["zero_torque"][:, 0])),
-                      "peak_positive_power_w": f(np.mean(r["zero_torque"][:, 1])),
-                      "human_effort_nm": f(np.mean(r["zero_torque"][:, 2]))},
-      "assisted": {"eta": f(np.mean(r["assisted"][sel, 0])),
-                   "peak_positive_power_w": f(np.mean(r["assisted"][sel, 1])),
-                   "human_effort_nm": f(np.mean(r["assisted"][sel, 2])),
+      "zero_torque": {k: f(np.mean(r[f"zero_torque_{k}"])) for k in METRICS},
+      "assisted": {**{k: f(np.mean(r[f"assisted_{k}"][sel])) for k in METRICS},
                    "effort_reduction": f(np.mean(effort_red[sel])),
                    "over": "converged trials" if conv.any() else "all trials"},
-      "seed": seed, "config": {k: v for k, v in vars(cfg).items()},
+      "seed": seed, "config": cfg.as_dict(),
       "version": hipexo_jax.__version__, "git_commit": git_commit(),
   }
 
@@ -93,7 +79,7 @@ def table(summary: dict) -> str:
        f"{len(summary['trials'])} ({summary['success_rate']:.2f})"),
       ("action updates to stop", paper("action_updates"), rng([t["action_updates"] for t in conv], "d")
        + f" (median {summary['median_action_updates']})"),
-      ("policy updates", paper("policy_updates"), rng([t["policy_updates"] for t in conv], "d")),
+      ("policy updates", paper("policy_updates"), rng([t.get("policy_updates", 0) for t in conv], "d")),
       ("assisted time to stop (s)", paper("assisted_time_s"), rng([t["assisted_time_s"] for t in conv], ".0f")
        + (f" (median {summary['median_assisted_time_s']:.0f})" if conv else "")),
       ("final t_peak (%)", paper("t_peak"), rng([t["t_peak"] for t in conv], ".2f")),
@@ -112,22 +98,31 @@ def table(summary: dict) -> str:
   return "\n".join(lines)
 
 
-def plot_trials(r: dict, out_dir: pathlib.Path) -> list[pathlib.Path]:
+def stage_costs(r: dict, cfg: ProtocolConfig) -> np.ndarray:
+  """(trial, update) stage cost U = R_x x² + uᵀ R_u u (eq. 7) of the recorded x and applied u,
+  with the LSPI config's weights (the paper's cost; NaN where nothing was recorded)."""
+  pz = cfg.personalizer if isinstance(cfg.personalizer, lspi.LSPIConfig) else lspi.LSPIConfig()
+  x, u, r_u = r["rec_x"], r["rec_u"], np.asarray(pz.r_u)
+  return pz.r_x * x ** 2 + np.einsum("tui,ij,tuj->tu", u, r_u, u)
+
+
+def plot_trials(r: dict, out_dir: pathlib.Path, cfg: ProtocolConfig | None = None) -> list[pathlib.Path]:
   """Fig. 5-style PNG per trial: peak timing, offset timing, state and stage cost per update."""
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
+  r = {**r, "stage_cost": stage_costs(r, cfg or ProtocolConfig())}
   paths = []
   for i in range(r["converged"].shape[0]):
     n = int(min(r["action_updates"][i], r["rec_t_peak"].shape[1]))
     k = np.arange(1, n + 1)
     fig, ax = plt.subplots(4, 1, figsize=(6, 7), sharex=True)
     series = (("rec_t_peak", "peak timing (%)"), ("rec_t_offset", "offset timing (%)"),
-              ("rec_x", "state x"), ("rec_cost", "stage cost U"))
+              ("rec_x", "state x"), ("stage_cost", "stage cost U"))
     for a, (key, label) in zip(ax, series):
       a.plot(k, r[key][i, :n], lw=1.2)
       a.set_ylabel(label)
-      for j in r["rec_weights_at"][i]:
+      for j in r.get("weights_at", np.zeros((len(r["converged"]), 0), int))[i]:
         if 0 < j <= n:
           a.axvline(j, color="0.7", lw=0.8, ls="--")
     ax[2].axhspan(-0.07, 0.07, color="g", alpha=0.1)
@@ -142,9 +137,9 @@ def plot_trials(r: dict, out_dir: pathlib.Path) -> list[pathlib.Path]:
   return paths
 
 
-def write(summary: dict, r: dict, out_dir) -> list[pathlib.Path]:
+def write(summary: dict, r: dict, out_dir, cfg: ProtocolConfig | None = None) -> list[pathlib.Path]:
   """Writes summary.json (atomically) and the per-trial PNGs into out_dir."""
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
   from hipexo_jax import report
-  return [report.write_json(out_dir / "summary.json", summary)] + plot_trials(r, out_dir)
+  return [report.write_json(out_dir / "summary.json", summary)] + plot_trials(r, out_dir, cfg)

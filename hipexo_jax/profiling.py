@@ -110,7 +110,7 @@ def _full_stack(n_subjects: int, seconds: float):
   """The benchmark's bodies built, and its full-stack loop compiled for them: (built, compiled, args)."""
   bodies = bench.population(n_subjects)
   built = subjects_lib.build(bodies)
-  fn, args = bench._protocol_fn(bodies, built, bench.FULL_CFG, seconds)
+  fn, args = bench.protocol_fn(bodies, built, bench.FULL_CFG, seconds)
   return built, fn.lower(*args).compile(), args
 
 
@@ -118,7 +118,7 @@ def trace_profile(n_subjects: int = 1024, seconds: float = 0.3) -> dict:
   """Leaf-operation time of one call of the compiled full-stack benchmark loop, by source file
   and by source line: shares of the leaf time summed over the runtime's threads. The runtime's own
   scheduling between operations is not in it, so the shares need not add up to wall time."""
-  bench._check_subjects(n_subjects)
+  bench.check_subjects(n_subjects)
   if not 0 < seconds <= 2:
     raise ValueError(f"seconds={seconds!r} is not allowed: must be in (0, 2] (every operation is traced)")
   _, compiled, args = _full_stack(n_subjects, seconds)
@@ -148,9 +148,9 @@ def trace_profile(n_subjects: int = 1024, seconds: float = 0.3) -> dict:
 def kernel_counts(n_subjects: int = 1024) -> dict:
   """Work items per loop iteration of the compiled bare and full-stack benchmarks. With
   `sim.scan_unroll()` = u, a step loop's body holds u steps."""
-  bench._check_subjects(n_subjects)
+  bench.check_subjects(n_subjects)
   (m, in_axes, _), full, _ = _full_stack(n_subjects, 1.0)
-  bare_txt = jax.jit(bench._bare_fn(in_axes, 100)).lower(m).compile().as_text()
+  bare_txt = jax.jit(bench.bare_fn(in_axes, 100)).lower(m).compile().as_text()
   full_txt = full.as_text()
   as_rows = lambda loops: [{"body": b, "items": sum(o.values()), "ops": o} for b, o in loops]
   return {"device": str(jax.devices()[0].device_kind), "subjects": n_subjects, "scan_unroll": sim.scan_unroll(),

@@ -1,6 +1,6 @@
 """One subject wearing the exoskeleton, stepped by MJX at 1 kHz; written for one subject.
 
-`step(m, params, state, key) -> (state, outputs)` advances the human, the sensors, both sides'
+`step(m, params, state, inputs, key) -> (state, outputs)` advances the human, the sensors, both sides'
 controllers and the physics by one time step. `run_cycles` is a whole trial as one compiled loop
 (a `lax.while_loop` over fixed blocks of `lax.scan`), ending when the requested number of gait
 cycles has been recorded. Callers vmap both over subjects with the model's `in_axes`.
@@ -47,13 +47,30 @@ class ExoParams:
 
 @pytree
 class SimParams:
+  """The subject and the device: fixed for a trial."""
   human: human.HumanParams
   exo: ExoParams
   ctrl: controller.ControllerParams
+  dt: float = static(0.001)
+
+
+@pytree
+class SimInputs:
+  """What the experimenter (the protocol, or a fixed-mode evaluation) sets; their only owner is
+  the caller, who may change them between steps."""
   mode: jax.Array  # int, one of FREE, ZERO_TORQUE, ASSIST
   assist_sides: jax.Array  # (2,) bool, left, right
-  timing_pct: jax.Array  # (2,) t_peak, t_offset
-  dt: float = static(0.001)
+  timing_pct: jax.Array  # (2 sides, 2): each side's t_peak, t_offset, %
+  ramp_cycles: jax.Array  # detected cycles over which the assist ramps in
+
+
+def inputs(mode, timing_pct, assist_sides=(True, False), ramp_cycles=3.0) -> SimInputs:
+  """SimInputs of one subject from Python values (`mode` an index or one of `MODES`; `timing_pct`
+  one (t_peak, t_offset) for both sides, or one per side)."""
+  mode = MODES.index(mode) if isinstance(mode, str) else mode
+  return SimInputs(mode=jnp.asarray(mode, jnp.int32), assist_sides=jnp.asarray(assist_sides, bool),
+                   timing_pct=jnp.broadcast_to(jnp.asarray(timing_pct, jnp.float32), (2, 2)),
+                   ramp_cycles=jnp.asarray(ramp_cycles, jnp.float32))
 
 
 @pytree
@@ -91,41 +108,42 @@ def with_exo(m: mjx.Model, exo: ExoParams, coupled) -> mjx.Model:
 
 def _initial_qpos(state: human.HumanState):
   phis = jnp.mod(state.phi + jnp.array([0.0, 0.5]), 1.0)
-  q_ref, qd_ref = jax.vmap(lambda p: human._ref(p, state.amp, state.rate))(phis)  # (2 legs, 2)
+  q_ref, qd_ref = jax.vmap(lambda p: human.reference(p, state.amp, state.rate))(phis)  # (2 legs, 2)
   qpos = jnp.zeros(6).at[jnp.array(model.HIP)].set(q_ref[:, 0]).at[jnp.array(model.KNEE)].set(q_ref[:, 1])
   qvel = jnp.zeros(6).at[jnp.array(model.HIP)].set(qd_ref[:, 0]).at[jnp.array(model.KNEE)].set(qd_ref[:, 1])
   ex, hp = jnp.array(model.EXO), jnp.array(model.HIP)
   return qpos.at[ex].set(qpos[hp]), qvel.at[ex].set(qvel[hp])
 
 
-def init(m: mjx.Model, params: SimParams, key) -> SimState:
+def init(m: mjx.Model, params: SimParams, inputs: SimInputs, key) -> SimState:
   k_h, k_s = jax.random.split(key)
   hs = human.init(params.human, k_h)
   qpos, qvel = _initial_qpos(hs)
   d = model.blank_data(m).replace(qpos=qpos, qvel=qvel)
-  sens = sensors.read(with_exo(m, params.exo, params.mode != FREE), d, jnp.zeros(()),
+  sens = sensors.read(with_exo(m, params.exo, inputs.mode != FREE), d, jnp.zeros(()),
                       params.exo.angle_noise_rad, params.exo.torque_noise_nm,
-                      jax.random.normal(k_s, (4,)), worn=params.mode != FREE)
-  ctrl = jax.vmap(lambda a, t: controller.init(params.ctrl, a, t, 0.0, params.timing_pct))(
-      sens.angle_rad, sens.torque_nm)
+                      jax.random.normal(k_s, (4,)), worn=inputs.mode != FREE)
+  ctrl = jax.vmap(lambda a, t: controller.init(params.ctrl, a, t, 0.0))(sens.angle_rad, sens.torque_nm)
   z = jnp.zeros(2)
   return SimState(d=d, human=hs, ctrl=ctrl, effort_sq=z, effort_t=z, time_s=jnp.zeros(()))
 
 
-def step(m: mjx.Model, params: SimParams, state: SimState, key):
-  """One 1 kHz step of one subject. Returns (state, StepOutputs)."""
+def step(m: mjx.Model, params: SimParams, state: SimState, inputs: SimInputs, key):
+  """One 1 kHz step of one subject under the caller's `inputs`. Returns (state, StepOutputs)."""
   noise = jax.random.normal(key, (6,))  # 4 for the sensors, 2 for the next stride's draws
-  coupled = params.mode != FREE
+  coupled = inputs.mode != FREE
   m = with_exo(m, params.exo, coupled)
   d = state.d
 
   # Controller: sees only the sensors.
   sens = sensors.read(m, d, state.time_s, params.exo.angle_noise_rad, params.exo.torque_noise_nm,
                       noise[:4], worn=coupled)
-  assist_on = (params.mode == ASSIST) & params.assist_sides
+  assist_on = (inputs.mode == ASSIST) & inputs.assist_sides
   ctrl, tau_motor, cycle = jax.vmap(
-      lambda s, a, t, on: controller.step(params.ctrl, s, a, t, sens.time_s, on, params.dt))(
-          state.ctrl, sens.angle_rad, sens.torque_nm, assist_on)
+      lambda s, a, t, on, tp: controller.step(
+          params.ctrl, s, a, t, sens.time_s,
+          controller.Command(assist_on=on, timing_pct=tp, ramp_cycles=inputs.ramp_cycles),
+          params.dt))(state.ctrl, sens.angle_rad, sens.torque_nm, assist_on, inputs.timing_pct)
   tau_motor = jnp.where(coupled, tau_motor, 0.0)
 
   # Human: tracking torques and the stance load; exo joint friction.
@@ -170,8 +188,8 @@ class CycleTable:
   recorded: jax.Array  # (2,) int
 
 
-def run_cycles(m: mjx.Model, params: SimParams, key, n_cycles: int, warmup_cycles: int,
-               max_steps: int, true_power: bool = False) -> CycleTable:
+def run_cycles(m: mjx.Model, params: SimParams, inputs: SimInputs, key, n_cycles: int,
+               warmup_cycles: int, max_steps: int, true_power: bool = False) -> CycleTable:
   """Simulates one subject until `n_cycles` whole cycles past `warmup_cycles` are recorded on
   both sides, or `max_steps`. One compiled loop; `n_cycles`, `warmup_cycles`, `max_steps` static.
 
@@ -179,7 +197,7 @@ def run_cycles(m: mjx.Model, params: SimParams, key, n_cycles: int, warmup_cycle
   (`eta_true`, else NaN). It is off by default because it changes how XLA fuses the measured
   torque's arithmetic, and with it the last bits of the measured η."""
   key, k0 = jax.random.split(key)
-  state = init(m, params, k0)
+  state = init(m, params, inputs, k0)
   nan = jnp.full((2, n_cycles), jnp.nan)
   table = CycleTable(nan, nan, nan, nan, nan, nan, nan, jnp.zeros(2, jnp.int32))
   complete = jnp.zeros(2, jnp.int32)
@@ -211,7 +229,7 @@ def run_cycles(m: mjx.Model, params: SimParams, key, n_cycles: int, warmup_cycle
     key, sub = jax.random.split(key)
     def body(c, k):
       state, table, complete, true_w = c
-      state, out = step(m, params, state, k)
+      state, out = step(m, params, state, inputs, k)
       table, complete, true_w = record((table, complete, true_w), out)
       return (state, table, complete, true_w), None
     (state, table, complete, true_w), _ = jax.lax.scan(
@@ -226,11 +244,11 @@ def run_cycles(m: mjx.Model, params: SimParams, key, n_cycles: int, warmup_cycle
   return table
 
 
-def rollout(m: mjx.Model, params: SimParams, key, n_steps: int) -> StepOutputs:
+def rollout(m: mjx.Model, params: SimParams, inputs: SimInputs, key, n_steps: int) -> StepOutputs:
   """1 kHz outputs of one subject over `n_steps` (for plots and tests of a few subjects only)."""
   key, k0 = jax.random.split(key)
-  state = init(m, params, k0)
+  state = init(m, params, inputs, k0)
   def body(s, k):
-    return step(m, params, s, k)
+    return step(m, params, s, inputs, k)
   _, outs = jax.lax.scan(body, state, jax.random.split(key, n_steps))
   return outs

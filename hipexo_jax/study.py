@@ -21,13 +21,16 @@ import time
 import numpy as np
 
 import hipexo_jax
-from hipexo_jax import paper, population, trials
+from hipexo_jax import population, trials
 from hipexo_jax.protocol import ProtocolConfig
+from hipexo_jax.runtime import git_commit
 
-PER_SUBJECT = ("converged", "action_updates", "policy_updates", "rejected_policy_updates",
-               "unstable_policy_updates", "policy_fallbacks",
-               "assisted_time_s", "t_peak", "t_offset", "eta_final", "sim_time_s")
-PER_UPDATE = ("rec_time_s", "rec_eta", "rec_x", "rec_t_peak", "rec_t_offset", "rec_cost")
+# Kept per subject: these, the cycle metrics (`assisted_*`, `zero_torque_*`) and every scalar the
+# personalizer reports (e.g. LSPI's policy-update counts).
+PER_SUBJECT = ("converged", "action_updates", "assisted_time_s", "t_peak", "t_offset", "eta_final", "sim_time_s")
+PER_UPDATE = ("rec_time_s", "rec_eta", "rec_x", "rec_t_peak", "rec_t_offset")
+METRICS = tuple(f"{part}_{k}" for part in ("assisted", "zero_torque")
+                for k in ("eta", "peak_positive_power_w", "human_effort_nm"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +61,7 @@ class StudySpec:
   def manifest(self) -> dict:
     return {"preset": self.preset, "subjects": self.subjects, "seed": self.seed,
             "adaptation": self.adaptation, **{k: str(v) for k, v in self.event.items()},
-            "protocol": {k: v for k, v in dataclasses.asdict(self.protocol).items()},
+            "protocol": self.protocol.as_dict(),
             "chunk_size": self.chunk_size}
 
 
@@ -98,9 +101,9 @@ def run_chunk(spec: StudySpec, index: int) -> dict:
   subs = subs + [subs[-1]] * pad
   ids = np.concatenate([ids, np.full(pad, ids[-1])])
   r = trials.run(subs, spec.protocol, seed=spec.seed, subject_ids=ids)
-  out = {k: np.asarray(v)[:n] for k, v in r.items() if k in PER_SUBJECT + PER_UPDATE}
-  out["assisted"] = r["assisted"][:n]
-  out["zero_torque"] = r["zero_torque"][:n]
+  reported = set(r) - set(trials.flatten_fields())  # the personalizer's own diagnostics
+  keep = set(PER_SUBJECT + PER_UPDATE + METRICS) | {k for k in reported if np.ndim(r[k]) == 1}
+  out = {k: np.asarray(v)[:n] for k, v in r.items() if k in keep}
   out["subject_id"] = meta["subject_id"]
   out["male"] = meta["male"]
   for k in ("body_mass_kg", "height_m", "speed_mps", "stride_cv"):
@@ -149,9 +152,8 @@ def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
   for k, v in cat.items():
     if k.startswith("rec_"):
       data[k[4:]] = (("subject", "update"), v.astype(np.float32))
-    elif k in ("assisted", "zero_torque"):
-      for j, name in enumerate(("eta", "peak_positive_power_w", "human_effort_nm")):
-        data[f"{k}_{name}"] = (("subject",), v[:, j].astype(np.float32))
+    elif k in METRICS:
+      data[k] = (("subject",), v.astype(np.float32))
     elif k == "two_state":
       for j, name in enumerate(("a_fast", "b_fast", "a_slow", "b_slow")):
         data[f"adapt_{name}"] = (("subject",), v[:, j])
@@ -166,7 +168,7 @@ def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
                                 "update": np.arange(1, cat["rec_eta"].shape[1] + 1, dtype=np.int32)})
   ds.attrs.update({"title": "hipexo_jax population study", "preset": spec.preset, "seed": spec.seed,
                    "subjects": spec.subjects, "config": json.dumps(spec.manifest()),
-                   "version": hipexo_jax.__version__, "git_commit": paper.git_commit(),
+                   "version": hipexo_jax.__version__, "git_commit": git_commit(),
                    "units": "time s; timings % of gait cycle; power W; effort N·m (RMS hip extensor torque)"})
   path = out / "study.nc"
   _atomic_write_bytes(path, lambda p: ds.to_netcdf(p, engine="scipy"))
@@ -192,6 +194,6 @@ def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = T
   data["subjects"] = (("setting",), np.array([r["subjects"] for r in rows], np.int32))
   sweep = xr.Dataset(data, coords={"setting": np.array(names)})
   sweep.attrs.update({"title": "hipexo_jax sweep", "settings": json.dumps({n: s.manifest() for n, s in settings}),
-                      "version": hipexo_jax.__version__, "git_commit": paper.git_commit()})
+                      "version": hipexo_jax.__version__, "git_commit": git_commit()})
   _atomic_write_bytes(out / "sweep.nc", lambda p: sweep.to_netcdf(p, engine="scipy"))
   return sweep, studies

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hipexo_jax import gait, human, model
+from hipexo_jax.validation import check_range
 
 # Allowed ranges (adults; see README). Checked before anything is built or compiled.
 RANGES = {
@@ -32,15 +33,6 @@ EFFORT_FG_DEFAULT = (0.98, 0.10)
 # N·m/rad/kg over speeds); damping gives a damping ratio ~0.7 for the 80 kg leg.
 KP_PER_KG = (3.0, 1.5)
 KD_PER_KG = (0.3, 0.08)
-
-
-def check_range(name: str, value, lo: float, hi: float, lo_open: bool = False):
-  """Raises ValueError naming the field and its allowed range, for a non-finite or out-of-range value."""
-  v = float(value)
-  bad = not math.isfinite(v) or v > hi or (v <= lo if lo_open else v < lo)
-  if bad:
-    left = "(" if lo_open else "["
-    raise ValueError(f"{name}={value!r} is not allowed: must be a finite number in {left}{lo}, {hi}]")
 
 
 @dataclasses.dataclass(frozen=True)

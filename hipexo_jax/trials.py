@@ -1,21 +1,23 @@
 """Batched protocol runs: many subjects (or many trials of one) through `protocol.run` at once."""
 
+import dataclasses
 import functools
 import math
 from typing import Sequence
 
 import jax
 
-from hipexo_jax import evaluate, model, protocol, sharding
+from hipexo_jax import batch as batch_lib, metrics, protocol, sharding
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.subjects import Subject
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "axes", "max_time_s"))
-def _run(m, sim_params, proto_params, keys, *, cfg, axes, max_time_s):
-  in_axes = model.unflatten_axes(m, axes)
-  return jax.vmap(lambda m_, sp, pp, k: protocol.run(cfg, m_, sp, pp, k, max_time_s),
-                  in_axes=(in_axes, 0, 0, 0))(m, sim_params, proto_params, jax.random.wrap_key_data(keys))
+@functools.partial(jax.jit, static_argnames=("cfg", "max_time_s"))
+def run_batch(b: batch_lib.SubjectBatch, *, cfg: ProtocolConfig, max_time_s: float) -> protocol.TrialResult:
+  """`protocol.run` vmapped over a `SubjectBatch` that carries protocol parameters; `cfg` must be
+  a config's `static()` part (its traced fields come from the batch)."""
+  return jax.vmap(lambda b: protocol.run(cfg, b.model, b.sim, b.protocol, b.key(), max_time_s),
+                  in_axes=(b.in_axes(),))(b)
 
 
 def max_time_s(cfg: ProtocolConfig, subjects: Sequence[Subject], protocol_params=None) -> float:
@@ -30,16 +32,35 @@ def max_time_s(cfg: ProtocolConfig, subjects: Sequence[Subject], protocol_params
 
 
 def prepare(subjects, cfg: ProtocolConfig, seed: int = 0, exo=None, ctrl=None,
-            protocol_params=None, built=None, subject_ids=None):
-  """(args, axes) for `_run`: args = (model, SimParams, ProtocolParams, key data), batched,
-  padded and placed like `evaluate.prepare`; axes is the static in_axes tuple."""
-  m, in_axes, sim_params, keys = evaluate.prepare(subjects, "zero-torque", (25.0, 35.0), seed, exo,
-                                                  ctrl, cfg.assist_sides, built, subject_ids)
+            protocol_params=None, built=None, subject_ids=None) -> batch_lib.SubjectBatch:
+  """The `SubjectBatch` for `run_batch`: per subject `protocol_params` (default: `cfg.traced()`
+  for all)."""
   pp = list(protocol_params or [cfg.traced()] * len(subjects))
-  pp = evaluate._stack(pp + [pp[-1]] * (keys.shape[0] - len(pp)))
-  if jax.device_count() > 1:
-    pp = sharding.place(pp)
-  return (m, sim_params, pp, keys), model.flatten_axes(in_axes)
+  return batch_lib.build(subjects, seed, exo, ctrl, subject_ids, protocol=pp, built=built)
+
+
+_NESTED = ("records", "assisted", "zero_torque", "personalizer")
+
+
+def flatten_fields() -> tuple:
+  """The names `flatten` gives the protocol's own outputs (the personalizer's come on top)."""
+  names = [f"rec_{f.name}" for f in dataclasses.fields(protocol.Records)]
+  names += [f"{part}_{f.name}" for part in ("assisted", "zero_torque") for f in dataclasses.fields(metrics.CycleMetrics)]
+  return tuple(names + [f.name for f in dataclasses.fields(protocol.TrialResult) if f.name not in _NESTED])
+
+
+def flatten(out: protocol.TrialResult, n: int) -> dict:
+  """A TrialResult as flat NumPy arrays of the first `n` lanes: records as `rec_<field>`, the
+  cycle metrics as `assisted_<field>` / `zero_torque_<field>`, the personalizer's own by name."""
+  flat = {f"rec_{k}": v for k, v in vars(out.records).items()}
+  for part in ("assisted", "zero_torque"):
+    flat.update({f"{part}_{k}": v for k, v in vars(getattr(out, part)).items()})
+  flat.update({k: v for k, v in vars(out).items() if k not in _NESTED})
+  clash = set(flat) & set(out.personalizer)
+  if clash:
+    raise ValueError(f"personalizer report: names {sorted(clash)} are the protocol's own")
+  flat.update(out.personalizer)
+  return {k: sharding.to_host(v)[:n] for k, v in flat.items()}
 
 
 def run(subjects: Sequence[Subject], cfg: ProtocolConfig | None = None, seed: int = 0,
@@ -48,12 +69,10 @@ def run(subjects: Sequence[Subject], cfg: ProtocolConfig | None = None, seed: in
   """Runs the protocol for every subject; subject i uses stream fold_in(key(seed), subject_ids[i])
   (default ids 0..N-1).
 
-  Returns NumPy arrays with a leading subject axis (records are (subject, action update)).
+  Returns NumPy arrays with a leading subject axis (`flatten`; records are (subject, action
+  update)).
   """
   cfg = cfg or ProtocolConfig()
-  args, axes = prepare(subjects, cfg, seed, exo, ctrl, protocol_params, built, subject_ids)
-  out = _run(*args, cfg=cfg.static(), axes=axes, max_time_s=max_time_s(cfg, subjects, protocol_params))
-  n = len(subjects)
-  flat = {f"rec_{k}": v for k, v in vars(out.records).items()}
-  flat.update({k: v for k, v in vars(out).items() if k != "records"})
-  return {k: sharding.to_host(v)[:n] for k, v in flat.items()}
+  b = prepare(subjects, cfg, seed, exo, ctrl, protocol_params, built, subject_ids)
+  out = run_batch(b, cfg=cfg.static(), max_time_s=max_time_s(cfg, subjects, protocol_params))
+  return flatten(out, len(subjects))

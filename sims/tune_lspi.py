@@ -40,13 +40,12 @@ def evaluate_grid(trials=400, seed=0, grid=GRID):
   n_windows = int(900 / WINDOW_S)
   rows = []
   for samples, iters in itertools.product(grid["samples"], grid["lstd_iterations"]):
-    cfg = protocol.ProtocolConfig(samples=samples, lstd_iterations=iters)
+    cfg = protocol.ProtocolConfig().replace(samples=samples, lstd_iterations=iters)
     trial = jax.jit(jax.vmap(jax.vmap(make_trial(cfg, n_windows), in_axes=(None, 0)), in_axes=(0, None)))
     combos = [(samples, iters) + c for c in itertools.product(
         grid["gamma"], grid["r_u"], grid["explore"], grid["gain_range"])]
-    ps = [protocol.ProtocolConfig(samples=samples, gamma=gm, r_u=((r, 0.0), (0.0, r)),
-                                  explore_std_pct=(e, e), init_gain_low=(-g, -g),
-                                  init_gain_high=(g, g)).traced() for _, _, gm, r, e, g in combos]
+    ps = [cfg.replace(gamma=gm, r_u=((r, 0.0), (0.0, r)), explore_std_pct=(e, e), init_gain_low=(-g, -g),
+                      init_gain_high=(g, g)).traced() for _, _, gm, r, e, g in combos]
     pp = jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *ps)
     keys = jax.random.split(jax.random.key(seed), trials)
     conv, n = (np.asarray(v) for v in trial(pp, keys))

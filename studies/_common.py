@@ -26,7 +26,8 @@ def base_spec(args) -> study.StudySpec:
 
 
 def vary(spec: study.StudySpec, **protocol_fields) -> study.StudySpec:
-  return dataclasses.replace(spec, protocol=dataclasses.replace(spec.protocol, **protocol_fields))
+  """`spec` with protocol fields (or fields of its personalizer's config, by name) changed."""
+  return dataclasses.replace(spec, protocol=spec.protocol.replace(**protocol_fields))
 
 
 def write_json(path, obj):
@@ -37,8 +38,8 @@ def write_json(path, obj):
 def run(main) -> int:
   """Runs a study's main with the CLI's compilation cache; bad input is one line, exit 2."""
   import sys
-  from hipexo_jax import cli
-  cli.enable_compilation_cache()
+  from hipexo_jax import runtime
+  runtime.enable_compilation_cache()
   try:
     return main()
   except ValueError as e:

@@ -102,7 +102,7 @@ def test_cmaes_minimizes_a_quadratic_without_noise():
   def gen(s, k):
     fit = jnp.sum((s.cand - target) ** 2, -1)
     s = cmaes.update(s.replace(fit=fit))
-    return s.replace(cand=cmaes._sample(bounds, 0.0, s.mean, s.sigma, s.cov, k)), None
+    return s.replace(cand=cmaes.sample(bounds, 0.0, s.mean, s.sigma, s.cov, k)), None
   s, _ = jax.lax.scan(gen, s, jax.random.split(jax.random.key(1), 60))
   np.testing.assert_allclose(s.mean, target, atol=1e-3)
   assert float(s.sigma) < 0.01
@@ -126,7 +126,7 @@ def test_only_if_under_vmap():
   def f(x):
     jax.debug.callback(lambda: calls.append(1))
     return x * 2.0 + 1.0
-  g = jax.jit(jax.vmap(lambda do, x: protocol._only_if(do, lambda: f(x), x)))
+  g = jax.jit(jax.vmap(lambda do, x: personalizer.only_if(do, lambda: f(x), x)))
   x = jnp.arange(4.0)
   np.testing.assert_array_equal(g(jnp.array([True, False, True, False]), x), [1.0, 1.0, 5.0, 3.0])
   jax.effects_barrier()

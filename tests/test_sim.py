@@ -42,10 +42,10 @@ def test_stride_follows_body_and_speed(bodies, batch_result):
 
 
 def test_new_values_do_not_recompile(bodies, built, batch_result):
-  before = evaluate._run._cache_size()
+  before = evaluate.run_batch._cache_size()
   other = run(bodies, timing=(20.0, 45.0), seed=3, built=built,
               ctrl=dict(virtual_inertia_kgm2=0.3))
-  assert evaluate._run._cache_size() == before
+  assert evaluate.run_batch._cache_size() == before
   assert not np.allclose(other["eta"], batch_result["eta"])
 
 

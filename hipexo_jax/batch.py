@@ -1,0 +1,115 @@
+"""One named batch of subjects: every per-subject parameter a batched trial needs, built once.
+
+`build(subjects, ...)` is the only place where per-subject parameters are assembled: the stacked
+MJX models and their vmap axes, the human's, the exo's and the controller's parameters, each
+subject's PRNG stream and (for the protocol) its traced protocol parameters. `evaluate`,
+`trials`, `bench` and `profiling` all use it, and vmap one-subject functions over it once, at the
+outside, with `SubjectBatch.in_axes()`.
+
+With several devices the batch is padded (repeating the last subject) to a multiple of the device
+count and placed with the subject axis sharded (`sharding.py`); callers keep the first
+`len(subjects)` results.
+"""
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from hipexo_jax import defaults, model, sharding, sim, subjects as subjects_lib
+from hipexo_jax._pytree import pytree, static
+
+
+@pytree
+class SubjectBatch:
+  """Per-subject fields with a leading subject axis (the model's shared fields have none)."""
+  model: mjx.Model  # stacked subject models; which fields vary is in `axes`
+  sim: sim.SimParams  # human, exo and controller parameters
+  keys: jax.Array  # (N, 2) raw PRNG key data, stream fold_in(key(seed), subject_id)
+  protocol: object = ()  # traced protocol parameters (`protocol.ProtocolParams`), or ()
+  axes: tuple = static(())  # the model's vmap in_axes, flattened (`model.flatten_axes`)
+
+  @property
+  def size(self) -> int:
+    """Lanes in the batch (real subjects plus device padding)."""
+    return int(self.keys.shape[0])
+
+  def in_axes(self) -> "SubjectBatch":
+    """The vmap `in_axes` of this batch: the model's axes, 0 for everything else."""
+    return SubjectBatch(model=model.unflatten_axes(self.model, self.axes), sim=0, keys=0,
+                        protocol=0, axes=self.axes)
+
+  def key(self):
+    """The PRNG key of one subject (inside a function vmapped over the batch)."""
+    return jax.random.wrap_key_data(self.keys)
+
+
+def stack(trees):
+  """Stacks per-subject pytrees of NumPy leaves into one batch of device arrays."""
+  return jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *trees)
+
+
+def subject_keys(seed: int, subject_ids) -> np.ndarray:
+  """Raw key data (N, 2) of one PRNG stream per subject, fold_in(key(seed), subject_id):
+  independent of batching. Wrap with `jax.random.wrap_key_data`."""
+  base = jax.random.key(seed)
+  keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(subject_ids, jnp.uint32))
+  return np.asarray(jax.random.key_data(keys))
+
+
+def pad(values: list, n_pad: int) -> list:
+  """`values` padded to `n_pad` entries by repeating the last one."""
+  return list(values) + [values[-1]] * (n_pad - len(values))
+
+
+def build(subjects: Sequence[subjects_lib.Subject], seed: int = 0, exo=None, ctrl=None,
+          subject_ids=None, protocol: Sequence | None = None, built=None) -> SubjectBatch:
+  """The batch of `subjects`, padded to the device count and placed on the devices.
+
+  `exo`, `ctrl`: override dicts of `defaults.exo_params` / `defaults.controller_params`, one for
+  all or a list with one per subject. `subject_ids` (default 0..N-1) name the PRNG streams.
+  `protocol`: one traced protocol parameter set per subject (a list), or None. `built`: the
+  result of `subjects.build(subjects)` if the caller already has it.
+  """
+  n = len(subjects)
+  if n < 1:
+    raise ValueError("subjects: need at least 1 subject")
+  ids = np.arange(n) if subject_ids is None else np.asarray(subject_ids)
+  if ids.shape != (n,):
+    raise ValueError(f"subject_ids: need one id per subject ({n}), got shape {ids.shape}")
+  exo = [exo or {}] * n if exo is None or isinstance(exo, dict) else list(exo)
+  ctrl = [ctrl or {}] * n if ctrl is None or isinstance(ctrl, dict) else list(ctrl)
+  for name, v in (("exo", exo), ("ctrl", ctrl), ("protocol", protocol)):
+    if v is not None and len(v) != n:
+      raise ValueError(f"{name}: need one entry per subject ({n}), got {len(v)}")
+  n_pad = sharding.padded_size(n)
+  subjects = list(subjects)
+  if n_pad != n:
+    subjects, exo, ctrl = pad(subjects, n_pad), pad(exo, n_pad), pad(ctrl, n_pad)
+    protocol = pad(protocol, n_pad) if protocol is not None else None
+    ids = np.concatenate([ids, ids.max() + 1 + np.arange(n_pad - n)])
+    built = None  # the caller's models lack the padding subjects
+  m, in_axes, hp = built if built is not None else subjects_lib.build(subjects)
+  params = sim.SimParams(
+      human=hp, exo=stack([defaults.exo_params(**e) for e in exo]),
+      ctrl=stack([defaults.controller_params(s.body_mass_kg, **c) for s, c in zip(subjects, ctrl)]))
+  keys = subject_keys(seed, ids)
+  pp = stack(protocol) if protocol is not None else ()
+  if jax.device_count() > 1:
+    m, params, keys = sharding.place(m, in_axes), sharding.place(params), sharding.place(keys)
+    pp = sharding.place(pp)
+  return SubjectBatch(model=m, sim=params, keys=jnp.asarray(keys), protocol=pp,
+                      axes=model.flatten_axes(in_axes))
+
+
+def inputs(modes: Sequence[str], timing_pct, assist_sides, ramp_cycles: float) -> sim.SimInputs:
+  """Batched `sim.SimInputs` (one mode and timing per lane), placed like the batch."""
+  n = len(modes)
+  timing = np.broadcast_to(np.asarray(timing_pct, np.float32), (n, 2))
+  u = sim.SimInputs(
+      mode=jnp.asarray([sim.MODES.index(md) for md in modes], jnp.int32),
+      assist_sides=jnp.broadcast_to(jnp.asarray(assist_sides, bool), (n, 2)),
+      timing_pct=jnp.asarray(np.repeat(timing[:, None], 2, 1)), ramp_cycles=jnp.full((n,), ramp_cycles, jnp.float32))
+  return sharding.place(u) if jax.device_count() > 1 else u

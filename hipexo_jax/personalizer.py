@@ -1,0 +1,88 @@
+"""The personalizer interface: what every timing-personalization method is to the protocol.
+
+In the style of optax's `GradientTransformation`, a `Personalizer` is a named pair of pure
+functions, written for one subject and chosen once, outside any loop:
+
+    init(params, problem, timing0, key) -> (state, first timing)
+    tell_ask(params, problem, state, window, key) -> (state, next timing)
+
+plus `report(state) -> {name: array}`, the method's own per-subject diagnostics (e.g. LSPI's
+policy-update counts) for the study's dataset. `params` are the method's traced parameters
+(sweepable as lanes of one compiled loop); everything static is closed over when the method's
+config builds its `Personalizer` (`config.make()`). `problem` is the timing box every method
+must stay in; `window` is what every method sees at the end of a measurement window: the same
+η̄ at the timing just walked. The protocol (`protocol.py`) owns the stopping rule, the records
+and the timing, and knows no method by name.
+
+A method that is expensive per window runs its update under `only_if(window.do, ...)`, so that a
+batch in which no subject closed a window skips it.
+"""
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from hipexo_jax._pytree import pytree
+
+
+@pytree
+class Problem:
+  """The timing box, per subject (traced)."""
+  bounds: jax.Array  # (2, 2): [[t_peak lo, hi], [t_offset lo, hi]], % of the cycle
+  min_gap_pct: jax.Array  # t_offset − t_peak >= this, %
+
+
+@pytree
+class Window:
+  """What every personalizer sees when a measurement window closes (eq. 3 for x)."""
+  do: jax.Array  # bool: a window closed (every update must be masked by it)
+  eta_bar: jax.Array  # mean η of the window's cycles (eq. 4)
+  x: jax.Array  # α(η̄ − η_t), the paper's state (eq. 3)
+  cost: jax.Array  # ((η̄ − η_t) / tol)²: 1 at the edge of the stopping tolerance
+  in_tol: jax.Array  # bool: |η̄ − η_t| <= tol
+  timing: jax.Array  # (2,) the timing walked in this window, %
+
+
+class Personalizer(NamedTuple):
+  name: str
+  init: Callable  # (params, problem, timing0, key) -> (state, timing)
+  tell_ask: Callable  # (params, problem, state, window, key) -> (state, timing)
+  report: Callable  # (state) -> {name: per-subject array}
+
+
+def random_timing(problem: Problem, key):
+  """Uniform initial timings inside the bounds with t_offset − t_peak >= min_gap."""
+  bounds, min_gap = problem.bounds, problem.min_gap_pct
+  k1, k2 = jax.random.split(key)
+  peak = jax.random.uniform(k1, minval=bounds[0, 0], maxval=jnp.minimum(bounds[0, 1], bounds[1, 1] - min_gap))
+  lo = jnp.maximum(bounds[1, 0], peak + min_gap)
+  return jnp.stack([peak, jax.random.uniform(k2, minval=lo, maxval=bounds[1, 1])])
+
+
+def apply_action(problem: Problem, timing, u, out_of_bounds: str):
+  """(new timing, applied u) of an increment u: a proposal that leaves the box keeps the old
+  timing (`out_of_bounds="keep"`, the paper's Trial 3) or is clipped into it ("clip")."""
+  lo, hi = problem.bounds[:, 0], problem.bounds[:, 1]
+  prop = timing + u
+  inside = jnp.all((prop >= lo) & (prop <= hi)) & (prop[1] - prop[0] >= problem.min_gap_pct)
+  if out_of_bounds == "keep":
+    new = jnp.where(inside, prop, timing)
+  else:
+    peak = jnp.clip(prop[0], lo[0], jnp.minimum(hi[0], hi[1] - problem.min_gap_pct))
+    off = jnp.clip(prop[1], jnp.maximum(lo[1], peak + problem.min_gap_pct), hi[1])
+    new = jnp.stack([peak, off])
+  return new, new - timing
+
+
+def only_if(do, f, otherwise):
+  """f() where `do`, else `otherwise`, computing f only when some subject of the batch needs it.
+
+  A `lax.cond` under vmap computes both branches for every subject; a while loop of at most one
+  iteration runs, under vmap, while any subject's predicate holds, so a batch in which no
+  window closes skips f. Bayesian optimization's GP (a 48-point factorization and 489 posterior
+  points) would otherwise run every 50-step block for every subject, ~100 times per window.
+  """
+  def body(c):
+    return jnp.zeros((), bool), f()
+  return jax.lax.while_loop(lambda c: c[0], body, (jnp.asarray(do, bool), otherwise))[1]

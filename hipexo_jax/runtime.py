@@ -1,0 +1,38 @@
+"""The environment a run records and uses: its provenance (git commit) and JAX's persistent
+compilation cache."""
+
+import os
+import pathlib
+import subprocess
+
+
+def git_commit() -> str:
+  """HEAD of the package's checkout, with "+dirty" when tracked files differ from it."""
+  here = pathlib.Path(__file__).parent
+  try:
+    git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=here, timeout=10).stdout
+    head = git("rev-parse", "HEAD").strip()
+    if not head:
+      return "unknown"
+    return head + ("+dirty" if git("status", "--porcelain", "--untracked-files=no").strip() else "")
+  except (OSError, subprocess.SubprocessError):
+    return "unknown"
+
+
+def cache_dir() -> str | None:
+  """JAX's persistent compilation cache: $HIPEXO_CACHE_DIR if set ('' disables it), else
+  $XDG_CACHE_HOME/hipexo_jax/jax, else ~/.cache/hipexo_jax/jax."""
+  if "HIPEXO_CACHE_DIR" in os.environ:
+    return os.environ["HIPEXO_CACHE_DIR"] or None
+  base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+  return os.path.join(base, "hipexo_jax", "jax")
+
+
+def enable_compilation_cache(path: str | None = None):
+  """Turns JAX's persistent compilation cache on in `path` (default `cache_dir()`; None: off)."""
+  path = path or cache_dir()
+  if path:
+    import jax
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
