@@ -19,7 +19,7 @@ import numpy as np
 from mujoco import mjx
 
 from hipexo_jax import defaults, model, sharding, sim, subjects as subjects_lib
-from hipexo_jax._pytree import pytree, static
+from hipexo_jax.pytrees import pytree, static
 
 
 @pytree

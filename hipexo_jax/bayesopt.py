@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.stats import norm
 
-from hipexo_jax._pytree import pytree
+from hipexo_jax.pytrees import pytree
 from hipexo_jax.personalizer import Personalizer, Problem, Window, only_if
 from hipexo_jax.validation import Integer, Range, check_fields, field
 

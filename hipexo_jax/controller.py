@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from hipexo_jax import detection, metrics, profile
-from hipexo_jax._pytree import pytree
+from hipexo_jax.pytrees import pytree
 
 
 @pytree
@@ -105,7 +105,7 @@ def step(params: ControllerParams, state: ControllerState, angle, torque, time_s
   assist_cycles = jnp.where(assist_on, state.assist_cycles + event.astype(jnp.int32), 0)
 
   # Assist profile on the estimated phase, ramped in.
-  ramp = jnp.clip(assist_cycles / jnp.maximum(command.ramp_cycles, 1.0), 0.0, 1.0)
+  ramp = jnp.clip(assist_cycles.astype(jnp.float32) / jnp.maximum(command.ramp_cycles, 1.0), 0.0, 1.0)
   tau_assist = profile.assist_torque(detection.phase_pct(det, time_s), command.timing_pct[0],
                                      command.timing_pct[1], params.peak_nm)
   tau_des = -jnp.where(assist_on, ramp * tau_assist, 0.0)

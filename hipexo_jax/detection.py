@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hipexo_jax._pytree import pytree
+from hipexo_jax.pytrees import pytree
 
 HISTORY = 3
 
@@ -95,7 +95,7 @@ def stride_estimate(state: DetectorState) -> jax.Array:
   """Mean of the cycle durations seen so far (at most HISTORY), s."""
   seen = _seen(state)
   mask = jnp.arange(HISTORY) < seen
-  mean_seen = jnp.sum(jnp.where(mask, state.durations, 0.0)) / jnp.maximum(seen, 1)
+  mean_seen = jnp.sum(jnp.where(mask, state.durations, 0.0)) / jnp.maximum(seen, 1).astype(jnp.float32)
   return jnp.where(seen > 0, mean_seen, state.durations[0])
 
 

@@ -46,7 +46,7 @@ def fourier_fit(samples: np.ndarray, harmonics: int = HARMONICS) -> np.ndarray:
 def fourier(coef, phi):
   """Value, d/dphi and d²/dphi² of a Fourier series [a0, a1..aH, b1..bH] at phase phi (cycles)."""
   h = (coef.shape[-1] - 1) // 2
-  w = 2 * jnp.pi * jnp.arange(1, h + 1)
+  w = 2 * jnp.pi * jnp.arange(1, h + 1, dtype=jnp.float32)
   a, b = coef[..., 1:h + 1], coef[..., h + 1:]
   c, s = jnp.cos(w * phi), jnp.sin(w * phi)
   val = coef[..., 0] + jnp.sum(a * c + b * s, -1)
@@ -70,7 +70,7 @@ def harmonics(phi, n: int):
 def fourier_from(coef, c, s):
   """Like `fourier`, from precomputed `harmonics` (c, s) with at least H entries."""
   h = (coef.shape[-1] - 1) // 2
-  w = 2 * jnp.pi * jnp.arange(1, h + 1)
+  w = 2 * jnp.pi * jnp.arange(1, h + 1, dtype=jnp.float32)
   a, b = coef[..., 1:h + 1], coef[..., h + 1:]
   c, s = c[..., :h], s[..., :h]
   val = coef[..., 0] + jnp.sum(a * c + b * s, -1)

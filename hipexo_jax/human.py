@@ -49,7 +49,7 @@ import mujoco
 import numpy as np
 
 from hipexo_jax import gait, model
-from hipexo_jax._pytree import pytree
+from hipexo_jax.pytrees import pytree
 
 ID_SAMPLES = 100
 FF_HARMONICS = 8

@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hipexo_jax._pytree import pytree
+from hipexo_jax.pytrees import pytree
 from hipexo_jax.personalizer import Personalizer, Problem, Window, apply_action
 from hipexo_jax.validation import Flag, Integer, Numbers, OneOf, Range, SPDMatrix, check_fields, field
 

@@ -15,7 +15,7 @@ produces.
 import jax
 import jax.numpy as jnp
 
-from hipexo_jax._pytree import pytree
+from hipexo_jax.pytrees import pytree
 
 EPS_J = 1e-9
 

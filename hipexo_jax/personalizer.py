@@ -23,7 +23,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from hipexo_jax._pytree import pytree
+from hipexo_jax.pytrees import pytree
 
 
 @pytree

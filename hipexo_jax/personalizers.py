@@ -69,4 +69,5 @@ def config(method: str, **fields):
 
 def as_dict(cfg) -> dict:
   """{"method": name, **fields}: the config as a plain table (TOML, manifests)."""
-  return {"method": cfg.name, **dataclasses.asdict(cfg)}
+  fields = dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else {}
+  return {"method": cfg.name, **fields}

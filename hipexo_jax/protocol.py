@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hipexo_jax import lspi, metrics, personalizers, profile, sim
-from hipexo_jax._pytree import pytree
+from hipexo_jax.pytrees import pytree
 from hipexo_jax.personalizer import Problem, Window, random_timing
 from hipexo_jax.validation import Bounds, Integer, Range, check_fields, field
 
@@ -42,9 +42,12 @@ def _sides(name, value):
 
 
 def _method(name, value):
-  if not isinstance(value, tuple(personalizers.METHODS.values())):
+  """A personalizer config: any object with `name`, `TRACED`, `traced()` and `make()`
+  (`personalizers.py`; the package's methods are `personalizers.NAMES`)."""
+  if not all(hasattr(value, a) for a in ("name", "TRACED", "traced", "make")):
     raise ValueError(f"{name}={value!r} is not allowed: must be a personalizer config "
-                     f"({', '.join(personalizers.NAMES)}; `personalizers.config(name, ...)`)")
+                     f"(one of {', '.join(personalizers.NAMES)}, or an object with name, TRACED, "
+                     "traced() and make())")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,7 +95,13 @@ class ProtocolConfig:
     if isinstance(changes.get("personalizer"), str):
       changes["personalizer"] = personalizers.config(changes["personalizer"])
     if pz:
-      changes["personalizer"] = dataclasses.replace(changes.get("personalizer", self.personalizer), **pz)
+      target = changes.get("personalizer", self.personalizer)
+      own = {f.name for f in dataclasses.fields(target)} if dataclasses.is_dataclass(target) else set()
+      for k in pz:
+        if k not in own:
+          raise ValueError(f"{k} is not allowed: not a field of the protocol or of the "
+                           f"{target.name!r} personalizer")
+      changes["personalizer"] = dataclasses.replace(target, **pz)
     return dataclasses.replace(self, **changes)
 
   def static(self) -> "ProtocolConfig":
@@ -100,8 +109,9 @@ class ProtocolConfig:
     carried by `traced()`) at their defaults: the compile key, so sweeps over traced fields share
     one compiled loop."""
     base, pz = ProtocolConfig(), self.personalizer
-    pz_base = type(pz)()
-    pz = dataclasses.replace(pz, **{k: getattr(pz_base, k) for k in pz.TRACED})
+    if pz.TRACED:
+      pz_base = type(pz)()
+      pz = dataclasses.replace(pz, **{k: getattr(pz_base, k) for k in pz.TRACED})
     return dataclasses.replace(self, personalizer=pz, **{k: getattr(base, k) for k in TRACED_FIELDS})
 
   def traced(self) -> "ProtocolParams":

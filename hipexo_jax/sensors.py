@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from hipexo_jax import model
-from hipexo_jax._pytree import pytree
+from hipexo_jax.pytrees import pytree
 
 ENCODER_RAD_PER_COUNT = 2 * jnp.pi / (163840 * 100)
 

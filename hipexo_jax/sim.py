@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from hipexo_jax import controller, human, metrics, model, sensors
-from hipexo_jax._pytree import pytree, static
+from hipexo_jax.pytrees import pytree, static
 
 MODES = ("free", "zero-torque", "assist")
 FREE, ZERO_TORQUE, ASSIST = range(3)

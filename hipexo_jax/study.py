@@ -24,6 +24,7 @@ import hipexo_jax
 from hipexo_jax import population, trials
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.runtime import git_commit
+from hipexo_jax.validation import Integer, OneOf, check_fields, field
 
 # Kept per subject: these, the cycle metrics (`assisted_*`, `zero_torque_*`) and every scalar the
 # personalizer reports (e.g. LSPI's policy-update counts).
@@ -35,24 +36,20 @@ METRICS = tuple(f"{part}_{k}" for part in ("assisted", "zero_torque")
 
 @dataclasses.dataclass(frozen=True)
 class StudySpec:
-  preset: str = "adults"
-  subjects: int = 48
-  seed: int = 0
-  chunk_size: int = 24
-  adaptation: str = "mixed"  # "mixed" (sampled per subject) or one of human.ADAPTATION_MODELS
+  """A population and the protocol to run on it (each field with its allowed values)."""
+  preset: str = field("adults", OneOf(population.PRESETS))
+  subjects: int = field(48, Integer(1))
+  seed: int = field(0, Integer(0))
+  chunk_size: int = field(24, Integer(1))  # subjects per compiled chunk (each written atomically)
+  adaptation: str = field("mixed", OneOf(population.ADAPTATION))  # "mixed": sampled per subject
   event_time_s: float = math.inf  # a treadmill-speed / load change for everyone (inf: none)
   event_speed_factor: float = 1.0
   event_load_kg: float = 0.0
   protocol: ProtocolConfig = ProtocolConfig()
 
   def __post_init__(self):
-    population.check(self.preset, self.adaptation, self.event)
-    for name in ("subjects", "chunk_size"):
-      v = getattr(self, name)
-      if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-        raise ValueError(f"{name}={v!r} is not allowed: must be an integer >= 1")
-    if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-      raise ValueError(f"seed={self.seed!r} is not allowed: must be an integer >= 0")
+    check_fields(self)
+    population.check(self.preset, self.adaptation, self.event)  # the event's fields, as a Subject's
 
   @property
   def event(self) -> dict:
@@ -173,6 +170,16 @@ def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
   path = out / "study.nc"
   _atomic_write_bytes(path, lambda p: ds.to_netcdf(p, engine="scipy"))
   return path
+
+
+def load(path):
+  """The dataset of a finished study: `path` is its `study.nc` or the study's folder."""
+  import xarray as xr
+  p = pathlib.Path(path)
+  p = p / "study.nc" if p.is_dir() else p
+  if not p.is_file():
+    raise ValueError(f"path={str(path)!r} is not allowed: no study.nc there (run the study first)")
+  return xr.load_dataset(p)
 
 
 def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = True):

@@ -54,6 +54,6 @@ def windows(cfg: protocol.ProtocolConfig, p: protocol.ProtocolParams, key, n_win
     k1, k2 = jax.random.split(k)
     walked = s.timing
     eta = eta_of(walked) + noise * jax.random.normal(k1)
-    s = protocol.on_window(cfg, p, s, eta, s.n_updates * WINDOW_S, k2, do=s.phase != protocol.DONE)
+    s = protocol.on_window(cfg, p, s, eta, s.n_updates.astype(jnp.float32) * WINDOW_S, k2, do=s.phase != protocol.DONE)
     return s, walked
   return jax.lax.scan(body, s, jax.random.split(key, n_windows))

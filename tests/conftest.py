@@ -1,8 +1,28 @@
-import jax
-import pytest
+import os
+import tempfile
 
-import hipexo_jax  # noqa: F401  (quiet mjx import)
-from hipexo_jax import subjects
+# The suite's compile cache lives in a temporary folder of its own, set before JAX compiles
+# anything: `cli.main` and the study scripts (also those run as subprocesses, which inherit the
+# environment) use it, so timings do not depend on test order or on the user's ~/.cache.
+_CACHE = tempfile.TemporaryDirectory(prefix="hipexo-test-cache-")
+os.environ["HIPEXO_CACHE_DIR"] = _CACHE.name
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+import hipexo_jax  # noqa: E402,F401  (quiet mjx import)
+from hipexo_jax import runtime, subjects  # noqa: E402
+
+runtime.enable_compilation_cache(_CACHE.name)
+
+
+@pytest.fixture
+def strict_dtypes():
+  """JAX's strict dtype promotion while the test traces: mixed-dtype arithmetic must be explicit.
+  Used by the tests of the learners and the protocol logic (no physics); MJX's own step mixes
+  Python floats with booleans, so it cannot hold where `mjx.step` is traced."""
+  with jax.numpy_dtype_promotion("strict"):
+    yield
 
 # A small, varied population shared by tests (compiled functions are cached by shape).
 BODIES = [

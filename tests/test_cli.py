@@ -56,11 +56,12 @@ def test_bad_input_exit_2(args, field, capsys, monkeypatch):
 
 
 @pytest.mark.parametrize("toml,field", [
-    ("[protocol]\ngamma = 1.5\n", "protocol.gamma"),
-    ("[protocol]\ngamma = 0.0\n", "protocol.gamma"),
-    ("[protocol]\nr_u = [[1.0, 0.0], [0.0, -2.0]]\n", "protocol.r_u"),
+    ("[protocol.personalizer]\ngamma = 1.5\n", "protocol.personalizer.gamma"),
+    ("[protocol.personalizer]\ngamma = 0.0\n", "protocol.personalizer.gamma"),
+    ("[protocol.personalizer]\nr_u = [[1.0, 0.0], [0.0, -2.0]]\n", "protocol.personalizer.r_u"),
     ("[protocol]\nwindow_cycles = 0\n", "protocol.window_cycles"),
-    ("[protocol]\nupdate_period = 0\n", "protocol.update_period"),
+    ("[protocol.personalizer]\nupdate_period = 0\n", "protocol.personalizer.update_period"),
+    ("[protocol]\nupdate_period = 15\n", "protocol.update_period"),  # LSPI's, not the protocol's
     ("[protocol]\neta_target = 1.2\n", "protocol.eta_target"),
     ("[protocol]\npeak_bounds_pct = [50.0, 60.0]\noffset_bounds_pct = [30.0, 52.0]\n", "protocol.offset_bounds_pct"),
     ("[protocol]\nwindow_cycles = 2.5\n", "protocol.window_cycles"),
@@ -88,7 +89,8 @@ def test_paper_trials_zero_exit_2(capsys):
 @pytest.mark.parametrize("toml,field", [
     ("[protocol]\npersonalizer = 'random'\n", "protocol.personalizer"),
     ("[study]\nsubjects = -1\n", "study.subjects"),
-    ("[protocol]\nbo_noise = -1.0\n", "protocol.bo_noise"),
+    ("[protocol.personalizer]\nmethod = 'bayesopt'\nnoise = -1.0\n", "protocol.personalizer.noise"),
+    ("[protocol]\npersonalizer = 'fixed'\npeak_bounds_pct = [30.0, 40.0]\n", "protocol.personalizer.timing_pct"),
 ])
 def test_compare_bad_config_exit_2(toml, field, tmp_path, capsys):
   cfg = tmp_path / "c.toml"
@@ -102,9 +104,8 @@ def test_compare_bad_config_exit_2(toml, field, tmp_path, capsys):
 @pytest.mark.slow
 def test_compare_json_has_every_method(tmp_path, capsys):
   cfg = tmp_path / "c.toml"
-  cfg.write_text("[study]\nsubjects = 2\nchunk_size = 2\n[protocol]\nzero_torque_s = 2.0\nramp_cycles = 2\n"
-                 "window_cycles = 2\nupdate_period = 3\nstop_count = 3\nmax_assist_s = 12.0\ncapacity = 16\n"
-                 "metrics_cycles = 4\n")
+  from short import CHUNK, SHORT_TOML
+  cfg.write_text(f"[study]\nsubjects = {CHUNK}\nchunk_size = {CHUNK}\n" + SHORT_TOML)
   assert cli.main(["compare", "--config", str(cfg), "--out", str(tmp_path / "o"), "--json"]) == 0
   import json
   res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

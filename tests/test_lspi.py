@@ -1,17 +1,19 @@
 """LSPI against closed forms: the discounted LQR gain (DARE) and the exact Q of a linear policy."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import scipy.linalg
 
-from hipexo_jax import lspi
-from hipexo_jax.protocol import ProtocolConfig, apply_action
+from hipexo_jax import lspi, protocol
+from hipexo_jax.personalizer import apply_action
+from hipexo_jax.protocol import ProtocolConfig
 
 A = 1.0  # x' = A x + B u: an integrator, like timing changes moving eta
 B = np.array([0.5, -0.3])
+
+pytestmark = pytest.mark.usefixtures("strict_dtypes")
 R_X = 1.0
 R_U = np.diag([0.2, 0.1])
 GAMMA = 0.95
@@ -116,7 +118,7 @@ def test_indefinite_huu_keeps_old_policy():
 
 # A system on which the naive learner freezes, built like the protocol: timings I inside the
 # paper's bounds (an out-of-bound proposal keeps the old timing and records u = 0,
-# `protocol.apply_action`), η linear in I with the calibrated landscape's slopes (≈ −0.002 per %
+# `personalizer.apply_action`), η linear in I with the calibrated landscape's slopes (≈ −0.002 per %
 # of t_peak, −0.003 per % of t_offset), x = α(η − η_t) plus the window noise measured in MJX
 # (σ_η = 0.0025), the protocol's LSPI settings, and a learner that starts from a destabilizing
 # gain K0 (closed loop 1 + α gᵀK0 = 3.1). The naive learner keeps rejecting (H_uu indefinite)
@@ -127,8 +129,7 @@ FREEZE_SEEDS = 8
 
 
 def freeze_params(guarded: bool):
-  return dataclasses.replace(ProtocolConfig(), stability_check=guarded,
-                             fallback_after=2 if guarded else 0).lspi_params()
+  return lspi.LSPIConfig(stability_check=guarded, fallback_after=2 if guarded else 0).traced()
 
 
 @jax.jit
@@ -145,7 +146,7 @@ def freeze_run(p, key):
     def sample(c, kk):
       s, t, x = c
       ka, kn = jax.random.split(kk)
-      t_new, u = apply_action(cfg, pp, t, lspi.act(p, s, x, ka))
+      t_new, u = apply_action(protocol.problem(pp), t, lspi.act(p, s, x, ka), "keep")
       x_new = x_of(t_new) + alpha * 0.0025 * jax.random.normal(kn)
       return (lspi.add_sample(p, s, x, u, x_new), t_new, x_new), None
     (s, t, x), _ = jax.lax.scan(sample, c, jax.random.split(k, 15))

@@ -8,7 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hipexo_jax import bayesopt, cmaes, protocol, surrogate
+pytestmark = pytest.mark.usefixtures("strict_dtypes")
+
+from hipexo_jax import bayesopt, cmaes, personalizer, personalizers, protocol, surrogate
 
 CFG = protocol.ProtocolConfig()
 NOISE = surrogate.WINDOW_NOISE
@@ -54,12 +56,12 @@ def test_lspi_reaches_the_target_contour():
 
 
 def test_fixed_never_moves():
-  cfg = dataclasses.replace(CFG, personalizer="fixed", fixed_timing_pct=(27.0, 44.0))
+  cfg = CFG.replace(personalizer=personalizers.FixedConfig(timing_pct=(27.0, 44.0)))
   _, path = jax.jit(lambda k: drive(cfg, ramp, k, 30))(jax.random.key(2))
   np.testing.assert_array_equal(np.asarray(path), np.tile([27.0, 44.0], (30, 1)))
 
 
-@pytest.mark.parametrize("name", protocol.PERSONALIZERS)
+@pytest.mark.parametrize("name", personalizers.NAMES)
 def test_shared_interface(name):
   cfg = dataclasses.replace(CFG, personalizer=name, stop_count=10 ** 6)  # never stop: all windows
   keys = jax.random.split(jax.random.key(3), 3)
@@ -108,15 +110,50 @@ def test_cmaes_minimizes_a_quadratic_without_noise():
   assert float(s.sigma) < 0.01
 
 
-@pytest.mark.parametrize("kw,field", [
-    (dict(personalizer="random"), "personalizer"),
-    (dict(fixed_timing_pct=(50.0, 35.0)), "fixed_timing_pct"),
-    (dict(bo_max_points=0), "bo_max_points"),
-    (dict(cmaes_sigma0=0.0), "cmaes_sigma0"),
+@pytest.mark.parametrize("make,field", [
+    (lambda: protocol.ProtocolConfig(personalizer="random"), "personalizer"),
+    (lambda: protocol.ProtocolConfig(personalizer=personalizers.FixedConfig(timing_pct=(50.0, 35.0))),
+     "personalizer.timing_pct"),
+    (lambda: protocol.ProtocolConfig(peak_bounds_pct=(30.0, 40.0), personalizer="fixed"),
+     "personalizer.timing_pct"),  # the default (25, 35) lies outside
+    (lambda: bayesopt.BOConfig(max_points=0), "max_points"),
+    (lambda: bayesopt.BOConfig(length_scale=float("inf")), "length_scale"),
+    (lambda: cmaes.CMAESConfig(sigma0=0.0), "sigma0"),
+    (lambda: protocol.ProtocolConfig().replace(personalizer="cmaes", sigma0=2.0), "sigma0"),
+    (lambda: protocol.ProtocolConfig().replace(personalizer="bayesopt", gamma=0.5), "gamma"),
 ])
-def test_bad_config(kw, field):
+def test_bad_config(make, field):
   with pytest.raises(ValueError, match=field):
-    protocol.ProtocolConfig(**kw)
+    make()
+
+
+class StepDown:
+  """A personalizer written outside the package: lowers t_offset by 1 % while η̄ is above η_t,
+  raises it while below (a proportional-sign rule). The protocol runs it unchanged."""
+  name = "step_down"
+  TRACED = ()
+
+  def traced(self):
+    return ()
+
+  def make(self):
+    def init(params, problem, timing0, key):
+      return jnp.zeros((), jnp.int32), timing0
+    def tell_ask(params, problem, s, w, key):
+      prop = w.timing + jnp.array([0.0, 1.0]) * jnp.sign(w.x) * -1.0
+      new, _ = personalizer.apply_action(problem, w.timing, prop - w.timing, "clip")
+      return s + 1, jnp.where(w.in_tol, w.timing, new)
+    return personalizer.Personalizer(self.name, init, tell_ask, lambda s: {"steps": s})
+
+
+def test_a_new_personalizer_plugs_in_without_changing_the_protocol():
+  cfg = CFG.replace(personalizer=StepDown())
+  s, path = jax.jit(lambda k: drive(cfg, ramp, k, 120))(jax.random.key(4))
+  path = np.asarray(path)
+  assert bool(s.converged)
+  assert np.all(path[:, 0] == path[0, 0])  # it only moves t_offset
+  assert int(s.personalizer) == int(s.n_updates)  # its own state, stepped once per window
+  assert abs(float(ramp(s.timing)) - CFG.eta_target) <= 0.012
 
 
 def test_only_if_under_vmap():

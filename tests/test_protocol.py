@@ -5,6 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.usefixtures("strict_dtypes")
+
 from hipexo_jax import protocol
 
 CFG = protocol.ProtocolConfig()
@@ -12,11 +14,12 @@ CFG = protocol.ProtocolConfig()
 
 def scripted(cfg, etas, timing=(25.0, 40.0), gain=(0.0, 0.0), explore=(0.0, 0.0)):
   """Feeds window means `etas` to on_window; returns the states after each action update."""
-  p = cfg.traced().replace(lspi=cfg.traced().lspi.replace(
+  p = cfg.traced().replace(personalizer=cfg.traced().personalizer.replace(
       explore_std_pct=np.asarray(explore, np.float32)))
   s = protocol.init(cfg, p, jax.random.key(0))
+  pz = s.personalizer
   s = s.replace(phase=jnp.asarray(protocol.ASSIST), timing=jnp.asarray(timing, jnp.float32),
-                learner=s.learner.replace(gain=jnp.asarray(gain, jnp.float32)))
+                personalizer=pz.replace(learner=pz.learner.replace(gain=jnp.asarray(gain, jnp.float32))))
   step = jax.jit(lambda s, e, t, k: protocol.on_window(cfg, p, s, e, t, k, do=s.phase != protocol.DONE))
   out = []
   for i, e in enumerate(etas):
@@ -53,7 +56,7 @@ def test_out_of_bounds_keeps_old_timing():
 
 
 def test_out_of_bounds_clip_option():
-  cfg = protocol.ProtocolConfig(out_of_bounds="clip")
+  cfg = protocol.ProtocolConfig().replace(out_of_bounds="clip")
   s = scripted(cfg, [0.2], timing=(25.0, 40.0), gain=(-100.0, 100.0))[0]
   np.testing.assert_allclose(np.asarray(s.timing), [15.0, 55.0])
   np.testing.assert_allclose(np.asarray(s.records.u[0]), [-10.0, 15.0], rtol=1e-5)
@@ -69,14 +72,14 @@ def test_policy_updates_every_fifteen_samples():
   # Outside the tolerance throughout, with exploration: a sample per update from the second on.
   etas = list(0.22 + 0.02 * np.sin(np.arange(50)))
   states = scripted(CFG, etas, explore=(1.0, 1.0))
-  n_samples = [int(s.learner.n_samples) for s in states]
+  n_samples = [int(s.personalizer.learner.n_samples) for s in states]
   assert n_samples[:3] == [0, 1, 2] and n_samples[-1] == 49
-  attempts = [int(s.learner.n_policy_updates + s.learner.n_rejected + s.learner.n_unstable)
-              for s in states]
+  learners = [s.personalizer.learner for s in states]
+  attempts = [int(lr.n_policy_updates + lr.n_rejected + lr.n_unstable) for lr in learners]
   # Policy updates at action updates 16, 31, 46 (samples 15, 30, 45).
   changes = [i + 1 for i in range(1, len(attempts)) if attempts[i] != attempts[i - 1]]
   assert changes == [16, 31, 46]
-  at = np.asarray(states[-1].records.weights_at)
+  at = np.asarray(states[-1].personalizer.weights_at)
   assert list(at[:3]) == [16, 31, 46]
 
 
@@ -91,5 +94,6 @@ def test_policy_updates_every_fifteen_samples():
     (dict(out_of_bounds="wrap"), "out_of_bounds"), (dict(samples="some"), "samples"),
 ])
 def test_bad_config_rejected(kw, field):
-  with pytest.raises(ValueError, match=field):
-    protocol.ProtocolConfig(**kw)
+  """Protocol fields and the personalizer's (LSPI's) alike, by name, with the allowed range."""
+  with pytest.raises(ValueError, match=f"^{field}=?.* is not allowed"):
+    protocol.ProtocolConfig().replace(**kw)

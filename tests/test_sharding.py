@@ -2,6 +2,7 @@
 
 import json
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -13,16 +14,16 @@ import numpy as np
 import jax
 from hipexo_jax import evaluate, protocol, subjects, trials
 bodies = [subjects.Subject(body_mass_kg=m, height_m=h) for m, h in ((80, 1.72), (60, 1.6), (95, 1.85))]
-cfg = protocol.ProtocolConfig(zero_torque_s=2.0, ramp_cycles=2, window_cycles=2, update_period=3,
-                              stop_count=3, max_assist_s=15.0, capacity=16, metrics_cycles=4)
-r = trials.run(bodies, cfg, seed=3)
+sys.path.insert(0, %r)
+from short import SHORT
+r = trials.run(bodies, SHORT, seed=3)
 s = evaluate.simulate(bodies, "assist", timing_pct=(25.0, 35.0), n_cycles=3, warmup_cycles=2)
-m, ax, params, keys = evaluate.prepare(bodies, "assist", (25.0, 35.0), 0, None, None, (True, False))
-spread = len(params.mode.sharding.device_set)
-print(json.dumps({"devices": jax.device_count(), "spread": spread, "batch": int(params.mode.shape[0]),
+b, u = evaluate.prepare(bodies, "assist", (25.0, 35.0), 0, None, None, (True, False))
+spread = len(b.keys.sharding.device_set)
+print(json.dumps({"devices": jax.device_count(), "spread": spread, "batch": b.size,
                   "trials": {k: np.asarray(v, float).tolist() for k, v in r.items()},
                   "cycles": {k: np.asarray(v, float).tolist() for k, v in s.items()}}))
-"""
+""" % str(pathlib.Path(__file__).parent)
 
 
 def run(devices):

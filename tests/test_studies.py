@@ -11,10 +11,7 @@ import pytest
 from hipexo_jax import protocol, study
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-SHORT_TOML = ("[protocol]\nzero_torque_s = 2.0\nramp_cycles = 2\nwindow_cycles = 2\nupdate_period = 3\n"
-              "stop_count = 3\nmax_assist_s = 12.0\ncapacity = 16\nmetrics_cycles = 4\n")
-SHORT = protocol.ProtocolConfig(zero_torque_s=2.0, ramp_cycles=2, window_cycles=2, update_period=3,
-                                stop_count=3, max_assist_s=12.0, capacity=16, metrics_cycles=4)
+from short import CHUNK, SHORT, SHORT_TOML  # noqa: E402  (the suite's shared short protocol)
 
 
 def script(name, tmp_path, *args):
@@ -27,7 +24,7 @@ def script(name, tmp_path, *args):
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory):
   out = tmp_path_factory.mktemp("tiny")
-  return study.run_study(study.StudySpec(subjects=4, seed=2, chunk_size=4, protocol=SHORT), out, progress=False)
+  return study.run_study(study.StudySpec(subjects=CHUNK, seed=2, chunk_size=CHUNK, protocol=SHORT), out, progress=False)
 
 
 def test_notebook_runs_on_a_study_dataset(tiny_dataset):
@@ -46,7 +43,7 @@ def test_notebook_runs_on_a_study_dataset(tiny_dataset):
 
 def test_adaptation_study(tmp_path):
   import xarray as xr
-  r = script("adaptation.py", tmp_path, "--subjects", "2")
+  r = script("adaptation.py", tmp_path, "--subjects", "4")
   assert r.returncode == 0, r.stderr
   out = tmp_path / "out"
   sweep = xr.load_dataset(out / "sweep.nc")
@@ -65,9 +62,9 @@ def test_study_bad_input_is_one_line(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name,args,files", [
-    ("convergence.py", ("--subjects", "3"), ("study.nc", "summary.json", "convergence.png", "converged_fraction.png")),
-    ("sensitivity.py", ("--subjects", "2", "--only", "gamma"), ("sweep.nc", "sensitivity.png")),
-    ("reconvergence.py", ("--subjects", "2", "--event-after", "4"), ("reconvergence.json", "reconvergence.png")),
+    ("convergence.py", ("--subjects", "4"), ("study.nc", "summary.json", "convergence.png", "converged_fraction.png")),
+    ("sensitivity.py", ("--subjects", "4", "--only", "gamma"), ("sweep.nc", "sensitivity.png")),
+    ("reconvergence.py", ("--subjects", "4", "--event-after", "4"), ("reconvergence.json", "reconvergence.png")),
 ])
 def test_other_studies(tmp_path, name, args, files):
   r = script(name, tmp_path, *args)

@@ -12,8 +12,7 @@ import pytest
 
 from hipexo_jax import protocol, study
 
-SHORT = protocol.ProtocolConfig(zero_torque_s=2.0, ramp_cycles=2, window_cycles=2, update_period=3,
-                                stop_count=3, max_assist_s=12.0, capacity=16, metrics_cycles=4)
+from short import CHUNK, SHORT, SHORT_TOML  # noqa: E402  (the suite's shared short protocol)
 
 
 def spec(chunk):
@@ -24,15 +23,16 @@ def spec(chunk):
 def reference(tmp_path_factory):
   import xarray as xr
   out = tmp_path_factory.mktemp("ref")
-  return xr.load_dataset(study.run_study(spec(2), out, progress=False))
+  return xr.load_dataset(study.run_study(spec(CHUNK), out, progress=False))
 
 
 def test_schema_and_attributes(reference):
   ds = reference
   assert ds.sizes["subject"] == 5 and ds.sizes["update"] == SHORT.capacity
-  for v in ("eta", "x", "t_peak", "t_offset", "cost", "time_s"):
+  for v in ("eta", "x", "t_peak", "t_offset", "time_s"):
     assert ds[v].dims == ("subject", "update")
-  for v in ("converged", "action_updates", "assisted_time_s", "body_mass_kg", "zero_torque_eta"):
+  for v in ("converged", "action_updates", "assisted_time_s", "body_mass_kg", "zero_torque_eta",
+            "assisted_human_effort_nm", "policy_updates", "unstable_policy_updates", "policy_fallbacks"):
     assert ds[v].dims == ("subject",)
   for a in ("config", "seed", "version", "git_commit", "preset"):
     assert a in ds.attrs
@@ -41,7 +41,7 @@ def test_schema_and_attributes(reference):
 
 def test_chunk_size_invariance(reference, tmp_path):
   import xarray as xr
-  other = xr.load_dataset(study.run_study(spec(3), tmp_path, progress=False))
+  other = xr.load_dataset(study.run_study(spec(2), tmp_path, progress=False))
   for v in reference.data_vars:
     np.testing.assert_array_equal(other[v].values, reference[v].values, err_msg=v)
 
@@ -49,7 +49,7 @@ def test_chunk_size_invariance(reference, tmp_path):
 def test_resume_after_sigkill(reference, tmp_path):
   import xarray as xr
   code = ("import sys; from hipexo_jax import study; sys.path.insert(0, %r); import test_study as t; "
-          "study.run_study(t.spec(2), %r, progress=False)") % (str(pathlib.Path(__file__).parent), str(tmp_path))
+          "study.run_study(t.spec(t.CHUNK), %r, progress=False)") % (str(pathlib.Path(__file__).parent), str(tmp_path))
   proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
   chunks = tmp_path / "chunks"
   deadline = time.time() + 600
@@ -60,24 +60,22 @@ def test_resume_after_sigkill(reference, tmp_path):
   os.killpg(proc.pid, signal.SIGKILL)
   proc.wait()
   done = finished()
-  assert 1 <= len(done) < 3 and not (tmp_path / "study.nc").exists()
-  resumed = xr.load_dataset(study.run_study(spec(2), tmp_path, progress=False))
+  assert len(done) == 1 and not (tmp_path / "study.nc").exists()  # 2 chunks: one finished
+  resumed = xr.load_dataset(study.run_study(spec(CHUNK), tmp_path, progress=False))
   for v in reference.data_vars:
     np.testing.assert_array_equal(resumed[v].values, reference[v].values, err_msg=v)
 
 
 def test_other_study_in_same_folder_refused(reference, tmp_path):
-  study.run_study(spec(2).__class__(**{**spec(2).__dict__, "subjects": 1}), tmp_path, progress=False)
+  study.run_study(spec(CHUNK).__class__(**{**spec(CHUNK).__dict__, "subjects": 1}), tmp_path, progress=False)
   with pytest.raises(ValueError, match="different study"):
-    study.run_study(spec(2), tmp_path, progress=False)
+    study.run_study(spec(CHUNK), tmp_path, progress=False)
 
 
 def test_cli_run_writes_dataset_summary_and_plots(tmp_path):
   from hipexo_jax import cli
   cfg = tmp_path / "study.toml"
-  cfg.write_text("[study]\npreset = 'adults'\nsubjects = 3\nchunk_size = 2\nseed = 4\n[protocol]\n"
-                 "zero_torque_s = 2.0\nramp_cycles = 2\nwindow_cycles = 2\nupdate_period = 3\n"
-                 "stop_count = 3\nmax_assist_s = 12.0\ncapacity = 16\nmetrics_cycles = 4\n")
+  cfg.write_text(f"[study]\npreset = 'adults'\nsubjects = 3\nchunk_size = {CHUNK}\nseed = 4\n" + SHORT_TOML)
   out = tmp_path / "out"
   assert cli.main(["run", "--config", str(cfg), "--out", str(out), "--json"]) == 0
   import json
@@ -94,7 +92,10 @@ def test_cli_run_writes_dataset_summary_and_plots(tmp_path):
     ("[study]\nsubjects = 0\n", "study.subjects"),
     ("[study]\npreset = 'kids'\n", "study.preset"),
     ("[study]\nchunk = 3\n", "study.chunk"),
-    ("[protocol]\ngamma = 2.0\n", "protocol.gamma"),
+    ("[protocol]\ngamma = 0.5\n", "protocol.gamma"),  # LSPI's: belongs in [protocol.personalizer]
+    ("[protocol.personalizer]\ngamma = 2.0\n", "protocol.personalizer.gamma"),
+    ("[protocol.personalizer]\nmethod = 'sgd'\n", "protocol.personalizer.method"),
+    ("[protocol.personalizer]\nmethod = 'cmaes'\nsigma0 = 0.0\n", "protocol.personalizer.sigma0"),
     ("[study]\nadaptation = 'lazy'\n", "study.adaptation"),
     ("[study]\nevent_speed_factor = 3.0\n", "study.event_speed_factor"),
 ])

@@ -5,22 +5,23 @@ import pytest
 
 from hipexo_jax import protocol, trials
 
-# A shortened protocol: 2 s zero-torque, 2 ramp cycles, 2-cycle windows, policy update every 3
-# samples, 40 s cap. Same code paths as the paper's settings, a few thousand times fewer steps.
-SHORT = protocol.ProtocolConfig(zero_torque_s=2.0, ramp_cycles=2, window_cycles=2,
-                                update_period=3, stop_count=3, max_assist_s=40.0, capacity=32,
-                                metrics_cycles=4)
+from short import CHUNK, SHORT, SHORT_TOML  # noqa: E402  (the suite's shared short protocol)
 KEYS = ("rec_eta", "rec_t_peak", "rec_t_offset", "rec_u", "action_updates", "converged",
         "assisted_time_s", "t_peak", "t_offset", "final_gain")
 
 
+# CHUNK lanes throughout, the study tests' shape: one compiled loop. (Batch-size invariance of the
+# protocol is test_study.py's chunk-size invariance; of the trial loop, test_sim.py's.)
+BATCH = [0, 1, 2, 0][:CHUNK]
+
+
 @pytest.fixture(scope="module")
 def pair(bodies):
-  return trials.run(bodies[:2], SHORT, seed=7)
+  return trials.run([bodies[i] for i in BATCH], SHORT, seed=7)
 
 
 def test_deterministic(bodies, pair):
-  again = trials.run(bodies[:2], SHORT, seed=7)
+  again = trials.run([bodies[i] for i in BATCH], SHORT, seed=7)
   for k in KEYS:
     np.testing.assert_array_equal(again[k], pair[k], err_msg=k)
 
@@ -33,17 +34,15 @@ def assert_same_subject(a, i, b, j):
 
 
 def test_batch_invariance(bodies, pair):
-  # Subject 1 (stream id 1) alone, and at another batch position next to another body.
-  solo = trials.run(bodies[1:2], SHORT, seed=7, subject_ids=[1])
-  swapped = trials.run([bodies[1], bodies[2]], SHORT, seed=7, subject_ids=[1, 5])
-  assert_same_subject(solo, 0, pair, 1)
-  assert_same_subject(swapped, 0, pair, 1)
+  # Subject 1 (stream id 1) at another batch position, next to other bodies and streams.
+  swapped = trials.run([bodies[2], bodies[0], bodies[1], bodies[1]], SHORT, seed=7, subject_ids=[5, 6, 1, 9])
+  assert_same_subject(swapped, 2, pair, 1)
 
 
 def test_protocol_ran_and_records_are_consistent(pair):
   n = pair["action_updates"]
   assert np.all(n >= 3)  # several windows happened within the cap
-  for i in range(2):
+  for i in range(len(n)):
     k = int(min(n[i], SHORT.capacity))
     assert np.all(np.isfinite(pair["rec_eta"][i, :k]))
     assert np.all(np.isnan(pair["rec_eta"][i, k:]))
@@ -54,4 +53,5 @@ def test_protocol_ran_and_records_are_consistent(pair):
   # A converged trial stopped inside the tolerance; zero-torque eta was measured before assisting.
   conv = pair["converged"].astype(bool)
   assert np.all(np.abs(pair["eta_final"][conv] - 0.16) <= 0.01 + 1e-6)
-  assert np.all(np.isfinite(pair["zero_torque"]))
+  for k in ("eta", "peak_positive_power_w", "human_effort_nm"):
+    assert np.all(np.isfinite(pair[f"zero_torque_{k}"])), k
