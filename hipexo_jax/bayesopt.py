@@ -27,8 +27,8 @@ import jax.numpy as jnp
 from jax.scipy.stats import norm
 
 from hipexo_jax.pytrees import pytree
-from hipexo_jax.personalizer import Personalizer, Problem, Window, only_if
-from hipexo_jax.validation import Integer, Range, check_fields, field
+from hipexo_jax.personalizer import Personalizer, Problem, StaticConfig, Window, only_if
+from hipexo_jax.validation import Integer, Range, field
 
 GRID = 21
 
@@ -105,7 +105,7 @@ def tell_ask(s: BOState, bounds, min_gap, timing, cost, in_tol, key, init_points
 
 
 @dataclasses.dataclass(frozen=True)
-class BOConfig:
+class BOConfig(StaticConfig):
   """Bayesian optimization of the timing (module docstring); all fields static."""
   init_points: int = field(4, Integer(1))  # random initial design (the first is the shared initial timing)
   max_points: int = field(48, Integer(1))  # sliding buffer of observations in the GP
@@ -113,13 +113,6 @@ class BOConfig:
   noise: float = field(0.1, Range(0.0, 1e3, lo_open=True))  # observation noise variance, units of tol² of cost
 
   name: ClassVar[str] = "bayesopt"
-  TRACED: ClassVar[tuple] = ()
-
-  def __post_init__(self):
-    check_fields(self)
-
-  def traced(self):
-    return ()
 
   def make(self) -> Personalizer:
     n0, m, ls, noise = self.init_points, self.max_points, self.length_scale, self.noise

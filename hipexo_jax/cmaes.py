@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 
 from hipexo_jax.pytrees import pytree
-from hipexo_jax.personalizer import Personalizer, Problem, Window, only_if
-from hipexo_jax.validation import Range, check_fields, field
+from hipexo_jax.personalizer import Personalizer, Problem, StaticConfig, Window, only_if
+from hipexo_jax.validation import Range, field
 
 N = 2
 LAMBDA = 4 + int(3 * math.log(N))  # 6
@@ -112,18 +112,11 @@ def tell_ask(s: CMAState, bounds, min_gap, timing, cost, in_tol, key):
 
 
 @dataclasses.dataclass(frozen=True)
-class CMAESConfig:
+class CMAESConfig(StaticConfig):
   """CMA-ES over the timing (module docstring); all fields static."""
   sigma0: float = field(0.25, Range(0.0, 1.0, lo_open=True))  # initial step size, normalized timing
 
   name: ClassVar[str] = "cmaes"
-  TRACED: ClassVar[tuple] = ()
-
-  def __post_init__(self):
-    check_fields(self)
-
-  def traced(self):
-    return ()
 
   def make(self) -> Personalizer:
     sigma0 = self.sigma0

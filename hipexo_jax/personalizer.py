@@ -18,12 +18,13 @@ A method that is expensive per window runs its update under `only_if(window.do, 
 batch in which no subject closed a window skips it.
 """
 
-from typing import Callable, NamedTuple
+from typing import Callable, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from hipexo_jax.pytrees import pytree
+from hipexo_jax.validation import check_fields
 
 
 @pytree
@@ -49,6 +50,18 @@ class Personalizer(NamedTuple):
   init: Callable  # (params, problem, timing0, key) -> (state, timing)
   tell_ask: Callable  # (params, problem, state, window, key) -> (state, timing)
   report: Callable  # (state) -> {name: per-subject array}
+
+
+class StaticConfig:
+  """Base of a method's config whose fields are all static (closed over by `make()`): validates
+  the fields' declared rules and has no traced parameters."""
+  TRACED: ClassVar[tuple] = ()
+
+  def __post_init__(self):
+    check_fields(self)
+
+  def traced(self):
+    return ()
 
 
 def random_timing(problem: Problem, key):

@@ -17,20 +17,16 @@ from typing import ClassVar
 import numpy as np
 
 from hipexo_jax import bayesopt, cmaes, lspi
-from hipexo_jax.personalizer import Personalizer, Problem, Window
-from hipexo_jax.validation import Numbers, check_fields, field
+from hipexo_jax.personalizer import Personalizer, Problem, StaticConfig, Window
+from hipexo_jax.validation import Numbers, field
 
 
 @dataclasses.dataclass(frozen=True)
-class FixedConfig:
+class FixedConfig(StaticConfig):
   """Walks one generic timing throughout and never adapts (the floor of any personalizer)."""
   timing_pct: tuple = field((25.0, 35.0), Numbers(2))  # the nominal subject's η ≈ η_t point
 
   name: ClassVar[str] = "fixed"
-  TRACED: ClassVar[tuple] = ()
-
-  def __post_init__(self):
-    check_fields(self)
 
   def check_box(self, peak_bounds, offset_bounds, min_gap):
     """The timing must lie inside the protocol's box."""
@@ -39,9 +35,6 @@ class FixedConfig:
             and t[1] - t[0] >= min_gap):
       raise ValueError(f"timing_pct={self.timing_pct!r} is not allowed: must be (t_peak, t_offset) "
                        "inside the bounds with t_offset - t_peak >= min_gap_pct")
-
-  def traced(self):
-    return ()
 
   def make(self) -> Personalizer:
     import jax.numpy as jnp
