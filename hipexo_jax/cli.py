@@ -93,7 +93,37 @@ def _ctrl_overrides(args) -> dict:
   return {"velocity_cutoff_hz": args.velocity_cutoff_hz}
 
 
+def cmd_population_landscape(args):
+  from hipexo_jax import landscapes, report, study
+  if args.cycles < 10:
+    raise ValueError(f"cycles={args.cycles!r} is not allowed: must be >= 10 (two 5-cycle windows) for a population")
+  out = pathlib.Path(args.out or "out/landscapes")
+  ds = landscapes.population(args.preset, args.subjects, args.seed, chunk_size=args.chunk_size or min(args.subjects, 8),
+                             n_cycles=args.cycles, progress=not args.json)
+  out.mkdir(parents=True, exist_ok=True)
+  study.write_dataset(ds, out / "landscapes.nc")
+  landscapes.plot(ds, out / "landscapes.png")
+  reach = ds["reachable"].values.astype(bool)
+  summary = {"subjects": int(ds.sizes["subject"]), "reachable_fraction": float(reach.mean()),
+             "median_p_hold_reachable": float(np.nanmedian(ds["p_hold"].values[reach])) if reach.any() else None,
+             "median_window_sd_reachable": float(np.nanmedian(ds["window_sd_near"].values[reach])) if reach.any() else None,
+             "median_distance_from_generic_pct": float(np.nanmedian(ds["distance_pct"].values[reach])) if reach.any() else None}
+  if _write_result(args, "landscapes.json", summary):
+    return
+  print(f"{summary['subjects']} subjects ({args.preset}, seed {args.seed}): eta_t reachable inside the bounds "
+        f"for {summary['reachable_fraction']:.0%}")
+  if reach.any():
+    print(f"  reachable: median window SD {summary['median_window_sd_reachable']:.4f}, median P(10 windows in "
+          f"tolerance on the contour) {summary['median_p_hold_reachable']:.2f}, median distance of the contour "
+          f"from (25, 35) % {summary['median_distance_from_generic_pct']:.1f} %")
+  print(f"wrote {out}/landscapes.nc, landscapes.png, landscapes.json")
+
+
 def cmd_landscape(args):
+  if args.cycles is None:
+    args.cycles = 20 if args.preset else 10
+  if args.preset:
+    return cmd_population_landscape(args)
   subject = _subject(args)
   land = evaluate.landscape(subject, n_cycles=args.cycles, seed=args.seed, ctrl=_ctrl_overrides(args))
   out = {k: (np.asarray(v).tolist() if k not in ("peak_pct", "offset_pct") else v) for k, v in land.items()}
@@ -261,9 +291,13 @@ def parser():
   _add_subject_args(p)
   _add_velocity_arg(p)
   p.set_defaults(fn=cmd_simulate)
-  p = sub.add_parser("landscape", help="assisted eta, power and effort over the (peak, offset) grid")
-  p.add_argument("--cycles", type=int, default=10)
-  p.add_argument("--out", help="also write the grid to this JSON file")
+  p = sub.add_parser("landscape", help="assisted eta, power and effort over the (peak, offset) grid; "
+                     "with --preset, of every subject of a population")
+  p.add_argument("--cycles", type=int, default=None, help="cycles per grid cell (default 10; with --preset 20)")
+  p.add_argument("--out", help="also write the grid to this JSON file (with --preset: a folder, default out/landscapes)")
+  p.add_argument("--preset", choices=("adults", "paper-nominal"), help="a population: every subject's landscape")
+  p.add_argument("--subjects", type=int, default=16, help="with --preset: subjects 0..N-1")
+  p.add_argument("--chunk-size", type=int, default=None, help="with --preset: subjects per compiled chunk (default min(N, 8))")
   _add_subject_args(p)
   _add_velocity_arg(p)
   p.set_defaults(fn=cmd_landscape)

@@ -58,20 +58,21 @@ def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=Non
 def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=(25.0, 45.0),
              n_cycles: int = 20, warmup_cycles: int = 5, seed: int = 0,
              exo: Sequence[dict] | dict | None = None, ctrl: Sequence[dict] | dict | None = None,
-             assist_sides=(True, False), built=None, true_power: bool = False) -> dict:
+             assist_sides=(True, False), built=None, true_power: bool = False,
+             subject_ids=None) -> dict:
   """Runs each subject for `n_cycles` recorded cycles; returns per-cycle NumPy arrays.
 
   `true_power` also scores η from the true torque × velocity (`eta_true`; `sim.run_cycles`).
 
   `mode`, `timing_pct` (shape (2,) or (N, 2)), `exo` and `ctrl` (override dicts) may be given per
-  subject. Subject i uses PRNG stream fold_in(key(seed), i).
+  subject. Subject i uses PRNG stream fold_in(key(seed), subject_ids[i]) (default ids 0..N-1).
   """
   n = len(subjects)
   if n < 1:
     raise ValueError("subjects: need at least 1 subject")
   if n_cycles < 1:
     raise ValueError(f"cycles={n_cycles!r} is not allowed: must be an integer >= 1")
-  b, u = prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built)
+  b, u = prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built, subject_ids)
   max_steps = int((warmup_cycles + n_cycles + 3) * 1.3 * max(s.stride_s for s in subjects) / 0.001)
   table = run_batch(b, u, n_cycles=n_cycles, warmup_cycles=warmup_cycles, max_steps=max_steps,
                true_power=true_power)

@@ -172,6 +172,13 @@ def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
   return path
 
 
+def write_dataset(ds, path) -> pathlib.Path:
+  """Writes an xarray dataset as NetCDF atomically (a temporary file, then `os.replace`)."""
+  path = pathlib.Path(path)
+  _atomic_write_bytes(path, lambda p: ds.to_netcdf(p, engine="scipy"))
+  return path
+
+
 def load(path):
   """The dataset of a finished study: `path` is its `study.nc` or the study's folder."""
   import xarray as xr

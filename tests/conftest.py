@@ -2,10 +2,13 @@ import os
 import tempfile
 
 # The suite's compile cache lives in a temporary folder of its own, set before JAX compiles
-# anything: `cli.main` and the study scripts (also those run as subprocesses, which inherit the
-# environment) use it, so timings do not depend on test order or on the user's ~/.cache.
-_CACHE = tempfile.TemporaryDirectory(prefix="hipexo-test-cache-")
-os.environ["HIPEXO_CACHE_DIR"] = _CACHE.name
+# anything: `cli.main` and the study scripts (also those run as subprocesses, and pytest-xdist's
+# workers, which inherit the environment) use it, so timings do not depend on test order or on
+# the user's ~/.cache. The first process (pytest itself) owns the folder; its children share it.
+if "HIPEXO_TEST_CACHE_DIR" not in os.environ:
+  _CACHE = tempfile.TemporaryDirectory(prefix="hipexo-test-cache-")
+  os.environ["HIPEXO_TEST_CACHE_DIR"] = _CACHE.name
+os.environ["HIPEXO_CACHE_DIR"] = os.environ["HIPEXO_TEST_CACHE_DIR"]
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -13,7 +16,7 @@ import pytest  # noqa: E402
 import hipexo_jax  # noqa: E402,F401  (quiet mjx import)
 from hipexo_jax import runtime, subjects  # noqa: E402
 
-runtime.enable_compilation_cache(_CACHE.name)
+runtime.enable_compilation_cache(os.environ["HIPEXO_CACHE_DIR"])
 
 
 @pytest.fixture

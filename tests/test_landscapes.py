@@ -1,0 +1,74 @@
+"""Population landscapes: the contour analysis against closed forms, and a subject's landscape
+independent of the batch it is measured in."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from hipexo_jax import landscapes, subjects
+
+P, O = np.array(landscapes.PEAKS_PCT), np.array(landscapes.OFFSETS_PCT)
+
+
+def planar(a=0.2, gp=-0.002, go=-0.001):
+  return a + gp * (P[:, None] - 15) + go * (O[None] - 30)
+
+
+def test_contour_points_lie_on_the_target_of_a_planar_landscape():
+  eta = planar()
+  c = landscapes.contour_points(eta, P, O, 0.16)
+  assert len(c) >= 5
+  np.testing.assert_allclose(0.2 - 0.002 * (c[:, 0] - 15) - 0.001 * (c[:, 1] - 30), 0.16, atol=1e-12)
+  np.testing.assert_allclose(landscapes.slope_at(eta, P, O, (27.0, 41.0)), [-0.002, -0.001], rtol=1e-9)
+
+
+def test_unreachable_and_exact_cells():
+  assert len(landscapes.contour_points(planar(a=0.4), P, O, 0.16)) == 0  # everywhere above the target
+  eta = np.full((len(P), len(O)), 0.2)
+  eta[2, 3] = 0.16
+  c = landscapes.contour_points(eta, P, O, 0.16)
+  np.testing.assert_array_equal(c, [[P[2], O[3]]])  # touches the target at one cell, counted once
+
+
+def test_p_hold_is_the_normal_probability_to_the_power_of_the_count():
+  sd, tol = 0.004, 0.01
+  ref = (stats.norm.cdf(tol / sd) - stats.norm.cdf(-tol / sd)) ** 10
+  assert math.isclose(landscapes.p_hold(sd, tol, 10), ref, rel_tol=1e-12)
+  assert landscapes.p_hold(0.0, tol, 10) == 1.0
+
+
+def test_analyze_picks_the_contour_point_nearest_the_reference():
+  eta = planar()[None]
+  land = {"peak_pct": P, "offset_pct": O, "eta": eta, "window_sd": np.where(np.isfinite(eta), 0.003, np.nan)}
+  an = landscapes.analyze(land)
+  assert an["reachable"][0]
+  # The contour 0.002 (p − 15) + 0.001 (o − 30) = 0.04; nearest to (25, 35) % on the grid's edges.
+  c = landscapes.contour_points(eta[0], P, O, 0.16)
+  d = np.hypot(c[:, 0] - 25, c[:, 1] - 35)
+  np.testing.assert_allclose([an["near_t_peak"][0], an["near_t_offset"][0]], c[np.argmin(d)])
+  assert math.isclose(an["p_hold"][0], landscapes.p_hold(0.003, 0.01, 10))
+
+
+COARSE = dict(peaks=(15.0, 40.0), offsets=(30.0, 55.0), n_cycles=10, window_cycles=5, warmup_cycles=3)
+
+
+def test_a_subjects_landscape_does_not_depend_on_the_batch():
+  a = subjects.Subject(body_mass_kg=62.0, height_m=1.62, speed_mps=1.2, adaptation="error_based")
+  b = subjects.Subject(body_mass_kg=190.0, height_m=2.15, speed_mps=0.5)
+  pair = landscapes.run([a, b], subject_ids=[0, 1], seed=5, **COARSE)
+  alone = landscapes.run([b], subject_ids=[1], seed=5, **COARSE)
+  for k in ("eta", "window_sd", "peak_positive_power_w", "human_effort_nm"):
+    np.testing.assert_array_equal(pair[k][1], alone[k][0], err_msg=k)
+  valid = np.isfinite(pair["eta"])
+  assert valid.sum() == 2 * 3  # (15, 30), (15, 55), (40, 55): t_offset − t_peak >= 5 %
+  assert np.all((pair["eta"][valid] > 0) & (pair["eta"][valid] < 1))
+  assert np.all(pair["window_sd"][valid] > 0)
+
+
+@pytest.mark.parametrize("kw,field", [(dict(window_cycles=6), "window_cycles"), (dict(peaks=(10.0,)), "peaks"),
+                                      (dict(offsets=(60.0,)), "offsets")])
+def test_bad_input(kw, field):
+  with pytest.raises(ValueError, match=field):
+    landscapes.run([subjects.Subject()], **{**COARSE, **kw})
