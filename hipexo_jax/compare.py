@@ -37,6 +37,8 @@ def method_summary(ds) -> dict:
                     "effort_reduction": d["median_effort_reduction"]}
   out = pick(s)
   out["by_adaptation_model"] = {m: pick(v) for m, v in s["by_adaptation_model"].items()}
+  if "failure_classes" in s:
+    out["failure_classes"] = s["failure_classes"]
   return out
 
 
@@ -58,7 +60,7 @@ def plots(studies: dict, out: pathlib.Path, cfg: protocol.ProtocolConfig):
   plt = report.pyplot()
   if plt is None:
     return
-  fig, ax = plt.subplots(1, 2, figsize=(12, 4))
+  fig, ax = plt.subplots(1, 3, figsize=(18, 4))
   names = list(studies)
   times = [ds["assisted_time_s"].values[ds["converged"].values.astype(bool)] for ds in studies.values()]
   ax[0].boxplot([t if len(t) else [np.nan] for t in times])
@@ -84,4 +86,15 @@ def plots(studies: dict, out: pathlib.Path, cfg: protocol.ProtocolConfig):
   ax[1].set_xlabel("time since the end of zero-torque walking (s)")
   ax[1].set_ylabel("|η̄ − η_t| of subjects still learning\n(median, 10-90 %)")
   ax[1].legend()
+  # Why the others did not converge (`failures.py`): stacked shares per method.
+  from hipexo_jax import failures
+  bottom = np.zeros(len(names))
+  for c in failures.CLASSES:
+    share = np.array([np.mean(ds["failure_class"].values == c) if "failure_class" in ds else np.nan
+                      for ds in studies.values()])
+    ax[2].bar(names, share, bottom=bottom, label=c.replace("_", " "))
+    bottom += np.nan_to_num(share)
+  ax[2].set_ylabel("share of subjects")
+  ax[2].set_title("outcome: converged, or why not")
+  ax[2].legend(fontsize=7, loc="upper right")
   report.save(fig, out / "compare.png")

@@ -42,9 +42,10 @@ def cells(peaks=PEAKS_PCT, offsets=OFFSETS_PCT, min_gap_pct: float = 5.0) -> lis
 
 def run(subjects: Sequence[Subject], subject_ids=None, seed: int = 0, peaks=PEAKS_PCT, offsets=OFFSETS_PCT,
         n_cycles: int = 20, window_cycles: int = 5, warmup_cycles: int = 5, min_gap_pct: float = 5.0,
-        ctrl=None) -> dict:
+        ctrl=None, adapted: bool = False) -> dict:
   """Grids (subject, peak, offset) of η (mean), η̄'s window SD, peak power (W) and effort (N·m),
-  NaN at invalid cells. Adaptation and events are switched off for the measurement."""
+  NaN at invalid cells. Events are off; so is the adaptation model, unless `adapted` (then each
+  cell is measured after `warmup_cycles` of walking at it with the subject's own model)."""
   n = len(subjects)
   if n < 1:
     raise ValueError("subjects: need at least 1 subject")
@@ -59,7 +60,8 @@ def run(subjects: Sequence[Subject], subject_ids=None, seed: int = 0, peaks=PEAK
   grid = cells(peaks, offsets, min_gap_pct)
   if not grid:
     raise ValueError("peaks, offsets: no valid timing in the grid")
-  still = [dataclasses.replace(s, adaptation="none", event_time_s=math.inf) for s in subjects]
+  still = [dataclasses.replace(s, event_time_s=math.inf, **({} if adapted else {"adaptation": "none"}))
+           for s in subjects]
   lanes = [(i, c) for i in range(n) for c in range(len(grid))]
   timing = np.array([(peaks[grid[c][0]], offsets[grid[c][1]]) for _, c in lanes], np.float32)
   r = evaluate.simulate([still[i] for i, _ in lanes], "assist", timing_pct=timing, n_cycles=n_cycles,

@@ -8,17 +8,26 @@ returns its traced parameters. A new method is a config class with `name`, `TRAC
 - `lspi`: the paper's LSPI (`lspi.LSPIConfig`);
 - `bayesopt`: Gaussian-process Bayesian optimization (`bayesopt.BOConfig`);
 - `cmaes`: CMA-ES (`cmaes.CMAESConfig`);
-- `fixed`: no personalization, `timing_pct` throughout (`FixedConfig`): the floor.
+- `fixed`: no personalization, `timing_pct` throughout (`FixedConfig`): the floor;
+- `oracle`: knows the subject's measured η landscape and walks straight to the η_t contour point
+  nearest its initial timing, then holds it (`OracleConfig`): the ceiling of what the timing alone
+  can do for that subject (a human who adapts or an event moves the contour after it was measured).
+
+A config whose traced parameters differ per subject (the oracle's landscape) also has
+`subject_params(subjects, subject_ids, seed, cfg)`, which the study runner calls per chunk.
 """
 
 import dataclasses
 from typing import ClassVar
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from hipexo_jax import bayesopt, cmaes, lspi
 from hipexo_jax.personalizer import Personalizer, Problem, StaticConfig, Window
-from hipexo_jax.validation import Numbers, field
+from hipexo_jax.pytrees import pytree
+from hipexo_jax.validation import Integer, Numbers, field
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,7 +46,6 @@ class FixedConfig(StaticConfig):
                        "inside the bounds with t_offset - t_peak >= min_gap_pct")
 
   def make(self) -> Personalizer:
-    import jax.numpy as jnp
     timing = tuple(self.timing_pct)
 
     def init_fn(params, problem: Problem, timing0, key):
@@ -49,7 +57,68 @@ class FixedConfig(StaticConfig):
     return Personalizer(self.name, init_fn, tell_ask_fn, lambda s: {})
 
 
-METHODS = {c.name: c for c in (lspi.LSPIConfig, bayesopt.BOConfig, cmaes.CMAESConfig, FixedConfig)}
+@pytree
+class OracleParams:
+  """One subject's measured η_t contour (`landscapes.py`)."""
+  points: jax.Array  # (K, 2) contour timings, %; NaN rows: none
+  closest: jax.Array  # (2,) the grid timing with η nearest η_t (used where the contour is empty)
+
+
+@dataclasses.dataclass(frozen=True)
+class OracleConfig:
+  """The landscape-knowing ceiling (module docstring). Its landscape is measured per subject over
+  `landscapes.PEAKS_PCT × OFFSETS_PCT`, `n_cycles` cycles a cell, with the subject's own adaptation
+  model on after `warmup_cycles` of walking at the cell (a slacking human raises η by ~0.02 at a
+  timing: the landscape without adaptation would send the oracle to the wrong contour)."""
+  n_cycles: int = field(20, Integer(10))
+  warmup_cycles: int = field(60, Integer(3))
+
+  name: ClassVar[str] = "oracle"
+  TRACED: ClassVar[tuple] = ()
+  N_POINTS: ClassVar[int] = 72  # 2 × the grid's cells: every edge crossing fits
+
+  def __post_init__(self):
+    from hipexo_jax.validation import check_fields
+    check_fields(self)
+
+  def traced(self) -> OracleParams:
+    """No landscape (every subject falls back to the generic timing); `subject_params` has it."""
+    return OracleParams(points=np.full((self.N_POINTS, 2), np.nan, np.float32),
+                        closest=np.asarray(FixedConfig().timing_pct, np.float32))
+
+  def subject_params(self, subjects, subject_ids, seed: int, cfg) -> list:
+    """Each subject's OracleParams from its measured landscape (η_t and the box of `cfg`, a
+    ProtocolConfig). One batched landscape run for all of them."""
+    from hipexo_jax import landscapes
+    land = landscapes.run(list(subjects), subject_ids, seed=seed, n_cycles=self.n_cycles,
+                          warmup_cycles=self.warmup_cycles, min_gap_pct=cfg.min_gap_pct, adapted=True)
+    out = []
+    for s in range(len(subjects)):
+      eta = land["eta"][s]
+      pts = landscapes.contour_points(eta, land["peak_pct"], land["offset_pct"], cfg.eta_target)
+      lo, hi = np.array([cfg.peak_bounds_pct, cfg.offset_bounds_pct]).T
+      pts = pts[np.all((pts >= lo) & (pts <= hi), 1) & (pts[:, 1] - pts[:, 0] >= cfg.min_gap_pct - 1e-6)]
+      padded = np.full((self.N_POINTS, 2), np.nan, np.float32)
+      padded[:len(pts)] = pts[:self.N_POINTS]
+      i, k = np.unravel_index(np.nanargmin(np.abs(eta - cfg.eta_target)), eta.shape)
+      out.append(OracleParams(points=padded, closest=np.array([land["peak_pct"][i], land["offset_pct"][k]], np.float32)))
+    return out
+
+  def make(self) -> Personalizer:
+    def init_fn(params: OracleParams, problem: Problem, timing0, key):
+      pts, closest = jnp.asarray(params.points), jnp.asarray(params.closest)
+      d = jnp.where(jnp.isnan(pts[:, 0]), jnp.inf, jnp.sum((pts - timing0) ** 2, -1))
+      target = jnp.where(jnp.isfinite(jnp.min(d)), pts[jnp.argmin(d)], closest)
+      return target, target
+
+    def tell_ask_fn(params, problem: Problem, target, w: Window, key):
+      return target, target
+
+    return Personalizer(self.name, init_fn, tell_ask_fn,
+                        lambda target: {"oracle_t_peak": target[0], "oracle_t_offset": target[1]})
+
+
+METHODS = {c.name: c for c in (lspi.LSPIConfig, bayesopt.BOConfig, cmaes.CMAESConfig, FixedConfig, OracleConfig)}
 NAMES = tuple(METHODS)
 
 

@@ -70,6 +70,9 @@ def summarize(ds) -> dict:
   models = ds["adaptation_model"].values if "adaptation_model" in ds else np.array(["none"] * len(conv))
   out = stats(everyone)
   out["by_adaptation_model"] = {str(m): stats(models == m) for m in np.unique(models)}
+  if "failure_class" in ds:  # why the others did not converge (`failures.py`), overall and per model
+    from hipexo_jax import failures
+    out["failure_classes"] = failures.table(ds["failure_class"].values, models)
   out["seed"] = int(ds.attrs["seed"])
   out["config"] = json.loads(ds.attrs["config"])
   out["git_commit"] = ds.attrs["git_commit"]

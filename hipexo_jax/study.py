@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 import hipexo_jax
-from hipexo_jax import population, trials
+from hipexo_jax import failures, population, trials
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.runtime import git_commit
 from hipexo_jax.validation import Integer, OneOf, check_fields, field
@@ -163,13 +163,14 @@ def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
       data[name] = (("subject",), v.astype(np.int32) if v.dtype == bool else v)
   ds = xr.Dataset(data, coords={"subject": sid.astype(np.int32),
                                 "update": np.arange(1, cat["rec_eta"].shape[1] + 1, dtype=np.int32)})
+  cfg = spec.protocol
+  ds["failure_class"] = (("subject",), failures.classify(
+      ds, cfg.eta_target, cfg.stop_tol, cfg.stop_count, (cfg.peak_bounds_pct, cfg.offset_bounds_pct)).astype(str))
   ds.attrs.update({"title": "hipexo_jax population study", "preset": spec.preset, "seed": spec.seed,
                    "subjects": spec.subjects, "config": json.dumps(spec.manifest()),
                    "version": hipexo_jax.__version__, "git_commit": git_commit(),
                    "units": "time s; timings % of gait cycle; power W; effort N·m (RMS hip extensor torque)"})
-  path = out / "study.nc"
-  _atomic_write_bytes(path, lambda p: ds.to_netcdf(p, engine="scipy"))
-  return path
+  return write_dataset(ds, out / "study.nc")
 
 
 def write_dataset(ds, path) -> pathlib.Path:

@@ -69,10 +69,15 @@ def run(subjects: Sequence[Subject], cfg: ProtocolConfig | None = None, seed: in
   """Runs the protocol for every subject; subject i uses stream fold_in(key(seed), subject_ids[i])
   (default ids 0..N-1).
 
-  Returns NumPy arrays with a leading subject axis (`flatten`; records are (subject, action
-  update)).
+  A personalizer whose parameters are per subject (`subject_params`, e.g. the oracle's landscape)
+  gets them here unless `protocol_params` are given. Returns NumPy arrays with a leading subject
+  axis (`flatten`; records are (subject, action update)).
   """
   cfg = cfg or ProtocolConfig()
+  per_subject = getattr(cfg.personalizer, "subject_params", None)
+  if protocol_params is None and per_subject is not None:  # e.g. the oracle's measured landscapes
+    ids = list(range(len(subjects))) if subject_ids is None else [int(i) for i in subject_ids]
+    protocol_params = [cfg.traced().replace(personalizer=q) for q in per_subject(subjects, ids, seed, cfg)]
   b = prepare(subjects, cfg, seed, exo, ctrl, protocol_params, built, subject_ids)
   out = run_batch(b, cfg=cfg.static(), max_time_s=max_time_s(cfg, subjects, protocol_params))
   return flatten(out, len(subjects))

@@ -109,7 +109,7 @@ def test_compare_json_has_every_method(tmp_path, capsys):
   assert cli.main(["compare", "--config", str(cfg), "--out", str(tmp_path / "o"), "--json"]) == 0
   import json
   res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-  assert set(res) == {"lspi", "bayesopt", "cmaes", "fixed"}
+  assert set(res) == {"lspi", "bayesopt", "cmaes", "fixed", "oracle"}
   for r in res.values():
     for k in ("success_rate", "median_time_to_converge_s", "effort_reduction", "by_adaptation_model"):
       assert k in r

@@ -74,8 +74,30 @@ def test_shared_interface(name):
   np.testing.assert_allclose(one, path[1], atol=1e-4)  # batch invariance
   again = np.asarray(jax.jit(jax.vmap(lambda k: drive(cfg, ramp, k, 60)[1]))(keys))
   np.testing.assert_array_equal(again, path)  # determinism
-  if name != "fixed":
+  if name not in ("fixed", "oracle"):
     assert np.ptp(path[0], 0).max() > 1.0  # it explores
+
+
+def test_oracle_goes_straight_to_the_nearest_contour_point_and_holds():
+  """Given a landscape's contour, the oracle walks the contour point nearest its (random) initial
+  timing from the first window on, never moves, and converges in stop_count windows when the
+  noise is well inside the tolerance."""
+  from hipexo_jax import landscapes
+  peaks, offsets = np.array(landscapes.PEAKS_PCT), np.array(landscapes.OFFSETS_PCT)
+  eta_grid = np.array([[float(ramp(jnp.array([p, o]))) for o in offsets] for p in peaks])
+  pts = landscapes.contour_points(eta_grid, peaks, offsets, CFG.eta_target)
+  cfg = CFG.replace(personalizer="oracle")
+  padded = np.full((personalizers.OracleConfig.N_POINTS, 2), np.nan, np.float32)
+  padded[:len(pts)] = pts
+  p = cfg.traced().replace(personalizer=personalizers.OracleParams(points=padded, closest=np.zeros(2, np.float32)))
+  s, path = jax.jit(lambda k: surrogate.windows(cfg, p, k, 30, ramp, 0.001))(jax.random.key(5))
+  path = np.asarray(path)
+  k_init = jax.random.split(jax.random.key(5))[0]  # surrogate.windows → protocol.init's keys
+  start = np.asarray(personalizer.random_timing(protocol.problem(p), jax.random.split(k_init)[0]))
+  nearest = pts[np.argmin(np.sum((pts - start) ** 2, 1))]
+  np.testing.assert_allclose(path[0], nearest, atol=1e-4)
+  np.testing.assert_array_equal(path, np.tile(path[0], (30, 1)))
+  assert bool(s.converged) and int(s.n_updates) == CFG.stop_count
 
 
 def test_gp_posterior_matches_numpy():
