@@ -87,17 +87,25 @@ def _check_manifest(out: pathlib.Path, spec: StudySpec):
     _atomic_write_bytes(path, lambda p: p.write_text(json.dumps(want, indent=1)))
 
 
-def run_chunk(spec: StudySpec, index: int) -> dict:
-  """The protocol for chunk `index`: arrays over the chunk's real subjects."""
+def _chunk_subjects(spec: StudySpec, index: int):
+  """(subjects padded to the chunk size, their stream ids, metadata, real count) of chunk `index`."""
   first = index * spec.chunk_size
   n = min(spec.chunk_size, spec.subjects - first)
   subs, meta = population.sample(spec.preset, n, spec.seed, first_id=first,
                                  adaptation=spec.adaptation, event=spec.event)
   ids = meta["subject_id"]
   pad = spec.chunk_size - n
-  subs = subs + [subs[-1]] * pad
-  ids = np.concatenate([ids, np.full(pad, ids[-1])])
-  r = trials.run(subs, spec.protocol, seed=spec.seed, subject_ids=ids)
+  return subs + [subs[-1]] * pad, np.concatenate([ids, np.full(pad, ids[-1])]), meta, n
+
+
+def run_chunk(spec: StudySpec, index: int) -> dict:
+  """The protocol for chunk `index`: arrays over the chunk's real subjects."""
+  subs, ids, meta, n = _chunk_subjects(spec, index)
+  return _payload(trials.run(subs, spec.protocol, seed=spec.seed, subject_ids=ids), subs, meta, n)
+
+
+def _payload(r: dict, subs, meta, n: int) -> dict:
+  """A chunk file's arrays: the kept outputs of `trials.run` and the subjects' metadata."""
   reported = set(r) - set(trials.flatten_fields())  # the personalizer's own diagnostics
   keep = set(PER_SUBJECT + PER_UPDATE + METRICS) | {k for k in reported if np.ndim(r[k]) == 1}
   out = {k: np.asarray(v)[:n] for k, v in r.items() if k in keep}
@@ -190,6 +198,49 @@ def load(path):
   return xr.load_dataset(p)
 
 
+def lane_groups(settings) -> list:
+  """The groups (of two or more) of named settings that differ only in traced protocol fields
+  (same population, same compiled loop) and need no per-subject parameters: each group runs as
+  lanes of one loop."""
+  groups = {}
+  for name, sp in settings:
+    if getattr(sp.protocol.personalizer, "subject_params", None) is not None:
+      continue
+    groups.setdefault(dataclasses.replace(sp, protocol=sp.protocol.static()), []).append((name, sp))
+  return [g for g in groups.values() if len(g) > 1]
+
+
+def _run_as_lanes(settings, out: pathlib.Path, progress: bool):
+  """Every setting's chunk i in one call: lanes = settings × the chunk's subjects, each lane with
+  its setting's traced parameters and its subject's own stream, so each setting's chunk file is the
+  one its own study would write. Resumable per chunk index."""
+  specs = [s for _, s in settings]
+  base = specs[0]
+  for name, spec in settings:
+    (out / name / "chunks").mkdir(parents=True, exist_ok=True)
+    _check_manifest(out / name, spec)
+  n_chunks = -(-base.subjects // base.chunk_size)
+  path = lambda name, i: out / name / "chunks" / f"chunk_{i:05d}.npz"
+  todo = [i for i in range(n_chunks) if not all(path(name, i).exists() for name, _ in settings)]
+  bar = None
+  if progress:
+    from tqdm import tqdm
+    bar = tqdm(total=n_chunks, initial=n_chunks - len(todo), unit="chunk", desc=f"sweep ({len(specs)} settings as lanes)")
+  for i in todo:
+    subs, ids, meta, n = _chunk_subjects(base, i)
+    k = len(subs)
+    pp = [sp.protocol.traced() for sp in specs for _ in range(k)]
+    r = trials.run(subs * len(specs), base.protocol, seed=base.seed, subject_ids=np.tile(ids, len(specs)),
+                   protocol_params=pp)
+    for j, (name, _) in enumerate(settings):
+      data = _payload({key: v[j * k:(j + 1) * k] for key, v in r.items()}, subs, meta, n)
+      _atomic_write_bytes(path(name, i), lambda p, d=data: _savez(p, d))
+    if bar is not None:
+      bar.update(1)
+  if bar is not None:
+    bar.close()
+
+
 def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = True):
   """Runs (or resumes) one study per named setting into `out_dir/<name>/`, then writes
   `out_dir/sweep.nc`: the per-setting population summaries over a `setting` axis. Returns
@@ -200,6 +251,8 @@ def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = T
   names = [n for n, _ in settings]
   if len(set(names)) != len(names) or any(not n or "/" in n for n in names):
     raise ValueError(f"settings={names!r} is not allowed: names must be unique, non-empty, without '/'")
+  for group in lane_groups(settings):  # settings that differ only in traced fields: one loop
+    _run_as_lanes(group, out, progress)
   studies = {}
   for name, spec in settings:
     studies[name] = xr.load_dataset(run_study(spec, out / name, progress=progress))

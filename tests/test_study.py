@@ -106,3 +106,19 @@ def test_cli_run_bad_config(toml, field, tmp_path, capsys):
   assert cli.main(["run", "--config", str(cfg), "--out", str(tmp_path / "o")]) == 2
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and field in err[0], err
+
+
+def test_settings_as_lanes_equal_separate_studies(tmp_path):
+  """A sweep over traced fields runs its settings as lanes of one loop (2 settings × 2 subjects:
+  the suite's 4-lane shape); each setting's dataset equals its own study's (chunks of 2)."""
+  import dataclasses
+  import xarray as xr
+  base = study.StudySpec(preset="adults", subjects=2, seed=4, chunk_size=2, protocol=SHORT)
+  settings = [("default", base), ("gamma", dataclasses.replace(base, protocol=SHORT.replace(gamma=0.8)))]
+  assert [len(g) for g in study.lane_groups(settings)] == [2]
+  _, lanes = study.run_sweep(settings, tmp_path / "sweep", progress=False)
+  for name, spec in settings:
+    alone = xr.load_dataset(study.run_study(spec, tmp_path / name, progress=False))
+    for v in alone.data_vars:
+      a, b = lanes[name][v].values, alone[v].values
+      np.testing.assert_array_equal(a, b, err_msg=f"{name}/{v}")
