@@ -1,52 +1,144 @@
-"""Sensitivity of LSPI personalization to its settings: α, η_t, R_x, R_u, γ, the window length
-and the policy-update period, one at a time around the defaults, on the same subjects.
+"""The tuning study: how LSPI's success across a population depends on its settings, one at a time
+around the defaults, on the same subjects, against the ceiling (the oracle on those subjects).
 
-Each setting is a resumable study in OUT/<setting>/; OUT/sweep.nc holds the per-setting success
-rate, median action updates and assisted time, and OUT/sensitivity.png plots them.
+Settings: α, η_t, R_x, R_u, γ, exploration, the initial gains' range, the window length, the
+policy-update period, LSTD-Q on all samples or the last window's, and out-of-bounds keep/clip.
+Settings that differ only in traced fields run as lanes of one compiled loop (`study.lane_groups`).
+Each setting is a resumable study in OUT/<setting>/; OUT/sweep.nc holds the per-setting summaries;
+OUT/sensitivity.json the success rate with its 95 % Wilson interval and median time per setting,
+the oracle's ceiling and the largest effects; OUT/sensitivity.png one panel per parameter.
 
-  python studies/sensitivity.py --subjects 16 --out out/studies/sensitivity
+  python studies/sensitivity.py --subjects 256 --chunk-size 256 --out out/studies/sensitivity   # one GPU
+  python studies/sensitivity.py --subjects 8 --out out/studies/sensitivity                      # the CPU
 """
 
+import dataclasses
+import math
 import sys
+
+import numpy as np
 
 import _common
 from hipexo_jax import report, study
 
 # One-at-a-time levels around the defaults (alpha 7, eta_t 0.16, r_x 1, r_u 1e-3 I, gamma 0.5,
-# window 5 cycles, policy update every 15 samples).
+# exploration 2 %, initial gains U(-1, 1), window 5 cycles, policy update every 15 samples,
+# samples "all", out of bounds "keep").
 LEVELS = {
     "alpha": (3.5, 14.0),
     "eta_target": (0.14, 0.18),
     "r_x": (0.3, 3.0),
     "r_u": (((1e-4, 0.0), (0.0, 1e-4)), ((1e-2, 0.0), (0.0, 1e-2))),
     "gamma": (0.2, 0.8),
+    "explore_std_pct": ((1.0, 1.0), (3.0, 3.0)),
+    "init_gain": (0.3, 3.0),  # K0 ~ U(-g, g) on both components
     "window_cycles": (3, 8),
     "update_period": (10, 25),
+    "samples": ("window",),
+    "out_of_bounds": ("clip",),
 }
 
 
 def label(name, value):
-  return f"{name}={value[0][0]:g}I" if name == "r_u" else f"{name}={value:g}"
+  if name == "r_u":
+    return f"r_u={value[0][0]:g}I"
+  if name == "explore_std_pct":
+    return f"explore={value[0]:g}%"
+  if isinstance(value, str):
+    return f"{name}={value}"
+  return f"{name}={value:g}"
 
 
-def settings(base: study.StudySpec, only=None):
+def vary(base, name, value):
+  if name == "init_gain":
+    return _common.vary(base, init_gain_low=(-value, -value), init_gain_high=(value, value))
+  return _common.vary(base, **{name: value})
+
+
+def settings(base: study.StudySpec, only=None, oracle: bool = True):
   out = [("default", base)]
   for name, values in LEVELS.items():
     if only and name not in only:
       continue
-    out += [(label(name, v), _common.vary(base, **{name: v})) for v in values]
+    out += [(label(name, v), vary(base, name, v)) for v in values]
+  if oracle:
+    out.append(("oracle", _common.vary(base, personalizer="oracle")))
   return out
+
+
+def wilson(k: int, n: int, z: float = 1.96):
+  """95 % Wilson score interval of a binomial proportion k / n."""
+  if n == 0:
+    return (math.nan, math.nan)
+  p = k / n
+  c = (p + z * z / (2 * n)) / (1 + z * z / n)
+  h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+  return (c - h, c + h)
+
+
+def summarize(sweep, studies) -> dict:
+  rows = {}
+  for name, ds in studies.items():
+    conv = ds["converged"].values.astype(bool)
+    t = ds["assisted_time_s"].values[conv]
+    rows[name] = {"subjects": int(len(conv)), "success_rate": float(conv.mean()),
+                  "success_ci95": wilson(int(conv.sum()), len(conv)),
+                  "median_time_s": float(np.median(t)) if len(t) else None}
+  base = rows["default"]["success_rate"]
+  effects = sorted(((name, r["success_rate"] - base) for name, r in rows.items() if name not in ("default", "oracle")),
+                   key=lambda t: -abs(t[1]))
+  return {"settings": rows, "ceiling_oracle": rows.get("oracle"),
+          "effects_on_success_largest_first": [{"setting": n, "minus_default": d} for n, d in effects]}
+
+
+def plot(summary, path):
+  plt = report.pyplot()
+  if plt is None:
+    return None
+  rows = summary["settings"]
+  names = list(LEVELS)
+  cols = 4
+  fig, axes = plt.subplots(math.ceil(len(names) / cols), cols, figsize=(16, 3.2 * math.ceil(len(names) / cols)),
+                           squeeze=False)
+  d = rows["default"]
+  for ax, name in zip(axes.flat, names):
+    pts = [("default", d)] + [(k, v) for k, v in rows.items() if k.startswith(("init_gain" if name == "init_gain" else
+                                                                                "explore" if name == "explore_std_pct" else name) + "=")]
+    xs = np.arange(len(pts))
+    y = [v["success_rate"] for _, v in pts]
+    lo = [v["success_rate"] - v["success_ci95"][0] for _, v in pts]
+    hi = [v["success_ci95"][1] - v["success_rate"] for _, v in pts]
+    ax.errorbar(xs, y, yerr=[lo, hi], fmt="o", capsize=4)
+    if summary["ceiling_oracle"]:
+      ax.axhline(summary["ceiling_oracle"]["success_rate"], color="g", ls="--", lw=1, label="oracle (ceiling)")
+    ax.axhline(d["success_rate"], color="0.5", lw=0.8)
+    ax.set_xticks(xs, [k.split("=", 1)[-1] if k != "default" else "default" for k, _ in pts], fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_title(name, fontsize=10)
+    ax.set_ylabel("success (95 % CI)")
+  for ax in list(axes.flat)[len(names):]:
+    ax.axis("off")
+  axes.flat[0].legend(fontsize=8)
+  n = rows["default"]["subjects"]
+  fig.suptitle(f"LSPI success by setting, one at a time, {n} subjects each (grey: default; green: the oracle's ceiling)")
+  return report.save(fig, path)
 
 
 def main(argv=None):
   ap = _common.parser(__doc__, subjects=4, out="out/studies/sensitivity")
   ap.add_argument("--only", nargs="*", choices=list(LEVELS), help="vary only these settings")
+  ap.add_argument("--no-oracle", action="store_true", help="skip the ceiling (it measures every subject's landscape)")
   args = ap.parse_args(argv)
-  sweep, _ = study.run_sweep(settings(_common.base_spec(args), args.only), args.out, progress=not args.quiet)
-  report.sweep_plot(sweep, f"{args.out}/sensitivity.png", "LSPI sensitivity (one at a time)")
-  for s in sweep["setting"].values:
-    row = sweep.sel(setting=s)
-    print(f"  {str(s):22s} success {float(row.success_rate):.2f}  median updates {float(row.median_action_updates):.0f}")
+  sweep, studies = study.run_sweep(settings(_common.base_spec(args), args.only, not args.no_oracle), args.out,
+                                   progress=not args.quiet)
+  summary = summarize(sweep, studies)
+  _common.write_json(f"{args.out}/sensitivity.json", summary)
+  report.sweep_plot(sweep, f"{args.out}/sweep.png", "LSPI sensitivity (one at a time)")
+  plot(summary, f"{args.out}/sensitivity.png")
+  for name, r in summary["settings"].items():
+    lo, hi = r["success_ci95"]
+    t = "-" if r["median_time_s"] is None else f"{r['median_time_s']:.0f} s"
+    print(f"  {name:22s} success {r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]  median time {t}")
   return 0
 
 
