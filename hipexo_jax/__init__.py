@@ -5,7 +5,7 @@ The public API (everything else is reachable through its module):
 - people: `Subject`, `sample_population` (`population.sample`);
 - one batch of them, with every per-subject parameter: `build_batch` (`batch.build`);
 - the experiment: `ProtocolConfig`, with its personalizer `LSPIConfig` (the paper),
-  `BOConfig`, `CMAESConfig`, `FixedConfig` or your own (`Personalizer`, `personalizer.py`);
+  `BOConfig`, `CMAESConfig`, `FixedConfig`, `OracleConfig` (the ceiling) or your own (`Personalizer`, `personalizer.py`);
   `run_protocol` (`trials.run`: the protocol for a list of subjects);
 - fixed-mode simulation: `simulate` (`evaluate.simulate`);
 - studies: `StudySpec`, `run_study`, `load_study`, `summarize`, `plot_study`, `compare_personalizers`
@@ -28,6 +28,7 @@ _API = {
     "build_batch": ("batch", "build"), "ProtocolConfig": ("protocol", "ProtocolConfig"),
     "LSPIConfig": ("lspi", "LSPIConfig"), "BOConfig": ("bayesopt", "BOConfig"),
     "CMAESConfig": ("cmaes", "CMAESConfig"), "FixedConfig": ("personalizers", "FixedConfig"),
+    "OracleConfig": ("personalizers", "OracleConfig"),
     "Personalizer": ("personalizer", "Personalizer"), "run_protocol": ("trials", "run"),
     "simulate": ("evaluate", "simulate"), "StudySpec": ("study", "StudySpec"),
     "run_study": ("study", "run_study"), "load_study": ("study", "load"),
