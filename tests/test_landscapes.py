@@ -58,9 +58,12 @@ def test_a_subjects_landscape_does_not_depend_on_the_batch():
   a = subjects.Subject(body_mass_kg=62.0, height_m=1.62, speed_mps=1.2, adaptation="error_based")
   b = subjects.Subject(body_mass_kg=190.0, height_m=2.15, speed_mps=0.5)
   pair = landscapes.run([a, b], subject_ids=[0, 1], seed=5, **COARSE)
-  alone = landscapes.run([b], subject_ids=[1], seed=5, **COARSE)
+  # b first, next to another subject (a copy of b on another stream): the same landscape for b.
+  # (Batch-size invariance of the lanes is test_sim.py's subject-alone test.)
+  other = landscapes.run([b, b], subject_ids=[1, 9], seed=5, **COARSE)
   for k in ("eta", "window_sd", "peak_positive_power_w", "human_effort_nm"):
-    np.testing.assert_array_equal(pair[k][1], alone[k][0], err_msg=k)
+    np.testing.assert_array_equal(pair[k][1], other[k][0], err_msg=k)
+  assert not np.array_equal(other["eta"][0], other["eta"][1])  # its own stream: not a copy
   valid = np.isfinite(pair["eta"])
   assert valid.sum() == 2 * 3  # (15, 30), (15, 55), (40, 55): t_offset − t_peak >= 5 %
   assert np.all((pair["eta"][valid] > 0) & (pair["eta"][valid] < 1))
