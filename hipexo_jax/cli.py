@@ -99,7 +99,7 @@ def cmd_population_landscape(args):
     raise ValueError(f"cycles={args.cycles!r} is not allowed: must be >= 10 (two 5-cycle windows) for a population")
   out = pathlib.Path(args.out or "out/landscapes")
   ds = landscapes.population(args.preset, args.subjects, args.seed, chunk_size=args.chunk_size or min(args.subjects, 8),
-                             n_cycles=args.cycles, progress=not args.json)
+                             n_cycles=args.cycles, progress=not args.json, ctrl=_ctrl_overrides(args))
   out.mkdir(parents=True, exist_ok=True)
   study.write_dataset(ds, out / "landscapes.nc")
   landscapes.plot(ds, out / "landscapes.png")

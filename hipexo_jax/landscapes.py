@@ -21,6 +21,7 @@ Per subject (`analyze`, NumPy):
 """
 
 import dataclasses
+import json
 import math
 from typing import Sequence
 
@@ -161,7 +162,7 @@ def analyze(land: dict, eta_target: float = 0.16, tol: float = 0.01, count: int 
 
 def population(preset: str = "adults", n: int = 16, seed: int = 0, chunk_size: int = 8, n_cycles: int = 20,
                window_cycles: int = 5, eta_target: float = 0.16, tol: float = 0.01, count: int = 10,
-               adaptation: str = "mixed", progress: bool = True):
+               adaptation: str = "mixed", progress: bool = True, ctrl=None):
   """The landscapes of subjects 0..n-1 of a population preset, analysed, as one xarray dataset
   (dims subject, peak, offset, point). Subjects run `chunk_size` at a time (× the grid's cells as
   lanes); the subject's sampled adaptation model is recorded (it is off while measuring)."""
@@ -183,7 +184,7 @@ def population(preset: str = "adults", n: int = 16, seed: int = 0, chunk_size: i
     pad = chunk_size - len(chunk)  # one compiled shape for every chunk
     ids = list(meta["subject_id"][a:a + chunk_size])
     r = run(chunk + [chunk[-1]] * pad, ids + [ids[-1]] * pad, seed=seed, n_cycles=n_cycles,
-            window_cycles=window_cycles)
+            window_cycles=window_cycles, ctrl=ctrl)
     parts.append({k: (v[:len(chunk)] if k not in ("peak_pct", "offset_pct") else v) for k, v in r.items()})
     if bar is not None:
       bar.update(len(chunk))
@@ -203,12 +204,11 @@ def population(preset: str = "adults", n: int = 16, seed: int = 0, chunk_size: i
   data["male"] = (("subject",), meta["male"].astype(np.int32))
   ds = xr.Dataset(data, coords={"subject": meta["subject_id"].astype(np.int32), "peak": land["peak_pct"],
                                 "offset": land["offset_pct"], "point": np.arange(an["contour_t_peak"].shape[1])})
-  import json
   ds.attrs.update({"title": "hipexo_jax population landscapes", "preset": preset, "seed": seed,
                    "config": json.dumps({"preset": preset, "subjects": n, "seed": seed, "adaptation": adaptation,
                                          "n_cycles": n_cycles, "window_cycles": window_cycles,
                                          "eta_target": eta_target, "tol": tol, "count": count,
-                                         "reference_pct": list(REFERENCE_PCT)}),
+                                         "reference_pct": list(REFERENCE_PCT), "ctrl": ctrl or {}}),
                    "version": hipexo_jax.__version__, "git_commit": runtime.git_commit(),
                    "units": "timings % of gait cycle; power W; effort N·m; slopes per %"})
   return ds
@@ -221,7 +221,7 @@ def plot(ds, path, max_subjects: int = 12):
   plt = report.pyplot()
   if plt is None:
     return None
-  target = float(__import__("json").loads(ds.attrs["config"])["eta_target"])
+  target = float(json.loads(ds.attrs["config"])["eta_target"])
   fig, ax = plt.subplots(1, 4, figsize=(17, 4))
   peaks, offsets = ds["peak"].values, ds["offset"].values
   mass = ds["body_mass_kg"].values
