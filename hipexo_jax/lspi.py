@@ -61,6 +61,9 @@ class LSPIParams:
   init_gain_high: jax.Array
   check_stability: jax.Array  # bool: reject greedy gains whose estimated closed loop is unstable
   fallback_after: jax.Array  # int: rejections in a row before falling back to K = 0 (0: never)
+  update_period: jax.Array  # int: samples (windows) per policy update
+  window_samples: jax.Array  # bool: LSTD-Q on the samples since the last update (else all)
+  clip: jax.Array  # bool: an out-of-bounds proposal is clipped into the box (else the timing is kept)
 
 
 @pytree
@@ -179,17 +182,18 @@ def add_sample(params: LSPIParams, state: LearnerState, x, u, x_next, valid=True
                        n_samples=state.n_samples + jnp.asarray(valid, jnp.int32))
 
 
-def policy_update(params: LSPIParams, state: LearnerState, window: bool = False,
+def policy_update(params: LSPIParams, state: LearnerState, window=False,
                   iterations: int = 1, do=True) -> tuple[LearnerState, jax.Array]:
   """LSTD-Q + greedy improvement, `iterations` times on the same samples, when `do` (a mask).
 
-  `window` uses only the samples since the last policy update, else every sample so far. The
+  `window` (a bool, traced or not) uses only the samples since the last policy update, else every
+  sample so far. The
   window sums restart after an update. A greedy gain is rejected (old policy kept) where H_uu
   is not positive definite, or, with `check_stability`, where the fitted closed loop is unstable
   (module docstring); after `fallback_after` rejections in a row the gain falls back to 0.
   Returns (state, accepted).
   """
-  st = state.window if window else state.all
+  st = jax.tree.map(lambda a, b: jnp.where(window, a, b), state.window, state.all)
   gain, w = state.gain, state.weights
   pd_all, stable_all = jnp.ones((), bool), jnp.ones((), bool)
   for _ in range(iterations):
@@ -255,7 +259,8 @@ class LSPIConfig:
 
   name: ClassVar[str] = "lspi"
   TRACED: ClassVar[tuple] = ("gamma", "r_x", "r_u", "ridge", "explore_std_pct", "init_gain_low",
-                             "init_gain_high", "stability_check", "fallback_after")
+                             "init_gain_high", "stability_check", "fallback_after", "update_period",
+                             "samples", "out_of_bounds")
 
   def __post_init__(self):
     check_fields(self)
@@ -268,12 +273,14 @@ class LSPIConfig:
                       explore_std_pct=f(self.explore_std_pct), init_gain_low=f(self.init_gain_low),
                       init_gain_high=f(self.init_gain_high),
                       check_stability=np.asarray(self.stability_check, bool),
-                      fallback_after=np.asarray(self.fallback_after, np.int32))
+                      fallback_after=np.asarray(self.fallback_after, np.int32),
+                      update_period=np.asarray(self.update_period, np.int32),
+                      window_samples=np.asarray(self.samples == "window", bool),
+                      clip=np.asarray(self.out_of_bounds == "clip", bool))
 
   def make(self) -> Personalizer:
     """The Personalizer of this config's static fields (the traced ones come as `params`)."""
-    period, window, iters = self.update_period, self.samples == "window", self.lstd_iterations
-    oob, n_pol = self.out_of_bounds, self.max_policy_updates
+    iters, n_pol = self.lstd_iterations, self.max_policy_updates
 
     def init_fn(params: LSPIParams, problem: Problem, timing0, key):
       learner = init(params, key)
@@ -286,10 +293,10 @@ class LSPIConfig:
     def tell_ask(params: LSPIParams, problem: Problem, s: PersonalizerState, w: Window, key):
       n_pol_before = s.learner.n_policy_updates + s.learner.n_rejected + s.learner.n_unstable
       learner = add_sample(params, s.learner, s.x_prev, s.u_prev, w.x, valid=w.do & s.have_prev)
-      period_done = w.do & s.have_prev & (learner.n_samples % period == 0)
-      learner, _ = policy_update(params, learner, window, iters, do=period_done)
+      period_done = w.do & s.have_prev & (learner.n_samples % params.update_period == 0)
+      learner, _ = policy_update(params, learner, params.window_samples, iters, do=period_done)
       u = act(params, learner, w.x, key)
-      new_timing, applied = apply_action(problem, w.timing, u, oob)
+      new_timing, applied = apply_action(problem, w.timing, u, params.clip)
       pi = jnp.clip(n_pol_before, 0, n_pol - 1)
       return s.replace(
           learner=learner, have_prev=jnp.ones((), bool), x_prev=w.x, u_prev=applied,

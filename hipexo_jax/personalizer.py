@@ -73,18 +73,17 @@ def random_timing(problem: Problem, key):
   return jnp.stack([peak, jax.random.uniform(k2, minval=lo, maxval=bounds[1, 1])])
 
 
-def apply_action(problem: Problem, timing, u, out_of_bounds: str):
+def apply_action(problem: Problem, timing, u, clip):
   """(new timing, applied u) of an increment u: a proposal that leaves the box keeps the old
-  timing (`out_of_bounds="keep"`, the paper's Trial 3) or is clipped into it ("clip")."""
+  timing (`clip` false, the paper's Trial 3) or is clipped into it (`clip` true; a bool, traced
+  or not, so that both rules can run as lanes of one loop)."""
   lo, hi = problem.bounds[:, 0], problem.bounds[:, 1]
   prop = timing + u
   inside = jnp.all((prop >= lo) & (prop <= hi)) & (prop[1] - prop[0] >= problem.min_gap_pct)
-  if out_of_bounds == "keep":
-    new = jnp.where(inside, prop, timing)
-  else:
-    peak = jnp.clip(prop[0], lo[0], jnp.minimum(hi[0], hi[1] - problem.min_gap_pct))
-    off = jnp.clip(prop[1], jnp.maximum(lo[1], peak + problem.min_gap_pct), hi[1])
-    new = jnp.stack([peak, off])
+  kept = jnp.where(inside, prop, timing)
+  peak = jnp.clip(prop[0], lo[0], jnp.minimum(hi[0], hi[1] - problem.min_gap_pct))
+  off = jnp.clip(prop[1], jnp.maximum(lo[1], peak + problem.min_gap_pct), hi[1])
+  new = jnp.where(clip, jnp.stack([peak, off]), kept)
   return new, new - timing
 
 

@@ -117,7 +117,8 @@ class ProtocolConfig:
   def traced(self) -> "ProtocolParams":
     f = lambda v: np.asarray(v, np.float32)
     return ProtocolParams(
-        alpha=f(self.alpha), eta_target=f(self.eta_target), stop_tol=f(self.stop_tol),
+        alpha=f(self.alpha), eta_target=f(self.eta_target),
+        window_cycles=np.asarray(self.window_cycles, np.int32), stop_tol=f(self.stop_tol),
         max_assist_s=f(self.max_assist_s), zero_torque_s=f(self.zero_torque_s),
         bounds=f([self.peak_bounds_pct, self.offset_bounds_pct]), min_gap_pct=f(self.min_gap_pct),
         personalizer=self.personalizer.traced())
@@ -129,8 +130,8 @@ class ProtocolConfig:
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(ProtocolConfig))
-TRACED_FIELDS = ("alpha", "eta_target", "stop_tol", "max_assist_s", "zero_torque_s", "peak_bounds_pct",
-                 "offset_bounds_pct", "min_gap_pct")
+TRACED_FIELDS = ("alpha", "eta_target", "window_cycles", "stop_tol", "max_assist_s", "zero_torque_s",
+                 "peak_bounds_pct", "offset_bounds_pct", "min_gap_pct")
 
 
 @pytree
@@ -138,6 +139,7 @@ class ProtocolParams:
   """The traced (sweepable, per-subject) part of a ProtocolConfig."""
   alpha: jax.Array
   eta_target: jax.Array
+  window_cycles: jax.Array  # int: cycles averaged per window
   stop_tol: jax.Array
   max_assist_s: jax.Array
   zero_torque_s: jax.Array
@@ -255,7 +257,7 @@ def on_cycle(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, event, cy
   learning = in_as & (s.cycles_in_phase > cfg.ramp_cycles)
   wsum = s.window_sum + jnp.where(learning, eta, 0.0)
   wn = s.window_n + learning.astype(jnp.int32)
-  closes = learning & (wn >= cfg.window_cycles)
+  closes = learning & (wn >= p.window_cycles)
   s = s.replace(window_sum=jnp.where(closes, 0.0, wsum), window_n=jnp.where(closes, 0, wn))
   s = on_window(cfg, p, s, wsum / jnp.maximum(wn, 1), time_s, key, do=closes)
   # The cap on assisted walking.

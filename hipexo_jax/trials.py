@@ -27,7 +27,8 @@ def max_time_s(cfg: ProtocolConfig, subjects: Sequence[Subject], protocol_params
   pp = protocol_params or [cfg.traced()]
   zt = max(float(p.zero_torque_s) for p in pp)
   cap = max(float(p.max_assist_s) for p in pp)
-  t = zt + (cfg.ramp_cycles + 2 * cfg.window_cycles + 2) * stride + cap
+  wc = max(int(p.window_cycles) for p in pp)
+  t = zt + (cfg.ramp_cycles + 2 * wc + 2) * stride + cap
   return float(60.0 * math.ceil(t / 60.0))
 
 

@@ -27,7 +27,8 @@ def params():
       gamma=jnp.float32(GAMMA), r_x=jnp.float32(R_X), r_u=jnp.asarray(R_U, jnp.float32),
       ridge=jnp.float32(1e-6), explore_std_pct=jnp.full(2, 0.5, jnp.float32),
       init_gain_low=jnp.array([-0.5, 0.2], jnp.float32), init_gain_high=jnp.array([-0.5, 0.2], jnp.float32),
-      check_stability=jnp.asarray(True), fallback_after=jnp.asarray(2, jnp.int32))
+      check_stability=jnp.asarray(True), fallback_after=jnp.asarray(2, jnp.int32),
+      update_period=jnp.asarray(15, jnp.int32), window_samples=jnp.asarray(False), clip=jnp.asarray(False))
 
 
 def dare_gain():
@@ -146,7 +147,7 @@ def freeze_run(p, key):
     def sample(c, kk):
       s, t, x = c
       ka, kn = jax.random.split(kk)
-      t_new, u = apply_action(protocol.problem(pp), t, lspi.act(p, s, x, ka), "keep")
+      t_new, u = apply_action(protocol.problem(pp), t, lspi.act(p, s, x, ka), False)
       x_new = x_of(t_new) + alpha * 0.0025 * jax.random.normal(kn)
       return (lspi.add_sample(p, s, x, u, x_new), t_new, x_new), None
     (s, t, x), _ = jax.lax.scan(sample, c, jax.random.split(k, 15))

@@ -163,7 +163,7 @@ class StepDown:
       return jnp.zeros((), jnp.int32), timing0
     def tell_ask(params, problem, s, w, key):
       prop = w.timing + jnp.array([0.0, 1.0]) * jnp.sign(w.x) * -1.0
-      new, _ = personalizer.apply_action(problem, w.timing, prop - w.timing, "clip")
+      new, _ = personalizer.apply_action(problem, w.timing, prop - w.timing, True)
       return s + 1, jnp.where(w.in_tol, w.timing, new)
     return personalizer.Personalizer(self.name, init, tell_ask, lambda s: {"steps": s})
 

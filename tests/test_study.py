@@ -110,11 +110,14 @@ def test_cli_run_bad_config(toml, field, tmp_path, capsys):
 
 def test_settings_as_lanes_equal_separate_studies(tmp_path):
   """A sweep over traced fields runs its settings as lanes of one loop (2 settings × 2 subjects:
-  the suite's 4-lane shape); each setting's dataset equals its own study's (chunks of 2)."""
+  the suite's 4-lane shape); each setting's dataset equals its own study's (chunks of 2). The
+  varied setting changes every kind of traced field: a float (γ), the window length, the update
+  period and the two rules (samples, out of bounds)."""
   import dataclasses
   import xarray as xr
   base = study.StudySpec(preset="adults", subjects=2, seed=4, chunk_size=2, protocol=SHORT)
-  settings = [("default", base), ("gamma", dataclasses.replace(base, protocol=SHORT.replace(gamma=0.8)))]
+  varied = SHORT.replace(gamma=0.8, window_cycles=3, update_period=2, samples="window", out_of_bounds="clip")
+  settings = [("default", base), ("varied", dataclasses.replace(base, protocol=varied))]
   assert [len(g) for g in study.lane_groups(settings)] == [2]
   _, lanes = study.run_sweep(settings, tmp_path / "sweep", progress=False)
   for name, spec in settings:
@@ -122,3 +125,6 @@ def test_settings_as_lanes_equal_separate_studies(tmp_path):
     for v in alone.data_vars:
       a, b = lanes[name][v].values, alone[v].values
       np.testing.assert_array_equal(a, b, err_msg=f"{name}/{v}")
+  # The varied window length reaches the loop: fewer windows fit the same 12 s (2 vs 4 for the
+  # subject that does not stop; the other stops after 3 windows either way).
+  assert lanes["varied"]["action_updates"].values.sum() < lanes["default"]["action_updates"].values.sum()
