@@ -92,8 +92,14 @@ class OracleConfig:
     from hipexo_jax import landscapes
     land = landscapes.run(list(subjects), subject_ids, seed=seed, n_cycles=self.n_cycles,
                           warmup_cycles=self.warmup_cycles, min_gap_pct=cfg.min_gap_pct, adapted=True)
+    return self.from_landscapes(land, cfg)
+
+  def from_landscapes(self, land: dict, cfg) -> list:
+    """OracleParams per subject of a `landscapes.run` result: the η_t contour's points inside the
+    box of `cfg` (with its minimum gap), and the grid timing whose η is nearest η_t."""
+    from hipexo_jax import landscapes
     out = []
-    for s in range(len(subjects)):
+    for s in range(land["eta"].shape[0]):
       eta = land["eta"][s]
       pts = landscapes.contour_points(eta, land["peak_pct"], land["offset_pct"], cfg.eta_target)
       lo, hi = np.array([cfg.peak_bounds_pct, cfg.offset_bounds_pct]).T

@@ -55,8 +55,9 @@ COARSE = dict(peaks=(15.0, 40.0), offsets=(30.0, 55.0), n_cycles=10, window_cycl
 
 
 def test_a_subjects_landscape_does_not_depend_on_the_batch():
-  a = subjects.Subject(body_mass_kg=62.0, height_m=1.62, speed_mps=1.2, adaptation="error_based")
-  b = subjects.Subject(body_mass_kg=190.0, height_m=2.15, speed_mps=0.5)
+  # Two corners of the accepted range: the lightest, shortest, fastest and the heaviest, slowest.
+  a = subjects.Subject(body_mass_kg=30.0, height_m=1.2, speed_mps=2.0, adaptation="error_based")
+  b = subjects.Subject(body_mass_kg=200.0, height_m=2.2, speed_mps=0.4)
   pair = landscapes.run([a, b], subject_ids=[0, 1], seed=5, **COARSE)
   # b first, next to another subject (a copy of b on another stream): the same landscape for b.
   # (Batch-size invariance of the lanes is test_sim.py's subject-alone test.)
@@ -75,3 +76,24 @@ def test_a_subjects_landscape_does_not_depend_on_the_batch():
 def test_bad_input(kw, field):
   with pytest.raises(ValueError, match=field):
     landscapes.run([subjects.Subject()], **{**COARSE, **kw})
+
+
+def test_oracle_landscape_at_the_corners_of_the_body_range():
+  """The oracle's per-subject parameters (its adapted landscape) on the two corner bodies: every
+  valid cell a ratio, contour points inside the box with the minimum gap, and the fallback timing
+  the valid cell whose η is nearest η_t."""
+  from hipexo_jax import personalizers, protocol
+  bodies = [subjects.Subject(30.0, 1.2, 2.0, adaptation="error_effort"), subjects.Subject(200.0, 2.2, 0.4)]
+  cfg = protocol.ProtocolConfig()
+  oracle = personalizers.OracleConfig(n_cycles=10, warmup_cycles=3)
+  land = landscapes.run(bodies, [0, 1], seed=2, n_cycles=10, warmup_cycles=3, adapted=True)
+  params = oracle.from_landscapes(land, cfg)  # what oracle.subject_params(bodies, [0, 1], 2, cfg) returns
+  lo, hi = np.array([cfg.peak_bounds_pct, cfg.offset_bounds_pct]).T
+  for s, q in enumerate(params):
+    eta = land["eta"][s]
+    valid = np.isfinite(eta)
+    assert valid.sum() == (O[None] - P[:, None] >= cfg.min_gap_pct).sum() and np.all((eta[valid] > 0) & (eta[valid] < 1)), eta
+    pts = q.points[np.isfinite(q.points[:, 0])]
+    assert np.all((pts >= lo - 1e-4) & (pts <= hi + 1e-4)) and np.all(pts[:, 1] - pts[:, 0] >= cfg.min_gap_pct - 1e-4)
+    i, k = np.unravel_index(np.nanargmin(np.abs(eta - cfg.eta_target)), eta.shape)
+    np.testing.assert_array_equal(q.closest, [P[i], O[k]])
