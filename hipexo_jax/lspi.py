@@ -64,6 +64,9 @@ class LSPIParams:
   update_period: jax.Array  # int: samples (windows) per policy update
   window_samples: jax.Array  # bool: LSTD-Q on the samples since the last update (else all)
   clip: jax.Array  # bool: an out-of-bounds proposal is clipped into the box (else the timing is kept)
+  explore_floor: jax.Array  # exploration std × (floor + (1 − floor) min(1, |x| / explore_x_ref))
+  explore_x_ref: jax.Array  # |x| at and above which the exploration is full
+  forget: jax.Array  # λ: the running sums are multiplied by λ before each new sample (1: no forgetting)
 
 
 @pytree
@@ -130,9 +133,15 @@ def empty_stats() -> Stats:
   return Stats(jnp.zeros((6, 6)), jnp.zeros(6), jnp.zeros(6), jnp.zeros((3, 3)), jnp.zeros(3))
 
 
-def accumulate(st: Stats, x, u, cost, x_next, valid=True) -> Stats:
-  """Adds one sample (x, u, c, x′) to the sums, when `valid`."""
+def accumulate(st: Stats, x, u, cost, x_next, valid=True, forget=1.0) -> Stats:
+  """Adds one sample (x, u, c, x′) to the sums, when `valid`, after weighting the sums so far by
+  `forget` (λ ∈ (0, 1]: exponentially weighted LSTD-Q, a sample k updates old carrying weight
+  λᵏ, an effective memory of 1 / (1 − λ) samples; λ = 1 leaves the sums exactly as without it)."""
   v = jnp.asarray(valid, jnp.float32)
+  # Weighted only where λ < 1 (a select, not a multiply by 1, which XLA may fuse with the add
+  # into one differently rounded operation).
+  weigh = jnp.asarray(valid, bool) & (forget < 1.0)
+  st = jax.tree.map(lambda a: jnp.where(weigh, forget * a, a), st)
   phi = features(x, u) * v
   z = jnp.concatenate([jnp.reshape(x, (1,)), u]) * v
   return Stats(st.phiphi + phi[:, None] * phi[None, :], st.phix2 + phi * x_next ** 2,
@@ -169,16 +178,24 @@ def init(params: LSPIParams, key) -> LearnerState:
                       n_fallbacks=zi, rejected_in_row=zi)
 
 
+def explore_scale(params: LSPIParams, x):
+  """The exploration's factor at state x: floor + (1 − floor) min(1, |x| / x_ref). With a floor
+  below 1 the exploration shrinks as η̄ nears η_t (so it no longer pushes in-tolerance windows out
+  of the stopping rule's run) and grows back as it leaves; floor 1 (the paper) is exactly 1."""
+  f = params.explore_floor
+  return f + (1.0 - f) * jnp.minimum(1.0, jnp.abs(x) / params.explore_x_ref)
+
+
 def act(params: LSPIParams, state: LearnerState, x, key):
-  """Exploratory action u = K x + σ ε, %."""
-  return state.gain * x + params.explore_std_pct * jax.random.normal(key, (2,))
+  """Exploratory action u = K x + s(x) σ ε, % (s: `explore_scale`)."""
+  return state.gain * x + explore_scale(params, x) * params.explore_std_pct * jax.random.normal(key, (2,))
 
 
 def add_sample(params: LSPIParams, state: LearnerState, x, u, x_next, valid=True) -> LearnerState:
   """Adds the sample (x, u, U(x, u), x′) when `valid` (a mask)."""
   c = stage_cost(params, x, u)
-  return state.replace(all=accumulate(state.all, x, u, c, x_next, valid),
-                       window=accumulate(state.window, x, u, c, x_next, valid),
+  return state.replace(all=accumulate(state.all, x, u, c, x_next, valid, params.forget),
+                       window=accumulate(state.window, x, u, c, x_next, valid, params.forget),
                        n_samples=state.n_samples + jnp.asarray(valid, jnp.int32))
 
 
@@ -255,12 +272,16 @@ class LSPIConfig:
   samples: str = field("all", OneOf(("all", "window")))  # LSTD-Q on all samples, or since the last update
   lstd_iterations: int = field(1, Integer(1))  # LSTD-Q/improvement passes per policy update (1: online)
   out_of_bounds: str = field("keep", OneOf(("keep", "clip")))  # "keep" (paper, Trial 3) or "clip"
+  # Variants (issue 17; the defaults are the paper's learner, bit for bit).
+  explore_floor: float = field(1.0, Range(0.0, 1.0))  # exploration shrinks to this fraction at x = 0 (1: constant)
+  explore_x_ref: float = field(0.14, Range(0.0, 1e3, lo_open=True))  # |x| of full exploration (2 tolerances at α = 7)
+  forget: float = field(1.0, Range(0.0, 1.0, lo_open=True))  # LSTD-Q forgetting factor λ per sample (1: none)
   max_policy_updates: int = field(18, Integer(1))  # weights recorded (15 min / 15 windows of 3.5 s)
 
   name: ClassVar[str] = "lspi"
   TRACED: ClassVar[tuple] = ("gamma", "r_x", "r_u", "ridge", "explore_std_pct", "init_gain_low",
                              "init_gain_high", "stability_check", "fallback_after", "update_period",
-                             "samples", "out_of_bounds")
+                             "samples", "out_of_bounds", "explore_floor", "explore_x_ref", "forget")
 
   def __post_init__(self):
     check_fields(self)
@@ -276,7 +297,9 @@ class LSPIConfig:
                       fallback_after=np.asarray(self.fallback_after, np.int32),
                       update_period=np.asarray(self.update_period, np.int32),
                       window_samples=np.asarray(self.samples == "window", bool),
-                      clip=np.asarray(self.out_of_bounds == "clip", bool))
+                      clip=np.asarray(self.out_of_bounds == "clip", bool),
+                      explore_floor=f(self.explore_floor), explore_x_ref=f(self.explore_x_ref),
+                      forget=f(self.forget))
 
   def make(self) -> Personalizer:
     """The Personalizer of this config's static fields (the traced ones come as `params`)."""

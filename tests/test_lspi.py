@@ -28,7 +28,8 @@ def params():
       ridge=jnp.float32(1e-6), explore_std_pct=jnp.full(2, 0.5, jnp.float32),
       init_gain_low=jnp.array([-0.5, 0.2], jnp.float32), init_gain_high=jnp.array([-0.5, 0.2], jnp.float32),
       check_stability=jnp.asarray(True), fallback_after=jnp.asarray(2, jnp.int32),
-      update_period=jnp.asarray(15, jnp.int32), window_samples=jnp.asarray(False), clip=jnp.asarray(False))
+      update_period=jnp.asarray(15, jnp.int32), window_samples=jnp.asarray(False), clip=jnp.asarray(False),
+      explore_floor=jnp.float32(1.0), explore_x_ref=jnp.float32(0.14), forget=jnp.float32(1.0))
 
 
 def dare_gain():
@@ -201,3 +202,61 @@ def test_closed_loop_fit_and_unstable_gain_rejected(getkey):
     k = np.asarray(lspi.greedy_gain(lspi.solve(fake, bad.gain, p.gamma, p.ridge))[0])
     assert abs(float(lspi.closed_loop(fake, jnp.asarray(k), p.ridge))) >= 1.0
     assert bool(ok) == (not guarded) and int(s2.n_unstable) == int(guarded)
+
+
+# --- Variants (issue 17): forgetting and shrinking exploration.
+
+def test_forgetting_weights_the_sums_exponentially(getkey):
+  """Running sums with λ against the explicit Σ λ^(n−1−k) φ_k φ_kᵀ (NumPy, float64), an invalid
+  sample leaving them untouched; λ = 1 gives the unweighted sums."""
+  lam, n = 0.9, 30
+  rng = np.random.default_rng(1)
+  x, u, c, xn = rng.normal(size=n), rng.normal(size=(n, 2)), rng.uniform(size=n), rng.normal(size=n)
+  st = lspi.empty_stats()
+  for k in range(n):
+    st = lspi.accumulate(st, jnp.float32(x[k]), jnp.asarray(u[k], jnp.float32), jnp.float32(c[k]),
+                         jnp.float32(xn[k]), True, jnp.float32(lam))
+  skipped = lspi.accumulate(st, jnp.float32(5.0), jnp.ones(2), jnp.float32(1.0), jnp.float32(1.0), False,
+                            jnp.float32(lam))
+  w = lam ** np.arange(n - 1, -1, -1)
+  phi = np.stack([x * x, x * u[:, 0], x * u[:, 1], u[:, 0] ** 2, u[:, 0] * u[:, 1], u[:, 1] ** 2], 1)
+  z = np.concatenate([x[:, None], u], 1)
+  np.testing.assert_allclose(st.phiphi, (phi * w[:, None]).T @ phi, rtol=2e-5, atol=1e-5)
+  np.testing.assert_allclose(st.phix2, (phi * w[:, None]).T @ xn ** 2, rtol=2e-5, atol=1e-5)
+  np.testing.assert_allclose(st.phic, (phi * w[:, None]).T @ c, rtol=2e-5, atol=1e-5)
+  np.testing.assert_allclose(st.zz, (z * w[:, None]).T @ z, rtol=2e-5, atol=1e-5)
+  np.testing.assert_allclose(st.zx, (z * w[:, None]).T @ xn, rtol=2e-5, atol=1e-5)
+  for a, b in zip(jax.tree.leaves(skipped), jax.tree.leaves(st)):
+    np.testing.assert_array_equal(a, b)
+
+
+def test_forgetting_follows_a_changed_plant():
+  """60 noise-free samples of x′ = 0.8 x + bᵀu, then 60 of x′ = 0.2 x + bᵀu (the human changed):
+  the one-step model fitted with λ = 0.8 has forgotten the first plant (a within 1e-3 of 0.2:
+  0.8⁶⁰ ≈ 1.5e-6 of weight left), the unweighted one sits in between."""
+  rng = np.random.default_rng(2)
+  b = np.array([-0.01, -0.005])
+  def fit(lam):
+    st = lspi.empty_stats()
+    for a in (0.8, 0.2):
+      for _ in range(60):
+        x, u = rng.normal(), rng.normal(size=2) * 5
+        st = lspi.accumulate(st, jnp.float32(x), jnp.asarray(u, jnp.float32), jnp.float32(0.0),
+                             jnp.float32(a * x + b @ u), True, jnp.float32(lam))
+    return float(lspi.closed_loop(st, jnp.zeros(2), 1e-6))
+  assert abs(fit(0.8) - 0.2) < 1e-3
+  assert 0.3 < fit(1.0) < 0.7
+
+
+def test_exploration_shrinks_near_the_target(getkey):
+  """The exploration's factor is the floor at x = 0, 1 from |x| = x_ref on, linear between; the
+  paper's floor of 1 gives exactly 1; the sampled std of u at x = 0 with K = 0 is floor·σ (4000
+  draws: the std's standard error is ~1.1 %, tolerance 5 %)."""
+  p = params().replace(explore_floor=jnp.float32(0.25), explore_x_ref=jnp.float32(0.2))
+  xs = jnp.array([0.0, 0.05, -0.1, 0.2, -0.5])
+  np.testing.assert_allclose(jax.vmap(lambda x: lspi.explore_scale(p, x))(xs),
+                             [0.25, 0.25 + 0.75 * 0.25, 0.25 + 0.75 * 0.5, 1.0, 1.0], rtol=1e-6)
+  assert np.all(np.asarray(jax.vmap(lambda x: lspi.explore_scale(params(), x))(xs)) == 1.0)
+  s = lspi.init(p, getkey()).replace(gain=jnp.zeros(2))
+  u = jax.vmap(lambda k: lspi.act(p, s, jnp.float32(0.0), k))(jax.random.split(getkey(), 4000))
+  np.testing.assert_allclose(np.std(np.asarray(u), 0), 0.25 * np.asarray(p.explore_std_pct), rtol=0.05)

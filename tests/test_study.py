@@ -112,11 +112,13 @@ def test_settings_as_lanes_equal_separate_studies(tmp_path):
   """A sweep over traced fields runs its settings as lanes of one loop (2 settings × 2 subjects:
   the suite's 4-lane shape); each setting's dataset equals its own study's (chunks of 2). The
   varied setting changes every kind of traced field: a float (γ), the window length, the update
-  period and the two rules (samples, out of bounds)."""
+  period, the two rules (samples, out of bounds) and the variants (shrinking exploration,
+  forgetting)."""
   import dataclasses
   import xarray as xr
   base = study.StudySpec(preset="adults", subjects=2, seed=4, chunk_size=2, protocol=SHORT)
-  varied = SHORT.replace(gamma=0.8, window_cycles=3, update_period=2, samples="window", out_of_bounds="clip")
+  varied = SHORT.replace(gamma=0.8, window_cycles=3, update_period=2, samples="window", out_of_bounds="clip",
+                        explore_floor=0.2, forget=0.9)
   settings = [("default", base), ("varied", dataclasses.replace(base, protocol=varied))]
   assert [len(g) for g in study.lane_groups(settings)] == [2]
   _, lanes = study.run_sweep(settings, tmp_path / "sweep", progress=False)
