@@ -17,6 +17,16 @@ JAX GP library we could vet fits a masked, fixed-shape, vmapped loop):
   on a 21 × 21 grid of valid timings (t_offset − t_peak >= min gap);
 - holding: when the window just measured was inside the tolerance, the same timing is walked
   again, so a found optimum can meet the stopping rule (the rule the other methods face).
+
+With `fit_hypers` (issue 17's standard BO), the kernel has one length scale per timing (ARD) and
+they and the noise variance are fitted at every window by maximizing the GP's log marginal
+likelihood (type-II maximum likelihood; Rasmussen & Williams 2006, eq. 5.8)
+
+    log p(y | X, θ) = −½ (y − m)ᵀ K_θ⁻¹ (y − m) − ½ log |K_θ| − n/2 log 2π
+
+over log ℓ and log σ_n², with `fit_steps` Adam steps (optax) warm-started from the last
+window's values and kept inside [`FIT_BOUNDS`]; the signal variance and mean stay the empirical
+ones. Written for one subject, so the fit is vmapped with the rest of the protocol.
 """
 
 import dataclasses
@@ -24,13 +34,17 @@ from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+import optax
 from jax.scipy.stats import norm
 
 from hipexo_jax.pytrees import pytree
 from hipexo_jax.personalizer import Personalizer, Problem, StaticConfig, Window, only_if
-from hipexo_jax.validation import Integer, Range, field
+from hipexo_jax.validation import Flag, Integer, Range, field
 
 GRID = 21
+# Bounds of the fitted hyperparameters: length scales (normalized timing), noise (cost units).
+FIT_BOUNDS = {"length_scale": (0.03, 3.0), "noise": (1e-3, 10.0)}
 
 
 @pytree
@@ -81,21 +95,77 @@ def posterior(s: BOState, xq, length_scale, noise):
   return mu, sd
 
 
+@pytree
+class Hypers:
+  """Fitted kernel hyperparameters (their logarithms)."""
+  log_length_scale: jax.Array  # (2,) one per normalized timing
+  log_noise: jax.Array  # ()
+
+
+def neg_log_marginal_likelihood(s: BOState, h: Hypers):
+  """−log p(y | X, θ) of the valid observations (module docstring), with the empirical mean and
+  signal variance of `posterior`; masked rows carry no data and add only a constant."""
+  m = s.valid.astype(jnp.float32)
+  cnt = jnp.maximum(m.sum(), 1.0)
+  mean = jnp.sum(s.y * m) / cnt
+  var = jnp.maximum(jnp.sum(((s.y - mean) * m) ** 2) / cnt, 1.0)
+  x = s.x / jnp.exp(h.log_length_scale)
+  d2 = jnp.sum((x[:, None, :] - x[None, :, :]) ** 2, -1)
+  kxx = var * jnp.exp(-0.5 * d2) * m[:, None] * m[None, :] + jnp.diag(jnp.exp(h.log_noise) + (1.0 - m) * 1e6)
+  chol = jnp.linalg.cholesky(kxx)
+  yc = (s.y - mean) * m
+  a = jax.scipy.linalg.cho_solve((chol, True), yc)
+  return 0.5 * yc @ a + jnp.sum(m * jnp.log(jnp.diag(chol))) + 0.5 * cnt * jnp.log(2 * jnp.pi)
+
+
+def fit(s: BOState, h: Hypers, steps: int, learning_rate: float) -> Hypers:
+  """`steps` Adam steps (optax) on the negative log marginal likelihood from `h`, projected onto
+  `FIT_BOUNDS` after each step."""
+  lo = Hypers(jnp.full(2, np.log(FIT_BOUNDS["length_scale"][0]), jnp.float32), jnp.log(jnp.float32(FIT_BOUNDS["noise"][0])))
+  hi = Hypers(jnp.full(2, np.log(FIT_BOUNDS["length_scale"][1]), jnp.float32), jnp.log(jnp.float32(FIT_BOUNDS["noise"][1])))
+  opt = optax.adam(learning_rate)
+  grad = jax.grad(lambda h: neg_log_marginal_likelihood(s, h))
+
+  def step(c, _):
+    h, o = c
+    g = grad(h)
+    with jax.numpy_dtype_promotion("standard"):  # optax's bias correction mixes its int count and floats
+      upd, o = opt.update(g, o, h)
+    h = jax.tree.map(jnp.clip, optax.apply_updates(h, upd), lo, hi)
+    return (h, o), None
+
+  with jax.numpy_dtype_promotion("standard"):
+    o0 = opt.init(h)
+  (h, _), _ = jax.lax.scan(step, (h, o0), None, length=steps)
+  return h
+
+
 def expected_improvement(mu, sd, best):
   z = (best - mu) / sd
   return (best - mu) * norm.cdf(z) + sd * norm.pdf(z)
 
 
-def tell_ask(s: BOState, bounds, min_gap, timing, cost, in_tol, key, init_points: int,
-             length_scale, noise):
-  """Adds (timing, cost) of the window just walked; returns (state, next timing in %)."""
+def observe(s: BOState, bounds, timing, cost) -> BOState:
+  """Adds (timing, cost) of the window just walked to the sliding buffer."""
   i = s.n % s.x.shape[0]
-  s = BOState(x=s.x.at[i].set(normalize(bounds, timing)), y=s.y.at[i].set(jnp.log1p(cost)),
-              valid=s.valid.at[i].set(True), n=s.n + 1)
+  return BOState(x=s.x.at[i].set(normalize(bounds, timing)), y=s.y.at[i].set(jnp.log1p(cost)),
+                 valid=s.valid.at[i].set(True), n=s.n + 1)
+
+
+def tell_ask(s: BOState, bounds, min_gap, timing, cost, in_tol, key, init_points: int,
+             length_scale, noise, observed: bool = False):
+  """Adds (timing, cost) of the window just walked (unless already `observed`); returns
+  (state, next timing in %). `length_scale` is a scalar, or one per timing (ARD)."""
+  if not observed:
+    s = observe(s, bounds, timing, cost)
   u, ok = grid(bounds, min_gap)
   # Random initial design: uniform over the valid grid.
   pick = jax.random.categorical(key, jnp.where(ok, 0.0, -jnp.inf))
-  mu_all, sd_all = posterior(s, jnp.concatenate([u, s.x]), length_scale, noise)  # one factorization
+  if jnp.ndim(length_scale) == 0:
+    mu_all, sd_all = posterior(s, jnp.concatenate([u, s.x]), length_scale, noise)  # one factorization
+  else:  # ARD: the same kernel on inputs scaled per timing
+    scaled = s.replace(x=s.x / length_scale)
+    mu_all, sd_all = posterior(scaled, jnp.concatenate([u, s.x]) / length_scale, 1.0, noise)
   mu, sd, mu_obs = mu_all[:GRID ** 2], sd_all[:GRID ** 2], mu_all[GRID ** 2:]
   best = jnp.min(jnp.where(s.valid, mu_obs, jnp.inf))
   ei = jnp.where(ok, expected_improvement(mu, sd, best), -jnp.inf)
@@ -111,17 +181,44 @@ class BOConfig(StaticConfig):
   max_points: int = field(48, Integer(1))  # sliding buffer of observations in the GP
   length_scale: float = field(0.2, Range(0.0, 10.0, lo_open=True))  # kernel length scale, normalized timing
   noise: float = field(0.1, Range(0.0, 1e3, lo_open=True))  # observation noise variance, units of tol² of cost
+  # Type-II maximum likelihood of per-timing length scales and the noise (module docstring); the
+  # two above are then the starting values.
+  fit_hypers: bool = field(False, Flag())
+  fit_steps: int = field(20, Integer(1))  # Adam steps per window, warm-started
+  fit_learning_rate: float = field(0.05, Range(0.0, 1.0, lo_open=True))  # on log ℓ, log σ_n²
 
   name: ClassVar[str] = "bayesopt"
 
   def make(self) -> Personalizer:
     n0, m, ls, noise = self.init_points, self.max_points, self.length_scale, self.noise
+    if not self.fit_hypers:
+      def init_fn(params, problem: Problem, timing0, key):
+        return init(m), timing0
 
-    def init_fn(params, problem: Problem, timing0, key):
-      return init(m), timing0
+      def tell_ask_fn(params, problem: Problem, s: BOState, w: Window, key):
+        return only_if(w.do, lambda: tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, w.cost,
+                                               w.in_tol, key, n0, ls, noise), (s, w.timing))
 
-    def tell_ask_fn(params, problem: Problem, s: BOState, w: Window, key):
-      return only_if(w.do, lambda: tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, w.cost,
-                                             w.in_tol, key, n0, ls, noise), (s, w.timing))
+      return Personalizer(self.name, init_fn, tell_ask_fn, lambda s: {"observations": s.n})
 
-    return Personalizer(self.name, init_fn, tell_ask_fn, lambda s: {"observations": s.n})
+    steps, lr = self.fit_steps, self.fit_learning_rate
+    h0 = Hypers(jnp.full(2, np.log(ls), jnp.float32), jnp.log(jnp.float32(noise)))
+
+    def init_fit(params, problem: Problem, timing0, key):
+      return (init(m), h0), timing0
+
+    def tell_ask_fit(params, problem: Problem, state, w: Window, key):
+      def update():
+        s, h = state
+        s = observe(s, problem.bounds, w.timing, w.cost)
+        h = fit(s, h, steps, lr)
+        s, nxt = tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, w.cost, w.in_tol, key, n0,
+                          jnp.exp(h.log_length_scale), jnp.exp(h.log_noise), observed=True)
+        return (s, h), nxt
+      return only_if(w.do, update, (state, w.timing))
+
+    def report_fit(state):
+      s, h = state
+      return {"observations": s.n, "length_scale": jnp.exp(h.log_length_scale), "noise": jnp.exp(h.log_noise)}
+
+    return Personalizer(self.name, init_fit, tell_ask_fit, report_fit)

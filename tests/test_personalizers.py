@@ -33,9 +33,15 @@ def drive(cfg, landscape, key, windows=160):
   return surrogate.windows(cfg, cfg.traced(), key, windows, landscape, NOISE)
 
 
-@pytest.mark.parametrize("name,landscape,tol_pct", [("bayesopt", bowl, 2.5), ("cmaes", bowl, 2.5)])
+# Issue 17's variants, through the same interface tests as the methods.
+VARIANTS = {"bayesopt_fit": bayesopt.BOConfig(fit_hypers=True),
+            "lspi_shrink_forget": personalizers.config("lspi", explore_floor=0.2, forget=0.95)}
+
+
+@pytest.mark.parametrize("name,landscape,tol_pct", [("bayesopt", bowl, 2.5), ("cmaes", bowl, 2.5),
+                                                    ("bayesopt_fit", bowl, 2.5)])
 def test_optimizers_find_the_known_optimum(name, landscape, tol_pct):
-  cfg = dataclasses.replace(CFG, personalizer=name)
+  cfg = dataclasses.replace(CFG, personalizer=VARIANTS.get(name, name))
   run = jax.jit(jax.vmap(lambda k: drive(cfg, landscape, k)))
   s, _ = run(jax.random.split(jax.random.key(0), 16))
   conv = np.asarray(s.converged)
@@ -61,9 +67,9 @@ def test_fixed_never_moves():
   np.testing.assert_array_equal(np.asarray(path), np.tile([27.0, 44.0], (30, 1)))
 
 
-@pytest.mark.parametrize("name", personalizers.NAMES)
+@pytest.mark.parametrize("name", personalizers.NAMES + tuple(VARIANTS))
 def test_shared_interface(name):
-  cfg = dataclasses.replace(CFG, personalizer=name, stop_count=10 ** 6)  # never stop: all windows
+  cfg = dataclasses.replace(CFG, personalizer=VARIANTS.get(name, name), stop_count=10 ** 6)  # never stop: all windows
   keys = jax.random.split(jax.random.key(3), 3)
   batch = jax.jit(jax.vmap(lambda k: drive(cfg, ramp, k, 60)[1]))(keys)
   path = np.asarray(batch)
@@ -98,6 +104,55 @@ def test_oracle_goes_straight_to_the_nearest_contour_point_and_holds():
   np.testing.assert_allclose(path[0], nearest, atol=1e-4)
   np.testing.assert_array_equal(path, np.tile(path[0], (30, 1)))
   assert bool(s.converged) and int(s.n_updates) == CFG.stop_count
+
+
+def _numpy_nlml(x, y, ls, noise):
+  """−log marginal likelihood of a GP with the empirical mean and variance (at least 1), NumPy."""
+  mean = y.mean()
+  var = max(np.mean((y - mean) ** 2), 1.0)
+  d2 = np.sum(((x[:, None] - x[None]) / ls) ** 2, -1)
+  k = var * np.exp(-0.5 * d2) + noise * np.eye(len(y))
+  yc = y - mean
+  sign, logdet = np.linalg.slogdet(k)
+  return 0.5 * yc @ np.linalg.solve(k, yc) + 0.5 * logdet + 0.5 * len(y) * np.log(2 * np.pi)
+
+
+def _gp_sample(n, ls, noise, seed):
+  rng = np.random.default_rng(seed)
+  x = rng.uniform(size=(n, 2))
+  d2 = np.sum(((x[:, None] - x[None]) / np.asarray(ls)) ** 2, -1)
+  y = rng.multivariate_normal(np.zeros(n), 2.0 * np.exp(-0.5 * d2) + noise * np.eye(n))
+  return x, y + 3.0
+
+
+def test_gp_marginal_likelihood_matches_numpy():
+  """The masked −log p(y | X, θ) on 30 of 48 slots equals NumPy's on the 30 points alone."""
+  x, y = _gp_sample(30, (0.15, 0.6), 0.05, 3)
+  s = bayesopt.init(48)
+  s = s.replace(x=s.x.at[:30].set(x), y=s.y.at[:30].set(y), valid=s.valid.at[:30].set(True), n=jnp.asarray(30))
+  h = bayesopt.Hypers(jnp.log(jnp.array([0.2, 0.4])), jnp.log(jnp.float32(0.1)))
+  got = float(bayesopt.neg_log_marginal_likelihood(s, h))
+  assert got == pytest.approx(_numpy_nlml(x, y, np.array([0.2, 0.4]), 0.1), rel=1e-4)
+
+
+def test_hyperparameter_fit_reaches_the_likelihood_optimum():
+  """Adam (optax) on the masked likelihood against SciPy's L-BFGS-B on NumPy's, same bounds: the
+  fitted −log likelihood within 0.05 of SciPy's optimum (values ~ 40), and the anisotropy of
+  the generating kernel (ℓ = 0.15, 0.6) recovered in the length scales' order."""
+  from scipy import optimize
+  x, y = _gp_sample(40, (0.15, 0.6), 0.05, 4)
+  s = bayesopt.init(48)
+  s = s.replace(x=s.x.at[:40].set(x), y=s.y.at[:40].set(y), valid=s.valid.at[:40].set(True), n=jnp.asarray(40))
+  h0 = bayesopt.Hypers(jnp.log(jnp.full(2, 0.2, jnp.float32)), jnp.log(jnp.float32(0.1)))
+  h = jax.jit(lambda s, h: bayesopt.fit(s, h, 400, 0.05))(s, h0)
+  got = float(bayesopt.neg_log_marginal_likelihood(s, h))
+  b = [np.log(bayesopt.FIT_BOUNDS["length_scale"])] * 2 + [np.log(bayesopt.FIT_BOUNDS["noise"])]
+  ref = optimize.minimize(lambda t: _numpy_nlml(x, y, np.exp(t[:2]), np.exp(t[2])), np.log([0.2, 0.2, 0.1]),
+                          method="L-BFGS-B", bounds=b)
+  assert got <= ref.fun + 0.05, (got, ref.fun)
+  assert got < float(bayesopt.neg_log_marginal_likelihood(s, h0)) - 1.0
+  ls = np.exp(np.asarray(h.log_length_scale))
+  assert ls[0] < ls[1], ls
 
 
 def test_gp_posterior_matches_numpy():
