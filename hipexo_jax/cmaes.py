@@ -18,9 +18,11 @@ from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from hipexo_jax import prior as prior_lib
 from hipexo_jax.pytrees import pytree
-from hipexo_jax.personalizer import Personalizer, Problem, StaticConfig, Window, only_if
+from hipexo_jax.personalizer import Personalizer, Problem, StaticConfig, Window, only_if, start_timing
 from hipexo_jax.validation import Range, field
 
 N = 2
@@ -111,18 +113,43 @@ def tell_ask(s: CMAState, bounds, min_gap, timing, cost, in_tol, key):
   return s, jnp.where(in_tol, timing, proposal)
 
 
+@pytree
+class CMAESParams:
+  """Per-subject parameters: the initial mean (a prior's timing, %; NaN: the shared random one)."""
+  init_timing: jax.Array  # (2,)
+
+
 @dataclasses.dataclass(frozen=True)
 class CMAESConfig(StaticConfig):
-  """CMA-ES over the timing (module docstring); all fields static."""
+  """CMA-ES over the timing (module docstring); all fields static. With a population prior
+  (`prior.py`) the search starts at each subject's predicted timing (the same start the LSPI
+  variant gets); the prior's gain has no use here."""
   sigma0: float = field(0.25, Range(0.0, 1.0, lo_open=True))  # initial step size, normalized timing
+  prior: object = field(None, prior_lib.rule)
 
   name: ClassVar[str] = "cmaes"
+  TRACED: ClassVar[tuple] = ("prior",)  # it reaches the loop only through the per-subject init_timing
+
+  def __post_init__(self):
+    prior_lib.coerce(self)
+    super().__post_init__()
+
+  @property
+  def subject_params(self):
+    """With a prior, the per-subject parameters' hook (`trials.run`, the study runner); else None."""
+    if self.prior is None:
+      return None
+    return lambda subjects, subject_ids, seed, cfg: prior_lib.subject_params(self, subjects, cfg)
+
+  def traced(self) -> CMAESParams:
+    return CMAESParams(init_timing=np.full(2, np.nan, np.float32))
 
   def make(self) -> Personalizer:
     sigma0 = self.sigma0
 
-    def init_fn(params, problem: Problem, timing0, key):
-      return init(problem.bounds, problem.min_gap_pct, timing0, sigma0, jax.random.fold_in(key, 1)), timing0
+    def init_fn(params: CMAESParams, problem: Problem, timing0, key):
+      t0 = start_timing(params.init_timing, timing0)
+      return init(problem.bounds, problem.min_gap_pct, t0, sigma0, jax.random.fold_in(key, 1)), t0
 
     def tell_ask_fn(params, problem: Problem, s: CMAState, w: Window, key):
       return only_if(w.do, lambda: tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, w.cost,

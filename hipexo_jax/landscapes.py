@@ -198,7 +198,7 @@ def population(preset: str = "adults", n: int = 16, seed: int = 0, chunk_size: i
   for k, v in an.items():
     data[k] = (("subject", "point"), v.astype(np.float32)) if v.ndim == 2 else (("subject",), v)
   data["reachable"] = (("subject",), an["reachable"].astype(np.int32))
-  for k in ("body_mass_kg", "height_m", "speed_mps"):
+  for k in ("body_mass_kg", "height_m", "speed_mps", "stride_s"):
     data[k] = (("subject",), np.array([getattr(s, k) for s in subs]))
   data["adaptation_model"] = (("subject",), np.array([s.adaptation for s in subs]).astype(str))
   data["male"] = (("subject",), meta["male"].astype(np.int32))

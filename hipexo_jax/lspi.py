@@ -45,7 +45,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from hipexo_jax.pytrees import pytree
-from hipexo_jax.personalizer import Personalizer, Problem, Window, apply_action
+from hipexo_jax import prior as prior_lib
+from hipexo_jax.personalizer import Personalizer, Problem, Window, apply_action, start_timing
 from hipexo_jax.validation import Flag, Integer, Numbers, OneOf, Range, SPDMatrix, check_fields, field
 
 
@@ -67,6 +68,7 @@ class LSPIParams:
   explore_floor: jax.Array  # exploration std × (floor + (1 − floor) min(1, |x| / explore_x_ref))
   explore_x_ref: jax.Array  # |x| at and above which the exploration is full
   forget: jax.Array  # λ: the running sums are multiplied by λ before each new sample (1: no forgetting)
+  init_timing: jax.Array  # (2,) the subject's initial timing, % (a prior's; NaN: the shared random one)
 
 
 @pytree
@@ -276,30 +278,43 @@ class LSPIConfig:
   explore_floor: float = field(1.0, Range(0.0, 1.0))  # exploration shrinks to this fraction at x = 0 (1: constant)
   explore_x_ref: float = field(0.14, Range(0.0, 1e3, lo_open=True))  # |x| of full exploration (2 tolerances at α = 7)
   forget: float = field(1.0, Range(0.0, 1.0, lo_open=True))  # LSTD-Q forgetting factor λ per sample (1: none)
+  # A population prior (`prior.py`): each subject's initial timing from its features, and the
+  # initial gain (replacing init_gain_low/high). None: the paper's random start.
+  prior: object = field(None, prior_lib.rule)
   max_policy_updates: int = field(18, Integer(1))  # weights recorded (15 min / 15 windows of 3.5 s)
 
   name: ClassVar[str] = "lspi"
   TRACED: ClassVar[tuple] = ("gamma", "r_x", "r_u", "ridge", "explore_std_pct", "init_gain_low",
                              "init_gain_high", "stability_check", "fallback_after", "update_period",
-                             "samples", "out_of_bounds", "explore_floor", "explore_x_ref", "forget")
+                             "samples", "out_of_bounds", "explore_floor", "explore_x_ref", "forget",
+                             "prior")  # the prior reaches the loop only through traced() / subject_params
 
   def __post_init__(self):
+    prior_lib.coerce(self)
     check_fields(self)
     if np.any(np.asarray(self.init_gain_low) > np.asarray(self.init_gain_high)):
       raise ValueError("init_gain_low is not allowed: must be <= init_gain_high")
 
+  @property
+  def subject_params(self):
+    """With a prior, the per-subject parameters' hook (`trials.run`, the study runner); else None."""
+    if self.prior is None:
+      return None
+    return lambda subjects, subject_ids, seed, cfg: prior_lib.subject_params(self, subjects, cfg)
+
   def traced(self) -> LSPIParams:
     f = lambda v: np.asarray(v, np.float32)
+    low, high = (self.init_gain_low, self.init_gain_high) if self.prior is None else (self.prior.gain,) * 2
     return LSPIParams(gamma=f(self.gamma), r_x=f(self.r_x), r_u=f(self.r_u), ridge=f(self.ridge),
-                      explore_std_pct=f(self.explore_std_pct), init_gain_low=f(self.init_gain_low),
-                      init_gain_high=f(self.init_gain_high),
+                      explore_std_pct=f(self.explore_std_pct), init_gain_low=f(low),
+                      init_gain_high=f(high),
                       check_stability=np.asarray(self.stability_check, bool),
                       fallback_after=np.asarray(self.fallback_after, np.int32),
                       update_period=np.asarray(self.update_period, np.int32),
                       window_samples=np.asarray(self.samples == "window", bool),
                       clip=np.asarray(self.out_of_bounds == "clip", bool),
                       explore_floor=f(self.explore_floor), explore_x_ref=f(self.explore_x_ref),
-                      forget=f(self.forget))
+                      forget=f(self.forget), init_timing=np.full(2, np.nan, np.float32))
 
   def make(self) -> Personalizer:
     """The Personalizer of this config's static fields (the traced ones come as `params`)."""
@@ -311,7 +326,8 @@ class LSPIConfig:
       return PersonalizerState(
           learner=learner, have_prev=jnp.zeros((), bool), x_prev=z, u_prev=jnp.zeros(2),
           n_windows=jnp.zeros((), jnp.int32), initial_gain=learner.gain,
-          weights=jnp.full((n_pol, 6), jnp.nan), weights_at=jnp.full((n_pol,), -1, jnp.int32)), timing0
+          weights=jnp.full((n_pol, 6), jnp.nan), weights_at=jnp.full((n_pol,), -1, jnp.int32)), \
+          start_timing(params.init_timing, timing0)
 
     def tell_ask(params: LSPIParams, problem: Problem, s: PersonalizerState, w: Window, key):
       n_pol_before = s.learner.n_policy_updates + s.learner.n_rejected + s.learner.n_unstable

@@ -73,6 +73,12 @@ def random_timing(problem: Problem, key):
   return jnp.stack([peak, jax.random.uniform(k2, minval=lo, maxval=bounds[1, 1])])
 
 
+def start_timing(init_timing, timing0):
+  """A personalizer's first timing: its own `init_timing` (e.g. a population prior's, `prior.py`)
+  where it has one (not NaN), else the shared random initial timing."""
+  return jnp.where(jnp.isnan(init_timing), timing0, init_timing)
+
+
 def apply_action(problem: Problem, timing, u, clip):
   """(new timing, applied u) of an increment u: a proposal that leaves the box keeps the old
   timing (`clip` false, the paper's Trial 3) or is clipped into it (`clip` true; a bool, traced

@@ -29,7 +29,8 @@ def params():
       init_gain_low=jnp.array([-0.5, 0.2], jnp.float32), init_gain_high=jnp.array([-0.5, 0.2], jnp.float32),
       check_stability=jnp.asarray(True), fallback_after=jnp.asarray(2, jnp.int32),
       update_period=jnp.asarray(15, jnp.int32), window_samples=jnp.asarray(False), clip=jnp.asarray(False),
-      explore_floor=jnp.float32(1.0), explore_x_ref=jnp.float32(0.14), forget=jnp.float32(1.0))
+      explore_floor=jnp.float32(1.0), explore_x_ref=jnp.float32(0.14), forget=jnp.float32(1.0),
+      init_timing=jnp.full(2, jnp.nan, jnp.float32))
 
 
 def dare_gain():

@@ -55,3 +55,20 @@ def test_protocol_ran_and_records_are_consistent(pair):
   assert np.all(np.abs(pair["eta_final"][conv] - 0.16) <= 0.01 + 1e-6)
   for k in ("eta", "peak_positive_power_w", "human_effort_nm"):
     assert np.all(np.isfinite(pair[f"zero_torque_{k}"])), k
+
+
+def test_population_prior_sets_each_subjects_start(bodies, pair):
+  """With a prior (`prior.py`), each subject starts at its own predicted timing with the prior's
+  gain (the same compiled loop: the prior reaches it only as traced parameters), and the run
+  goes on from there; without one, the shared random start."""
+  from hipexo_jax import prior
+  p = prior.Prior(feature_mean=(75.0, 1.75, 1.1), feature_scale=(15.0, 0.1, 0.1),
+                  timing_coef=((26.0, 1.5, -1.0, 2.0), (44.0, 1.0, 0.5, -1.5)), gain=(-8.0, -4.0), alpha=7.0)
+  subs = [bodies[i] for i in BATCH]
+  r = trials.run(subs, SHORT.replace(prior=p), seed=7)
+  bounds = np.array([SHORT.peak_bounds_pct, SHORT.offset_bounds_pct])
+  want = np.stack([p.timing(s, bounds, SHORT.min_gap_pct) for s in subs])
+  np.testing.assert_array_equal(r["initial_timing"], want)
+  np.testing.assert_array_equal(r["initial_gain"], np.tile(np.float32(p.gain), (len(subs), 1)))
+  assert not np.array_equal(pair["initial_timing"], want)
+  assert np.all(r["action_updates"] > 0)
