@@ -1,6 +1,7 @@
 """Population summaries and plots from a study dataset (`study.nc`)."""
 
 import json
+import math
 import pathlib
 
 import numpy as np
@@ -65,6 +66,7 @@ def summarize(ds) -> dict:
     return {"subjects": int(mask.sum()), "success_rate": float(c.mean()) if mask.any() else None,
             "median_action_updates": float(np.median(upd)) if len(upd) else None,
             "median_assisted_time_s": float(np.median(t)) if len(t) else None,
+            "p90_assisted_time_s": float(np.percentile(t, 90)) if len(t) else None,  # of those converged
             "median_effort_reduction": float(np.median(red)) if len(red) else None}
   everyone = np.ones_like(conv)
   models = ds["adaptation_model"].values if "adaptation_model" in ds else np.array(["none"] * len(conv))
@@ -121,6 +123,16 @@ def plots(ds, out_dir) -> list[pathlib.Path]:
   ax[1, 1].set_ylabel("final t_offset (%)")
   paths.append(save(fig, out / "population.png"))
   return paths
+
+
+def wilson(k: int, n: int, z: float = 1.96):
+  """95 % Wilson score interval of a binomial proportion k / n."""
+  if n == 0:
+    return (math.nan, math.nan)
+  p = k / n
+  c = (p + z * z / (2 * n)) / (1 + z * z / n)
+  h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+  return (c - h, c + h)
 
 
 def hold_time(time_s, eta, eta_target: float, tol: float, count: int, after_s: float = -np.inf):

@@ -200,12 +200,10 @@ def load(path):
 
 def lane_groups(settings) -> list:
   """The groups (of two or more) of named settings that differ only in traced protocol fields
-  (same population, same compiled loop) and need no per-subject parameters: each group runs as
-  lanes of one loop."""
+  (same population, same compiled loop; a personalizer's per-subject parameters, e.g. a prior's
+  initial timings, are traced too): each group runs as lanes of one loop."""
   groups = {}
   for name, sp in settings:
-    if getattr(sp.protocol.personalizer, "subject_params", None) is not None:
-      continue
     groups.setdefault(dataclasses.replace(sp, protocol=sp.protocol.static()), []).append((name, sp))
   return [g for g in groups.values() if len(g) > 1]
 
@@ -229,7 +227,12 @@ def _run_as_lanes(settings, out: pathlib.Path, progress: bool):
   for i in todo:
     subs, ids, meta, n = _chunk_subjects(base, i)
     k = len(subs)
-    pp = [sp.protocol.traced() for sp in specs for _ in range(k)]
+    pp = []
+    for sp in specs:
+      hook = getattr(sp.protocol.personalizer, "subject_params", None)
+      own = [sp.protocol.traced()] * k if hook is None else [
+          sp.protocol.traced().replace(personalizer=q) for q in hook(subs, [int(i) for i in ids], base.seed, sp.protocol)]
+      pp += own
     r = trials.run(subs * len(specs), base.protocol, seed=base.seed, subject_ids=np.tile(ids, len(specs)),
                    protocol_params=pp)
     for j, (name, _) in enumerate(settings):

@@ -66,23 +66,13 @@ def settings(base: study.StudySpec, only=None, oracle: bool = True):
   return out
 
 
-def wilson(k: int, n: int, z: float = 1.96):
-  """95 % Wilson score interval of a binomial proportion k / n."""
-  if n == 0:
-    return (math.nan, math.nan)
-  p = k / n
-  c = (p + z * z / (2 * n)) / (1 + z * z / n)
-  h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-  return (c - h, c + h)
-
-
 def summarize(sweep, studies) -> dict:
   rows = {}
   for name, ds in studies.items():
     conv = ds["converged"].values.astype(bool)
     t = ds["assisted_time_s"].values[conv]
     rows[name] = {"subjects": int(len(conv)), "success_rate": float(conv.mean()),
-                  "success_ci95": wilson(int(conv.sum()), len(conv)),
+                  "success_ci95": report.wilson(int(conv.sum()), len(conv)),
                   "median_time_s": float(np.median(t)) if len(t) else None}
   base = rows["default"]["success_rate"]
   effects = sorted(((name, r["success_rate"] - base) for name, r in rows.items() if name not in ("default", "oracle")),

@@ -113,12 +113,15 @@ def test_settings_as_lanes_equal_separate_studies(tmp_path):
   the suite's 4-lane shape); each setting's dataset equals its own study's (chunks of 2). The
   varied setting changes every kind of traced field: a float (γ), the window length, the update
   period, the two rules (samples, out of bounds) and the variants (shrinking exploration,
-  forgetting)."""
+  forgetting, a population prior: per-subject initial timings)."""
   import dataclasses
   import xarray as xr
+  from hipexo_jax import prior
+  pr = prior.Prior(feature_mean=(75.0, 1.75, 1.1), feature_scale=(15.0, 0.1, 0.1),
+                   timing_coef=((26.0, 1.5, -1.0, 2.0), (44.0, 1.0, 0.5, -1.5)), gain=(-8.0, -4.0), alpha=7.0)
   base = study.StudySpec(preset="adults", subjects=2, seed=4, chunk_size=2, protocol=SHORT)
   varied = SHORT.replace(gamma=0.8, window_cycles=3, update_period=2, samples="window", out_of_bounds="clip",
-                        explore_floor=0.2, forget=0.9)
+                        explore_floor=0.2, forget=0.9, prior=pr)
   settings = [("default", base), ("varied", dataclasses.replace(base, protocol=varied))]
   assert [len(g) for g in study.lane_groups(settings)] == [2]
   _, lanes = study.run_sweep(settings, tmp_path / "sweep", progress=False)
@@ -130,3 +133,11 @@ def test_settings_as_lanes_equal_separate_studies(tmp_path):
   # The varied window length reaches the loop: fewer windows fit the same 12 s (2 vs 4 for the
   # subject that does not stop; the other stops after 3 windows either way).
   assert lanes["varied"]["action_updates"].values.sum() < lanes["default"]["action_updates"].values.sum()
+
+
+@pytest.mark.parametrize("k,n", [(0, 8), (5, 10), (243, 256), (256, 256)])
+def test_wilson_interval_matches_scipy(k, n):
+  from scipy import stats
+  from hipexo_jax import report
+  ref = stats.binomtest(k, n).proportion_ci(0.95, method="wilson")
+  np.testing.assert_allclose(report.wilson(k, n), (ref.low, ref.high), atol=1e-3)  # z = 1.96 vs 1.95996

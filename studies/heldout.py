@@ -1,0 +1,176 @@
+"""Which online personalizer to use: tuned on one population, reported on another (issue 17).
+
+1. Training population (`--train-seed`, `--train-subjects`): its landscapes (`landscapes.population`,
+   OUT/train/landscapes.nc) fit the population prior (`prior.py`, OUT/prior.json); with `--tune`,
+   the LSPI variants' levels (shrinking exploration's floor × LSTD-Q forgetting, as lanes of one
+   loop) are chosen on it (highest success, then shortest median time; OUT/train/tune/).
+2. Held-out population (`--seed`, `--subjects`, all adaptation models): every method on the same
+   subjects, OUT/test/<setting>/: the paper's LSPI, each LSPI variant alone and all together, BO
+   with and without the marginal-likelihood fit of its hyperparameters, CMA-ES with and without the
+   prior's start, and the oracle (the ceiling).
+3. With `--changes`, the speed (× `--speed-factor`) and load (+ `--load-kg`) changes after
+   `--change-after` s of assisted walking, stopping rule off, for the methods named in
+   `--change-methods`: the fraction that re-held |η̄ − η_t| <= tol for stop_count windows after the
+   change and the median time to do so (OUT/changes/).
+
+OUT/heldout.json: per setting the success rate with its 95 % Wilson interval, the median and 90th
+percentile assisted time to converge (of those converged), the median effort reduction, the share
+of the oracle's success, per adaptation model too; the tuning population and the chosen levels.
+OUT/compare.png: the time-to-converge distributions.
+
+  python studies/heldout.py --train-subjects 256 --subjects 256 --chunk-size 256 --tune --changes   # one GPU
+  python studies/heldout.py --train-subjects 32 --subjects 16 --chunk-size 16 --out out/studies/heldout  # the CPU
+"""
+
+import dataclasses
+import json
+import pathlib
+import sys
+
+import numpy as np
+
+import _common
+from hipexo_jax import compare, landscapes, prior as prior_lib, report, study
+from hipexo_jax.bayesopt import BOConfig
+from hipexo_jax.cmaes import CMAESConfig
+
+# A priori levels, used without --tune (and the grid --tune chooses from).
+FLOORS = (0.5, 0.25, 0.0)
+FORGETS = (1.0, 0.98, 0.95)
+DEFAULT_LEVELS = {"explore_floor": 0.25, "forget": 0.98}
+
+
+def train_prior(args, out: pathlib.Path):
+  path = out / "prior.json"
+  if path.exists():
+    return prior_lib.load(str(path))
+  land_path = out / "train" / "landscapes.nc"
+  if land_path.exists():
+    ds = study.load(land_path)
+  else:
+    ds = landscapes.population(args.preset, args.train_subjects, args.train_seed,
+                               chunk_size=min(args.chunk_size or args.train_subjects, args.train_subjects),
+                               progress=not args.quiet)
+    land_path.parent.mkdir(parents=True, exist_ok=True)
+    study.write_dataset(ds, land_path)
+  p = prior_lib.fit(ds)
+  p.save(path)
+  return p
+
+
+def tune(base: study.StudySpec, out: pathlib.Path, progress: bool) -> dict:
+  """The (explore_floor, forget) of the highest success, then shortest median, on `base`."""
+  settings = [(f"floor={f:g},forget={l:g}", _common.vary(base, explore_floor=f, forget=l)) for f in FLOORS for l in FORGETS]
+  _, studies = study.run_sweep(settings, out, progress=progress)
+  score = {}
+  for (name, _), (f, l) in zip(settings, [(f, l) for f in FLOORS for l in FORGETS]):
+    s = report.summarize(studies[name])
+    score[(f, l)] = (s["success_rate"], -(s["median_assisted_time_s"] or np.inf))
+  f, l = max(score, key=score.get)
+  return {"explore_floor": f, "forget": l,
+          "scores": {f"floor={a:g},forget={b:g}": {"success_rate": v[0], "median_time_s": -v[1]} for (a, b), v in score.items()}}
+
+
+def settings(base: study.StudySpec, levels: dict, prior) -> list:
+  lv = {k: levels[k] for k in ("explore_floor", "forget")}
+  return [
+      ("lspi", _common.vary(base, personalizer="lspi")),
+      ("lspi_shrink", _common.vary(base, personalizer="lspi", explore_floor=lv["explore_floor"])),
+      ("lspi_forget", _common.vary(base, personalizer="lspi", forget=lv["forget"])),
+      ("lspi_prior", _common.vary(base, personalizer="lspi", prior=prior)),
+      ("lspi_all", _common.vary(base, personalizer="lspi", prior=prior, **lv)),
+      ("bayesopt", _common.vary(base, personalizer="bayesopt")),
+      ("bayesopt_fit", _common.vary(base, personalizer=BOConfig(fit_hypers=True))),
+      ("cmaes", _common.vary(base, personalizer="cmaes")),
+      ("cmaes_prior", _common.vary(base, personalizer=CMAESConfig(prior=prior))),
+      ("oracle", _common.vary(base, personalizer="oracle")),
+  ]
+
+
+def row(ds, ceiling=None) -> dict:
+  s = report.summarize(ds)
+  conv = ds["converged"].values.astype(bool)
+  def pick(d, mask):
+    k = int(conv[mask].sum())
+    return {"subjects": d["subjects"], "success_rate": d["success_rate"], "success_ci95": report.wilson(k, int(mask.sum())),
+            "median_time_to_converge_s": d["median_assisted_time_s"], "p90_time_to_converge_s": d["p90_assisted_time_s"],
+            "effort_reduction": d["median_effort_reduction"]}
+  models = ds["adaptation_model"].values
+  out = pick(s, np.ones_like(conv))
+  out["share_of_ceiling"] = None if not ceiling else s["success_rate"] / ceiling
+  out["by_adaptation_model"] = {m: pick(v, models == m) for m, v in s["by_adaptation_model"].items()}
+  if "failure_classes" in s:
+    out["failure_classes"] = s["failure_classes"]["all"]
+  return out
+
+
+def changes(base: study.StudySpec, methods: list, named: dict, args, out: pathlib.Path) -> dict:
+  """Re-hold after a speed and a load change (the stopping rule off so that every method goes on)."""
+  count, p = base.protocol.stop_count, base.protocol
+  t_event = p.zero_torque_s + args.change_after
+  res = {}
+  for kind, ev in (("speed", {"event_speed_factor": args.speed_factor}), ("load", {"event_load_kg": args.load_kg})):
+    runs = []
+    for m in methods:
+      spec = dataclasses.replace(named[m], event_time_s=t_event, **ev)
+      runs.append((m, dataclasses.replace(spec, protocol=spec.protocol.replace(stop_count=10 ** 6))))
+    _, studies = study.run_sweep(runs, out / kind, progress=not args.quiet)
+    res[kind] = {}
+    for m, ds in studies.items():
+      after = report.hold_time(ds["time_s"].values, ds["eta"].values, p.eta_target, p.stop_tol, count,
+                               after_s=t_event) - t_event
+      ok = np.isfinite(after)
+      res[kind][m] = {"subjects": int(len(after)), "re_held": float(ok.mean()), "re_held_ci95": report.wilson(int(ok.sum()), len(ok)),
+                      "median_time_to_re_hold_s": float(np.median(after[ok])) if ok.any() else None}
+  return res
+
+
+def main(argv=None):
+  ap = _common.parser(__doc__, subjects=16, out="out/studies/heldout")
+  ap.add_argument("--train-seed", type=int, default=1, help="the tuning population's seed (default 1; --seed is the held-out one)")
+  ap.add_argument("--train-subjects", type=int, default=32)
+  ap.add_argument("--tune", action="store_true", help="choose the LSPI variants' levels on the training population")
+  ap.add_argument("--changes", action="store_true", help="also the speed- and load-change comparison")
+  ap.add_argument("--change-methods", nargs="*", default=["lspi", "lspi_all", "bayesopt", "cmaes"])
+  ap.add_argument("--change-after", type=float, default=240.0, help="s of assisted walking before the change")
+  ap.add_argument("--speed-factor", type=float, default=1.2)
+  ap.add_argument("--load-kg", type=float, default=10.0)
+  args = ap.parse_args(argv)
+  if args.train_seed == args.seed:
+    raise ValueError(f"train_seed={args.train_seed} is not allowed: must differ from --seed (the held-out population)")
+  if not isinstance(args.train_subjects, int) or args.train_subjects < 8:
+    raise ValueError(f"train_subjects={args.train_subjects!r} is not allowed: an integer >= 8")
+  base = _common.base_spec(args)
+  out = pathlib.Path(args.out)
+  out.mkdir(parents=True, exist_ok=True)
+  p = train_prior(args, out)
+  levels = dict(DEFAULT_LEVELS, chosen="a priori")
+  if args.tune:
+    train = dataclasses.replace(base, seed=args.train_seed, subjects=args.train_subjects,
+                                chunk_size=min(base.chunk_size, args.train_subjects))
+    levels = dict(tune(train, out / "train" / "tune", not args.quiet), chosen="tuned on the training population")
+  named = dict(settings(base, levels, p))
+  for m in args.change_methods:
+    if m not in named:
+      raise ValueError(f"change_methods={m!r} is not allowed: must be among {', '.join(named)}")
+  _, studies = study.run_sweep(list(named.items()), out / "test", progress=not args.quiet)
+  ceiling = report.summarize(studies["oracle"])["success_rate"]
+  res = {"held_out": {"preset": base.preset, "seed": base.seed, "subjects": base.subjects},
+         "tuned_on": {"preset": base.preset, "seed": args.train_seed, "subjects": args.train_subjects,
+                      "prior": p.as_dict(), "levels": levels},
+         "methods": {name: row(ds, ceiling) for name, ds in studies.items()},
+         "git_commit": studies["lspi"].attrs["git_commit"]}
+  if args.changes:
+    res["changes"] = changes(base, args.change_methods, named, args, out / "changes")
+  compare.plots(studies, out, base.protocol)
+  _common.write_json(out / "heldout.json", res)
+  for name, r in res["methods"].items():
+    lo, hi = r["success_ci95"]
+    t = r["median_time_to_converge_s"]
+    print(f"  {name:14s} success {r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]  median "
+          f"{'-' if t is None else f'{t:.0f} s'}  share of ceiling {r['share_of_ceiling'] or 0:.2f}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(_common.run(main))
