@@ -109,6 +109,7 @@ def _payload(r: dict, subs, meta, n: int) -> dict:
   reported = set(r) - set(trials.flatten_fields())  # the personalizer's own diagnostics
   keep = set(PER_SUBJECT + PER_UPDATE + METRICS) | {k for k in reported if np.ndim(r[k]) == 1}
   out = {k: np.asarray(v)[:n] for k, v in r.items() if k in keep}
+  out["initial_t_peak"], out["initial_t_offset"] = (np.asarray(r["initial_timing"])[:n, j] for j in (0, 1))
   out["subject_id"] = meta["subject_id"]
   out["male"] = meta["male"]
   for k in ("body_mass_kg", "height_m", "speed_mps", "stride_cv"):
@@ -151,7 +152,8 @@ def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
   for i in range(n_chunks):
     with np.load(out / "chunks" / f"chunk_{i:05d}.npz") as z:
       parts.append(dict(z))
-  cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+  # Keys every chunk has (a chunk written by an earlier version may lack a later diagnostic).
+  cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if all(k in p for p in parts)}
   sid = cat.pop("subject_id")
   data = {}
   for k, v in cat.items():

@@ -38,6 +38,8 @@ from hipexo_jax.cmaes import CMAESConfig
 FLOORS = (0.5, 0.25, 0.0)
 FORGETS = (1.0, 0.98, 0.95)
 DEFAULT_LEVELS = {"explore_floor": 0.25, "forget": 0.98}
+NAMES = ("lspi", "lspi_shrink", "lspi_forget", "lspi_prior", "lspi_all", "bayesopt", "bayesopt_fit", "cmaes",
+         "cmaes_prior", "oracle")
 
 
 def train_prior(args, out: pathlib.Path):
@@ -73,7 +75,7 @@ def tune(base: study.StudySpec, out: pathlib.Path, progress: bool) -> dict:
 
 def settings(base: study.StudySpec, levels: dict, prior) -> list:
   lv = {k: levels[k] for k in ("explore_floor", "forget")}
-  return [
+  out = [
       ("lspi", _common.vary(base, personalizer="lspi")),
       ("lspi_shrink", _common.vary(base, personalizer="lspi", explore_floor=lv["explore_floor"])),
       ("lspi_forget", _common.vary(base, personalizer="lspi", forget=lv["forget"])),
@@ -85,6 +87,8 @@ def settings(base: study.StudySpec, levels: dict, prior) -> list:
       ("cmaes_prior", _common.vary(base, personalizer=CMAESConfig(prior=prior))),
       ("oracle", _common.vary(base, personalizer="oracle")),
   ]
+  assert tuple(n for n, _ in out) == NAMES
+  return out
 
 
 def row(ds, ceiling=None) -> dict:
@@ -140,7 +144,16 @@ def main(argv=None):
     raise ValueError(f"train_seed={args.train_seed} is not allowed: must differ from --seed (the held-out population)")
   if not isinstance(args.train_subjects, int) or args.train_subjects < 8:
     raise ValueError(f"train_subjects={args.train_subjects!r} is not allowed: an integer >= 8")
+  for m in args.change_methods:
+    if m not in NAMES:
+      raise ValueError(f"change_methods={m!r} is not allowed: must be among {', '.join(NAMES)}")
   base = _common.base_spec(args)
+  if args.changes:  # the events' fields checked now, before anything runs
+    if not args.change_after > 0:
+      raise ValueError(f"change_after={args.change_after!r} is not allowed: must be > 0 s")
+    t = base.protocol.zero_torque_s + args.change_after
+    dataclasses.replace(base, event_time_s=t, event_speed_factor=args.speed_factor)
+    dataclasses.replace(base, event_time_s=t, event_load_kg=args.load_kg)
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   p = train_prior(args, out)
@@ -150,9 +163,6 @@ def main(argv=None):
                                 chunk_size=min(base.chunk_size, args.train_subjects))
     levels = dict(tune(train, out / "train" / "tune", not args.quiet), chosen="tuned on the training population")
   named = dict(settings(base, levels, p))
-  for m in args.change_methods:
-    if m not in named:
-      raise ValueError(f"change_methods={m!r} is not allowed: must be among {', '.join(named)}")
   _, studies = study.run_sweep(list(named.items()), out / "test", progress=not args.quiet)
   ceiling = report.summarize(studies["oracle"])["success_rate"]
   res = {"held_out": {"preset": base.preset, "seed": base.seed, "subjects": base.subjects},

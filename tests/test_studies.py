@@ -80,3 +80,38 @@ def test_hold_time_on_a_scripted_sequence():
   assert report.hold_time(t, eta, 0.16, 0.01, 3)[0] == 6.0
   assert report.hold_time(t, eta, 0.16, 0.01, 3, after_s=5.0)[0] == 7.0
   assert np.isnan(report.hold_time(t, eta, 0.16, 0.01, 5)[0])
+
+
+@pytest.mark.slow
+def test_heldout_study(tmp_path):
+  """The held-out study end to end (about 7 min on 2 cores): a prior from 8 training subjects,
+  every method on 4 others, the changes; each method's study on the same held-out subjects."""
+  import json
+  import xarray as xr
+  r = script("heldout.py", tmp_path, "--train-subjects", "8", "--subjects", str(CHUNK), "--chunk-size", str(CHUNK),
+             "--changes", "--change-after", "4")
+  assert r.returncode == 0, r.stderr
+  out = tmp_path / "out"
+  res = json.loads((out / "heldout.json").read_text())
+  assert res["tuned_on"]["seed"] != res["held_out"]["seed"]
+  assert set(res["methods"]) == {"lspi", "lspi_shrink", "lspi_forget", "lspi_prior", "lspi_all", "bayesopt",
+                                 "bayesopt_fit", "cmaes", "cmaes_prior", "oracle"}
+  ids = {m: xr.load_dataset(out / "test" / m / "study.nc")["subject_id"].values.tolist() for m in res["methods"]}
+  assert len({tuple(v) for v in ids.values()}) == 1
+  for m, row in res["methods"].items():
+    lo, hi = row["success_ci95"]
+    assert lo <= row["success_rate"] <= hi and row["share_of_ceiling"] is not None
+  assert set(res["changes"]) == {"speed", "load"} and (out / "compare.png").exists()
+  # The prior's subjects start at their predicted timings.
+  pri, plain = (xr.load_dataset(out / "test" / m / "study.nc") for m in ("lspi_prior", "lspi"))
+  assert not np.array_equal(pri["initial_t_peak"].values, plain["initial_t_peak"].values)
+
+
+@pytest.mark.parametrize("args,field", [(["--train-seed", "0"], "train_seed"), (["--train-subjects", "3"], "train_subjects"),
+                                        (["--change-methods", "nope"], "change_methods"),
+                                        (["--changes", "--speed-factor", "9"], "speed_factor"),
+                                        (["--changes", "--load-kg", "-500"], "load_kg")])
+def test_heldout_bad_input_is_one_line(tmp_path, args, field):
+  r = script("heldout.py", tmp_path, *args)
+  assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and field in r.stderr, r.stderr
+  assert not (tmp_path / "out" / "test").exists()
