@@ -77,7 +77,9 @@ def test_shared_interface(name):
   assert np.all(path >= lo - 1e-4) and np.all(path <= hi + 1e-4)
   assert np.all(path[..., 1] - path[..., 0] >= CFG.min_gap_pct - 1e-4)
   one = np.asarray(jax.jit(lambda k: drive(cfg, ramp, k, 60)[1])(keys[1]))
-  np.testing.assert_allclose(one, path[1], atol=1e-4)  # batch invariance
+  np.testing.assert_allclose(one, path[1], atol=1e-4)  # batch invariance (vmapped against not)
+  moved = np.asarray(jax.jit(jax.vmap(lambda k: drive(cfg, ramp, k, 60)[1]))(keys[jnp.array([2, 0, 1])]))
+  np.testing.assert_array_equal(moved[1], path[0])  # bit-identical at another batch position
   again = np.asarray(jax.jit(jax.vmap(lambda k: drive(cfg, ramp, k, 60)[1]))(keys))
   np.testing.assert_array_equal(again, path)  # determinism
   if name not in ("fixed", "oracle"):
