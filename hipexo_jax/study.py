@@ -9,14 +9,25 @@ i always uses PRNG stream fold_in(key(seed), i), so the dataset does not depend 
 size or on interruptions. At the end the chunks are joined into `study.nc`, a self-describing
 xarray dataset over (subject, action update), with the config, seed, package version and git
 commit as attributes.
+
+A damaged chunk is never trusted: every chunk file carries its fingerprint (a hash of the study's
+manifest, its chunk index and the package version) and a SHA-256 checksum of its arrays. On resume
+and before assembly each chunk is verified; one that is unreadable, fails its checksum or belongs
+to another study is moved aside to `chunks/damaged/` (never deleted), named in one line on
+stderr, and recomputed. A folder whose `manifest.json` is missing gets it back only if its chunks'
+fingerprints are this study's; otherwise the run is refused, so that old chunks are never
+relabelled with another config or seed.
 """
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
 import pathlib
+import sys
 import time
+import zipfile
 
 import numpy as np
 
@@ -75,6 +86,72 @@ def _savez(path, data):
     os.fsync(f.fileno())
 
 
+def fingerprint(spec: StudySpec, index: int) -> str:
+  """Which study and chunk a chunk file belongs to: SHA-256 of the manifest, index and version."""
+  text = json.dumps({"manifest": json.loads(json.dumps(spec.manifest())), "chunk": index,
+                     "version": hipexo_jax.__version__}, sort_keys=True)
+  return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _checksum(data: dict) -> str:
+  h = hashlib.sha256()
+  for k in sorted(data):
+    a = np.ascontiguousarray(data[k])
+    h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+    h.update(a.tobytes())
+  return h.hexdigest()
+
+
+LEGACY = "legacy"  # the fingerprint given to a chunk from before fingerprints
+
+
+def _matches(data, spec, index) -> bool:
+  return str(data["_fingerprint"]) in (fingerprint(spec, index), LEGACY)
+
+
+def _write_chunk(path: pathlib.Path, data: dict, spec: StudySpec, index: int):
+  data = {**data, "_fingerprint": np.array(fingerprint(spec, index))}
+  data["_sha256"] = np.array(_checksum(data))
+  _atomic_write_bytes(path, lambda p: _savez(p, data))
+
+
+def read_chunk(path: pathlib.Path):
+  """(arrays, problem): a chunk's arrays with its fingerprint, or None and why it cannot be trusted."""
+  try:
+    with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:
+      data = {k: z[k] for k in z.files}  # zip checks each member's CRC-32 as it is read
+  except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
+    return None, f"damaged (unreadable: {type(e).__name__}: {e})".replace("\n", " ")
+  want = data.pop("_sha256", None)
+  if want is None and "_fingerprint" not in data:
+    # Written before chunks carried checksums (zip's own CRC-32 was checked on reading): trusted
+    # only inside a folder whose manifest matches (`_check_manifest` runs first).
+    data["_fingerprint"] = np.array(LEGACY)
+    return data, None
+  if want is None or _checksum(data) != str(want):
+    return None, "damaged (checksum mismatch)"
+  return data, None
+
+
+def _verified(out: pathlib.Path, spec: StudySpec, index: int) -> bool:
+  """Whether chunk `index` exists and is this study's, intact; a damaged or foreign one is moved
+  to chunks/damaged/ and named on stderr (it will be recomputed)."""
+  path = out / "chunks" / f"chunk_{index:05d}.npz"
+  if not path.exists():
+    return False
+  data, problem = read_chunk(path)
+  if data is not None and not _matches(data, spec, index):
+    problem = "from another study or version (fingerprint differs)"
+  if problem is None:
+    return True
+  aside = out / "chunks" / "damaged"
+  aside.mkdir(exist_ok=True)
+  dest = aside / f"{path.name}.{time.strftime('%Y%m%dT%H%M%S')}.{os.getpid()}"
+  os.replace(path, dest)
+  print(f"hipexo: {path}: {problem}; moved to {dest}, recomputing", file=sys.stderr)
+  return False
+
+
 def _check_manifest(out: pathlib.Path, spec: StudySpec):
   path = out / "manifest.json"
   want = json.loads(json.dumps(spec.manifest()))
@@ -83,8 +160,15 @@ def _check_manifest(out: pathlib.Path, spec: StudySpec):
     if have != want:
       raise ValueError(f"out={str(out)!r} is not allowed: it holds a different study (manifest.json differs); "
                        "use another folder")
-  else:
-    _atomic_write_bytes(path, lambda p: p.write_text(json.dumps(want, indent=1)))
+    return
+  # No manifest: the chunks there must be this study's, else they would be relabelled.
+  for c in sorted((out / "chunks").glob("chunk_*.npz")):
+    data, problem = read_chunk(c)
+    i = int(c.stem.split("_")[1])
+    if data is None or str(data["_fingerprint"]) != fingerprint(spec, i):
+      raise ValueError(f"out={str(out)!r} is not allowed: manifest.json is missing and {c.name} is not this "
+                       f"study's ({problem or 'fingerprint differs'}); use another folder")
+  _atomic_write_bytes(path, lambda p: p.write_text(json.dumps(want, indent=1)))
 
 
 def _chunk_subjects(spec: StudySpec, index: int):
@@ -126,7 +210,7 @@ def run_study(spec: StudySpec, out_dir, progress: bool = True) -> pathlib.Path:
   (out / "chunks").mkdir(parents=True, exist_ok=True)
   _check_manifest(out, spec)
   n_chunks = -(-spec.subjects // spec.chunk_size)
-  todo = [i for i in range(n_chunks) if not (out / "chunks" / f"chunk_{i:05d}.npz").exists()]
+  todo = [i for i in range(n_chunks) if not _verified(out, spec, i)]
   bar = None
   if progress:
     from tqdm import tqdm
@@ -134,8 +218,7 @@ def run_study(spec: StudySpec, out_dir, progress: bool = True) -> pathlib.Path:
   t0 = time.time()
   for i in todo:
     data = run_chunk(spec, i)
-    path = out / "chunks" / f"chunk_{i:05d}.npz"
-    _atomic_write_bytes(path, lambda p, d=data: _savez(p, d))
+    _write_chunk(out / "chunks" / f"chunk_{i:05d}.npz", data, spec, i)
     if bar is not None:
       bar.update(1)
       bar.set_postfix(simulated_s=f"{float(np.sum(data['sim_time_s'])):.0f}", wall_s=f"{time.time() - t0:.0f}")
@@ -150,8 +233,13 @@ def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
   n_chunks = -(-spec.subjects // spec.chunk_size)
   parts = []
   for i in range(n_chunks):
-    with np.load(out / "chunks" / f"chunk_{i:05d}.npz") as z:
-      parts.append(dict(z))
+    path = out / "chunks" / f"chunk_{i:05d}.npz"
+    data, problem = read_chunk(path)
+    if data is None or not _matches(data, spec, i):
+      raise ValueError(f"out={str(out)!r} is not allowed: {path.name}: {problem or 'another study'}; "
+                       "rerun the study to recompute it")
+    data.pop("_fingerprint")
+    parts.append(data)
   # Keys every chunk has (a chunk written by an earlier version may lack a later diagnostic).
   cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if all(k in p for p in parts)}
   sid = cat.pop("subject_id")
@@ -221,7 +309,7 @@ def _run_as_lanes(settings, out: pathlib.Path, progress: bool):
     _check_manifest(out / name, spec)
   n_chunks = -(-base.subjects // base.chunk_size)
   path = lambda name, i: out / name / "chunks" / f"chunk_{i:05d}.npz"
-  todo = [i for i in range(n_chunks) if not all(path(name, i).exists() for name, _ in settings)]
+  todo = [i for i in range(n_chunks) if not all([_verified(out / name, sp, i) for name, sp in settings])]
   bar = None
   if progress:
     from tqdm import tqdm
@@ -239,7 +327,7 @@ def _run_as_lanes(settings, out: pathlib.Path, progress: bool):
                    protocol_params=pp)
     for j, (name, _) in enumerate(settings):
       data = _payload({key: v[j * k:(j + 1) * k] for key, v in r.items()}, subs, meta, n)
-      _atomic_write_bytes(path(name, i), lambda p, d=data: _savez(p, d))
+      _write_chunk(path(name, i), data, settings[j][1], i)
     if bar is not None:
       bar.update(1)
   if bar is not None:

@@ -20,10 +20,73 @@ def spec(chunk):
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-  import xarray as xr
+def finished(tmp_path_factory):
   out = tmp_path_factory.mktemp("ref")
-  return xr.load_dataset(study.run_study(spec(CHUNK), out, progress=False))
+  study.run_study(spec(CHUNK), out, progress=False)
+  return out
+
+
+@pytest.fixture(scope="module")
+def reference(finished):
+  import xarray as xr
+  return xr.load_dataset(finished / "study.nc")
+
+
+def _truncate(path):
+  path.write_bytes(path.read_bytes()[:-100])
+
+
+def _flip_byte(path):
+  b = bytearray(path.read_bytes())
+  b[len(b) // 2] ^= 0x01  # inside an array's data
+  path.write_bytes(bytes(b))
+
+
+def _foreign(path):  # chunk 0 of another study (another seed) put in its place
+  import shutil
+  import tempfile
+  other = pathlib.Path(tempfile.mkdtemp())
+  sp = spec(CHUNK)
+  study.run_study(sp.__class__(**{**sp.__dict__, "seed": 5}), other, progress=False)
+  shutil.copy(other / "chunks" / path.name, path)
+
+
+@pytest.mark.parametrize("damage,why", [(_truncate, "damaged"), (_flip_byte, "damaged"), (_foreign, "another study")])
+def test_damaged_chunk_is_moved_aside_and_recomputed(finished, reference, tmp_path, capsys, damage, why):
+  """A truncated, bit-flipped or foreign chunk is named in one line, kept in chunks/damaged/, and
+  recomputed: the resumed dataset equals the uninterrupted one."""
+  import shutil
+  import xarray as xr
+  out = tmp_path / "s"
+  shutil.copytree(finished, out)
+  (out / "study.nc").unlink()
+  chunk = out / "chunks" / "chunk_00000.npz"
+  damage(chunk)
+  capsys.readouterr()
+  ds = xr.load_dataset(study.run_study(spec(CHUNK), out, progress=False))
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and "chunk_00000.npz" in err[0] and why in err[0] and "moved to" in err[0], err
+  assert len(list((out / "chunks" / "damaged").iterdir())) == 1
+  for v in reference.data_vars:
+    np.testing.assert_array_equal(ds[v].values, reference[v].values, err_msg=v)
+
+
+def test_missing_manifest_is_rebuilt_only_for_the_same_study(finished, tmp_path):
+  """Without manifest.json a rerun with another seed is refused (its chunks are never relabelled);
+  with the same study the manifest is rebuilt from the chunks' fingerprints and nothing reruns."""
+  import shutil
+  out = tmp_path / "s"
+  shutil.copytree(finished, out)
+  (out / "manifest.json").unlink()
+  sp = spec(CHUNK)
+  with pytest.raises(ValueError, match="manifest.json is missing") as e:
+    study.run_study(sp.__class__(**{**sp.__dict__, "seed": 9}), out, progress=False)
+  assert "\n" not in str(e.value)
+  assert not (out / "manifest.json").exists()
+  before = {c.name: c.stat().st_mtime_ns for c in (out / "chunks").glob("*.npz")}
+  study.run_study(sp, out, progress=False)
+  assert (out / "manifest.json").exists()
+  assert {c.name: c.stat().st_mtime_ns for c in (out / "chunks").glob("*.npz")} == before
 
 
 def test_schema_and_attributes(reference):
@@ -141,3 +204,18 @@ def test_wilson_interval_matches_scipy(k, n):
   from hipexo_jax import report
   ref = stats.binomtest(k, n).proportion_ci(0.95, method="wilson")
   np.testing.assert_allclose(report.wilson(k, n), (ref.low, ref.high), atol=1e-3)  # z = 1.96 vs 1.95996
+
+
+def test_checksum_catches_what_zip_does_not(finished, tmp_path):
+  """An array changed and the zip rewritten with valid CRCs (a chunk edited by hand or by another
+  tool) fails the chunk's own checksum."""
+  import shutil
+  out = tmp_path / "s"
+  shutil.copytree(finished, out)
+  path = out / "chunks" / "chunk_00000.npz"
+  with np.load(path) as z:
+    data = {k: z[k] for k in z.files}
+  data["converged"] = ~data["converged"]
+  np.savez(path, **data)
+  got, problem = study.read_chunk(path)
+  assert got is None and problem == "damaged (checksum mismatch)"
