@@ -338,6 +338,7 @@ def parser():
 def main(argv=None):
   args = parser().parse_args(argv)
   runtime.enable_compilation_cache()
+  runtime.git_commit()  # the code this run starts with labels its results
   from hipexo_jax import sharding
   sharding.initialize_distributed()
   try:

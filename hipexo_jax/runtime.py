@@ -7,7 +7,18 @@ import subprocess
 
 
 def git_commit() -> str:
-  """HEAD of the package's checkout, with "+dirty" when tracked files differ from it."""
+  """HEAD of the package's checkout when this process first asked (so a long run that outlives a
+  commit is labelled with the code it ran), with "+dirty" when tracked files differed from it."""
+  global _COMMIT
+  if _COMMIT is None:
+    _COMMIT = _read_commit()
+  return _COMMIT
+
+
+_COMMIT = None
+
+
+def _read_commit() -> str:
   here = pathlib.Path(__file__).parent
   try:
     git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=here, timeout=10).stdout

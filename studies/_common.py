@@ -40,6 +40,7 @@ def run(main) -> int:
   import sys
   from hipexo_jax import runtime
   runtime.enable_compilation_cache()
+  runtime.git_commit()  # the code this run starts with labels its results
   try:
     return main()
   except ValueError as e:
