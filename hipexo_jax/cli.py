@@ -7,9 +7,13 @@ import sys
 
 import numpy as np
 
-from hipexo_jax import evaluate, model, personalizers, runtime, sim
+from hipexo_jax import evaluate, model, personalizers, runtime, sim, study
 from hipexo_jax.subjects import Subject
 from hipexo_jax.validation import check_range
+
+# Exit codes: 0 done; 2 bad input (nothing was built or written); 3 the output folder is locked by
+# another run (nothing was written).
+EXIT_BAD_INPUT, EXIT_LOCKED = 2, 3
 
 
 def _mean(x):
@@ -346,7 +350,10 @@ def main(argv=None):
     args.fn(args)
   except ValueError as e:
     print(f"hipexo: error: {e}", file=sys.stderr)
-    return 2
+    return EXIT_BAD_INPUT
+  except study.Locked as e:
+    print(f"hipexo: error: {e}", file=sys.stderr)
+    return EXIT_LOCKED
   return 0
 
 

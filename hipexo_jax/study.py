@@ -19,7 +19,9 @@ fingerprints are this study's; otherwise the run is refused, so that old chunks 
 relabelled with another config or seed.
 """
 
+import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import json
 import math
@@ -84,6 +86,33 @@ def _savez(path, data):
     np.savez(f, **data)
     f.flush()
     os.fsync(f.fileno())
+
+
+class Locked(RuntimeError):
+  """Another process is writing into the study folder (its pid in the message)."""
+
+
+@contextlib.contextmanager
+def locked(out: pathlib.Path):
+  """One writer at a time: an exclusive lock on `out/.lock` (released when the process ends, even
+  by SIGKILL); a second writer is refused at once, naming the holder's pid."""
+  out.mkdir(parents=True, exist_ok=True)
+  f = open(out / ".lock", "a+")
+  try:
+    try:
+      fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      f.seek(0)
+      holder = f.read().strip() or "?"
+      raise Locked(f"out={str(out)!r}: another run (pid {holder}) is writing into this folder; wait for it "
+                   "or use another folder") from None
+    f.seek(0)
+    f.truncate()
+    f.write(str(os.getpid()))
+    f.flush()
+    yield
+  finally:
+    f.close()
 
 
 def fingerprint(spec: StudySpec, index: int) -> str:
@@ -205,8 +234,14 @@ def _payload(r: dict, subs, meta, n: int) -> dict:
 
 
 def run_study(spec: StudySpec, out_dir, progress: bool = True) -> pathlib.Path:
-  """Runs (or resumes) a study into `out_dir`; returns the path of `study.nc`."""
+  """Runs (or resumes) a study into `out_dir`; returns the path of `study.nc`. One writer at a
+  time (`locked`)."""
   out = pathlib.Path(out_dir)
+  with locked(out):
+    return _run_study(spec, out, progress)
+
+
+def _run_study(spec: StudySpec, out: pathlib.Path, progress: bool) -> pathlib.Path:
   (out / "chunks").mkdir(parents=True, exist_ok=True)
   _check_manifest(out, spec)
   n_chunks = -(-spec.subjects // spec.chunk_size)
@@ -302,6 +337,13 @@ def _run_as_lanes(settings, out: pathlib.Path, progress: bool):
   """Every setting's chunk i in one call: lanes = settings × the chunk's subjects, each lane with
   its setting's traced parameters and its subject's own stream, so each setting's chunk file is the
   one its own study would write. Resumable per chunk index."""
+  with contextlib.ExitStack() as stack:
+    for name, _ in settings:
+      stack.enter_context(locked(out / name))
+    _run_lanes_locked(settings, out, progress)
+
+
+def _run_lanes_locked(settings, out: pathlib.Path, progress: bool):
   specs = [s for _, s in settings]
   base = specs[0]
   for name, spec in settings:

@@ -46,3 +46,6 @@ def run(main) -> int:
   except ValueError as e:
     print(f"{pathlib.Path(sys.argv[0]).name}: error: {e}", file=sys.stderr)
     return 2
+  except study.Locked as e:
+    print(f"{pathlib.Path(sys.argv[0]).name}: error: {e}", file=sys.stderr)
+    return 3
