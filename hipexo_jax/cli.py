@@ -9,11 +9,19 @@ import numpy as np
 
 from hipexo_jax import evaluate, model, personalizers, runtime, sim, study
 from hipexo_jax.subjects import Subject
-from hipexo_jax.validation import check_range
+from hipexo_jax.validation import SEED_MAX, Integer, check_range
 
-# Exit codes: 0 done; 2 bad input (nothing was built or written); 3 the output folder is locked by
-# another run (nothing was written).
-EXIT_BAD_INPUT, EXIT_LOCKED = 2, 3
+def _out_folder(args):
+  """The folder a command writes into (None: it writes nothing)."""
+  if args.command in ("run", "compare"):
+    return args.out
+  if args.command == "paper":
+    return args.out or None
+  if args.command == "landscape":
+    if args.preset:
+      return args.out or "out/landscapes"
+    return str(pathlib.Path(args.out).parent) if args.out else None
+  return None
 
 
 def _mean(x):
@@ -345,16 +353,17 @@ def main(argv=None):
   runtime.git_commit()  # the code this run starts with labels its results
   from hipexo_jax import sharding
   sharding.initialize_distributed()
-  try:
+  from hipexo_jax import storage
+
+  def go():
     model.default_impl()  # a bad $HIPEXO_IMPL fails here, before anything is built or written
+    if getattr(args, "seed", None) is not None:
+      Integer(0, SEED_MAX)("seed", args.seed)
+    out = _out_folder(args)
+    if out is not None:
+      storage.check_out_dir(out)
     args.fn(args)
-  except ValueError as e:
-    print(f"hipexo: error: {e}", file=sys.stderr)
-    return EXIT_BAD_INPUT
-  except study.Locked as e:
-    print(f"hipexo: error: {e}", file=sys.stderr)
-    return EXIT_LOCKED
-  return 0
+  return runtime.guarded(go, "hipexo")
 
 
 if __name__ == "__main__":

@@ -37,20 +37,20 @@ def json_safe(obj):
 
 def write_json(path, obj) -> pathlib.Path:
   """Writes `json_safe(obj)` to `path` atomically (a temporary file, then os.replace)."""
-  path = pathlib.Path(path)
-  tmp = path.with_name(path.name + ".tmp")
-  tmp.write_text(json.dumps(json_safe(obj), indent=1) + "\n")
-  tmp.replace(path)
-  return path
+  from hipexo_jax import storage
+  text = json.dumps(json_safe(obj), indent=1) + "\n"
+  return storage.atomic_write(path, lambda p: p.write_text(text))
 
 
 def save(fig, path) -> pathlib.Path:
   """tight_layout, write the PNG, close the figure."""
   import matplotlib.pyplot as plt
+  from hipexo_jax import storage
   fig.tight_layout()
-  fig.savefig(path, dpi=90)
-  plt.close(fig)
-  return pathlib.Path(path)
+  try:
+    return storage.atomic_write(path, lambda p: fig.savefig(p, dpi=90, format=pathlib.Path(path).suffix.lstrip(".") or "png"))
+  finally:
+    plt.close(fig)
 
 
 def summarize(ds) -> dict:

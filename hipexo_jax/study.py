@@ -34,10 +34,10 @@ import zipfile
 import numpy as np
 
 import hipexo_jax
-from hipexo_jax import failures, population, trials
+from hipexo_jax import failures, population, storage, trials
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.runtime import git_commit
-from hipexo_jax.validation import Integer, OneOf, check_fields, field
+from hipexo_jax.validation import SEED_MAX, Integer, OneOf, check_fields, field
 
 # Kept per subject: these, the cycle metrics (`assisted_*`, `zero_torque_*`) and every scalar the
 # personalizer reports (e.g. LSPI's policy-update counts).
@@ -52,7 +52,7 @@ class StudySpec:
   """A population and the protocol to run on it (each field with its allowed values)."""
   preset: str = field("adults", OneOf(population.PRESETS))
   subjects: int = field(48, Integer(1))
-  seed: int = field(0, Integer(0))
+  seed: int = field(0, Integer(0, SEED_MAX))
   chunk_size: int = field(24, Integer(1))  # subjects per compiled chunk (each written atomically)
   adaptation: str = field("mixed", OneOf(population.ADAPTATION))  # "mixed": sampled per subject
   event_time_s: float = math.inf  # a treadmill-speed / load change for everyone (inf: none)
@@ -76,9 +76,7 @@ class StudySpec:
 
 
 def _atomic_write_bytes(path: pathlib.Path, write):
-  tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-  write(tmp)
-  os.replace(tmp, path)
+  storage.atomic_write(path, write)
 
 
 def _savez(path, data):

@@ -54,12 +54,18 @@ class Range:
 
 @dataclasses.dataclass(frozen=True)
 class Integer:
-  """An integer >= lo (booleans are not integers here)."""
+  """An integer >= lo (and <= hi, if given; booleans are not integers here)."""
   lo: int = 1
+  hi: int | None = None
 
   def __call__(self, name, value):
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < self.lo:
-      raise ValueError(f"{name}={value!r} is not allowed: must be an integer >= {self.lo}")
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < self.lo or (
+        self.hi is not None and value > self.hi):
+      rng = f">= {self.lo}" if self.hi is None else f"in [{self.lo}, {self.hi}]"
+      raise ValueError(f"{name}={value!r} is not allowed: must be an integer {rng}")
+
+
+SEED_MAX = 2 ** 32 - 1  # the PRNG's seeds: 32-bit unsigned
 
 
 @dataclasses.dataclass(frozen=True)

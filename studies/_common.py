@@ -20,7 +20,10 @@ def parser(doc: str, subjects: int, out: str) -> argparse.ArgumentParser:
 
 
 def base_spec(args) -> study.StudySpec:
-  """The StudySpec the arguments name (validated before anything is built)."""
+  """The StudySpec the arguments name (validated before anything is built), after checking that
+  --out can be written (`storage.check_out_dir`)."""
+  from hipexo_jax import storage
+  storage.check_out_dir(args.out)
   return config.study_spec(args.config, {"preset": args.preset, "chunk_size": args.subjects},
                            {"subjects": args.subjects, "seed": args.seed, "chunk_size": args.chunk_size})
 
@@ -36,16 +39,10 @@ def write_json(path, obj):
 
 
 def run(main) -> int:
-  """Runs a study's main with the CLI's compilation cache; bad input is one line, exit 2."""
+  """Runs a study's main with the CLI's compilation cache and its one-line errors and exit codes
+  (`runtime.guarded`)."""
   import sys
   from hipexo_jax import runtime
   runtime.enable_compilation_cache()
   runtime.git_commit()  # the code this run starts with labels its results
-  try:
-    return main()
-  except ValueError as e:
-    print(f"{pathlib.Path(sys.argv[0]).name}: error: {e}", file=sys.stderr)
-    return 2
-  except study.Locked as e:
-    print(f"{pathlib.Path(sys.argv[0]).name}: error: {e}", file=sys.stderr)
-    return 3
+  return runtime.guarded(main, pathlib.Path(sys.argv[0]).name)

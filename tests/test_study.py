@@ -224,7 +224,7 @@ def test_checksum_catches_what_zip_does_not(finished, tmp_path):
 def test_second_writer_is_refused_naming_the_holder(tmp_path, capsys):
   """While one process holds a study folder, `hipexo run` into it exits 3 with one line naming the
   holder's pid, before anything is computed; the lock goes with its holder."""
-  from hipexo_jax import cli
+  from hipexo_jax import cli, runtime
   out = tmp_path / "o"
   code = ("import sys, time, pathlib; from hipexo_jax import study\n"
           "with study.locked(pathlib.Path(sys.argv[1])):\n  print('held', flush=True); time.sleep(60)\n")
@@ -233,7 +233,7 @@ def test_second_writer_is_refused_naming_the_holder(tmp_path, capsys):
     assert holder.stdout.readline().strip() == "held"
     cfg = tmp_path / "c.toml"
     cfg.write_text(f"[study]\nsubjects = 1\nchunk_size = 1\n" + SHORT_TOML)
-    assert cli.main(["run", "--config", str(cfg), "--out", str(out)]) == cli.EXIT_LOCKED
+    assert cli.main(["run", "--config", str(cfg), "--out", str(out)]) == runtime.EXIT_LOCKED
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"pid {holder.pid}" in err[0], err
     assert not (out / "chunks").exists()

@@ -1,0 +1,103 @@
+"""Faults of the environment end in one line and a documented exit code, before any work where they
+can be seen in advance, and never lose or mislabel a finished result (`runtime.guarded`,
+`storage.py`; damaged chunks and the lock are in test_study.py)."""
+
+import errno
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from hipexo_jax import cli, runtime, storage, study
+
+from short import CHUNK, SHORT, SHORT_TOML  # noqa: E402
+
+
+def one_line(capsys):
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1, err
+  return err[0]
+
+
+@pytest.mark.parametrize("argv", [["run"], ["compare"], ["paper"], ["landscape", "--preset", "adults"]])
+def test_out_under_a_file_is_refused_before_any_work(tmp_path, capsys, argv):
+  blocker = tmp_path / "file"
+  blocker.write_text("x")
+  assert cli.main(argv + ["--out", str(blocker / "sub")]) == runtime.EXIT_OUTPUT
+  assert "is a file, not a folder" in one_line(capsys)
+  assert blocker.read_text() == "x"
+
+
+def test_landscape_json_under_a_file_is_refused(tmp_path, capsys):
+  (tmp_path / "file").write_text("x")
+  assert cli.main(["landscape", "--out", str(tmp_path / "file" / "grid.json")]) == runtime.EXIT_OUTPUT
+  assert "not a folder" in one_line(capsys)
+
+
+def test_too_little_free_space_is_refused_before_any_work(tmp_path, capsys, monkeypatch):
+  monkeypatch.setenv("HIPEXO_MIN_FREE_MB", str(10 ** 12))
+  assert cli.main(["run", "--out", str(tmp_path / "o")]) == runtime.EXIT_OUTPUT
+  assert "MB free" in one_line(capsys) and not (tmp_path / "o").exists()
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
+def test_unwritable_out_is_refused(tmp_path, capsys):
+  ro = tmp_path / "ro"
+  ro.mkdir(mode=0o500)
+  assert cli.main(["run", "--out", str(ro / "o")]) == runtime.EXIT_OUTPUT
+  assert "no permission" in one_line(capsys)
+
+
+@pytest.mark.parametrize("seed", ["-1", "4294967296", "99999999999999999999"])
+def test_seed_outside_the_prng_range(tmp_path, capsys, seed):
+  assert cli.main(["run", "--seed", seed, "--out", str(tmp_path / "o")]) == runtime.EXIT_BAD_INPUT
+  assert "seed" in one_line(capsys) and not (tmp_path / "o").exists()
+
+
+def test_write_failure_mid_run_keeps_finished_chunks_and_leaves_no_temporary_file(tmp_path, monkeypatch):
+  """A full disk while writing the second chunk: one-line OutputError naming the file, no
+  temporary file left, the first chunk kept; a rerun with space resumes from it."""
+  spec = study.StudySpec(preset="adults", subjects=CHUNK + 1, seed=4, chunk_size=CHUNK, protocol=SHORT)
+  real, calls = study._savez, []
+
+  def full_disk(path, data):
+    calls.append(path)
+    if len(calls) == 2:
+      with open(path, "wb") as f:
+        f.write(b"partial")
+      raise OSError(errno.ENOSPC, "No space left on device", str(path))
+    real(path, data)
+  monkeypatch.setattr(study, "_savez", full_disk)
+  with pytest.raises(storage.OutputError, match="chunk_00001.npz.*No space left") as e:
+    study.run_study(spec, tmp_path, progress=False)
+  assert "\n" not in str(e.value)
+  names = sorted(p.name for p in (tmp_path / "chunks").iterdir())
+  assert names == ["chunk_00000.npz"], names
+  first = (tmp_path / "chunks" / "chunk_00000.npz").stat().st_mtime_ns
+  monkeypatch.setattr(study, "_savez", real)
+  study.run_study(spec, tmp_path, progress=False)
+  assert (tmp_path / "chunks" / "chunk_00000.npz").stat().st_mtime_ns == first
+  assert (tmp_path / "study.nc").exists()
+
+
+def test_ctrl_c_exits_130_in_one_line_and_keeps_finished_chunks(tmp_path):
+  cfg = tmp_path / "c.toml"
+  cfg.write_text(f"[study]\nsubjects = {2 * CHUNK}\nchunk_size = {CHUNK}\nseed = 4\n" + SHORT_TOML)
+  out = tmp_path / "o"
+  proc = subprocess.Popen([sys.executable, "-m", "hipexo_jax.cli", "run", "--config", str(cfg), "--out", str(out),
+                           "--json"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+  deadline = time.time() + 600
+  while time.time() < deadline and not list((out / "chunks").glob("chunk_*.npz")):
+    time.sleep(0.2)
+  proc.send_signal(signal.SIGINT)
+  _, err = proc.communicate(timeout=600)
+  if proc.returncode == 0:
+    pytest.skip("the run finished before the signal")
+  assert proc.returncode == runtime.EXIT_INTERRUPTED, err
+  lines = [l for l in err.strip().splitlines() if l.strip()]
+  assert len(lines) == 1 and "interrupted" in lines[0], err
+  assert (out / "chunks" / "chunk_00000.npz").exists()
+  assert not [p for p in (out / "chunks").iterdir() if ".tmp" in p.name]
