@@ -159,9 +159,10 @@ def cmd_paper(args):
   from hipexo_jax.protocol import ProtocolConfig
   cfg = ProtocolConfig()
   if args.config:
-    data = config.read_toml(args.config)
-    config.check_sections(data, ("protocol",))
-    cfg = config.protocol_config(data)
+    with config.naming(args.config):
+      data = config.read_toml(args.config)
+      config.check_sections(data, ("protocol",))
+      cfg = config.protocol_config(data)
   if args.trials < 1:
     raise ValueError(f"trials={args.trials!r} is not allowed: must be an integer >= 1")
   r = paper.run(args.trials, args.seed, cfg)

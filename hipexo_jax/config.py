@@ -7,8 +7,10 @@ for population studies, a `[study]` table read by the study runner. Unknown tabl
 out-of-range values raise ValueError naming the field, before anything is built or compiled.
 """
 
+import contextlib
 import dataclasses
 import pathlib
+import sys
 import tomllib
 
 from hipexo_jax import personalizers
@@ -16,13 +18,34 @@ from hipexo_jax.protocol import ProtocolConfig
 
 
 def read_toml(path) -> dict:
+  """The tables of a TOML file; an empty file means all defaults (said on stderr)."""
   p = pathlib.Path(path)
   if not p.is_file():
     raise ValueError(f"config={str(path)!r} is not allowed: no such file")
+  raw = p.read_bytes()
   try:
-    return tomllib.loads(p.read_text())
+    text = raw.decode("utf-8")
+  except UnicodeDecodeError as e:
+    raise ValueError(f"config={str(path)!r} is not allowed: not UTF-8 text (byte {raw[e.start]:#04x} at "
+                     f"offset {e.start}); a TOML file is UTF-8") from None
+  try:
+    data = tomllib.loads(text)
   except tomllib.TOMLDecodeError as e:
     raise ValueError(f"config={str(path)!r} is not valid TOML: {e}") from None
+  if not data:
+    print(f"hipexo: config {path} is empty: all defaults", file=sys.stderr)
+  return data
+
+
+@contextlib.contextmanager
+def naming(path):
+  """Errors raised while reading `path`'s tables name the file first."""
+  try:
+    yield
+  except ValueError as e:
+    if path is None or str(e).startswith(f"config={str(path)!r}"):
+      raise
+    raise ValueError(f"{path}: {e}") from None
 
 
 def _coerce(name, value, default):
@@ -30,8 +53,17 @@ def _coerce(name, value, default):
   if isinstance(default, tuple):
     if not isinstance(value, (list, tuple)):
       raise ValueError(f"{name}={value!r} is not allowed: must be a list like {list(default)!r}")
-    return tuple(_coerce(name, v, d) for v, d in zip(value, default)) if len(value) == len(default) \
-        else tuple(value)
+    if len(value) != len(default):
+      raise ValueError(f"{name}={value!r} is not allowed: must be a list of {len(default)} like {list(default)!r}")
+    out = []
+    for i, (v, d) in enumerate(zip(value, default)):
+      try:
+        out.append(_coerce(name, v, d))
+      except ValueError:
+        kind = "a list" if isinstance(d, tuple) else "a number" if isinstance(d, (int, float)) else type(d).__name__
+        raise ValueError(f"{name}={value!r} is not allowed: element {i} ({v!r}) must be {kind}, "
+                         f"like {list(default)!r}") from None
+    return tuple(out)
   if isinstance(default, bool):
     if not isinstance(value, bool):
       raise ValueError(f"{name}={value!r} is not allowed: must be true or false")
@@ -105,7 +137,10 @@ def protocol_config(data: dict) -> ProtocolConfig:
 
 
 def check_sections(data: dict, allowed: tuple[str, ...]):
-  for k in data:
+  for k, v in data.items():
+    if not isinstance(v, dict):
+      raise ValueError(f"{k} = {v!r} is not allowed at the top level: put it in a table "
+                       f"({', '.join(f'[{a}]' for a in allowed)})")
     if k not in allowed:
       raise ValueError(f"[{k}] is not allowed: unknown table (allowed: {', '.join(allowed)})")
 
@@ -115,11 +150,12 @@ def study_spec(path, defaults: dict | None = None, overrides: dict | None = None
   `defaults` < the file's `[study]` < `overrides` (entries that are None are skipped). Validated
   with one-line errors naming `study.field` / `protocol.field`, before anything is built."""
   from hipexo_jax import study
-  data = read_toml(path) if path else {}
-  check_sections(data, ("study", "protocol"))
-  table = {"preset": "adults", **(defaults or {}), **data.get("study", {})}
-  table.update({k: v for k, v in (overrides or {}).items() if v is not None})
-  if "protocol" in table:
-    raise ValueError("study.protocol is not allowed: use a [protocol] table")
-  spec = build_dataclass(study.StudySpec, table, "study")
-  return dataclasses.replace(spec, protocol=protocol_config(data))
+  with naming(path):
+    data = read_toml(path) if path else {}
+    check_sections(data, ("study", "protocol"))
+    table = {"preset": "adults", **(defaults or {}), **data.get("study", {})}
+    table.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    if "protocol" in table:
+      raise ValueError("study.protocol is not allowed: use a [protocol] table")
+    spec = build_dataclass(study.StudySpec, table, "study")
+    return dataclasses.replace(spec, protocol=protocol_config(data))

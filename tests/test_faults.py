@@ -101,3 +101,28 @@ def test_ctrl_c_exits_130_in_one_line_and_keeps_finished_chunks(tmp_path):
   assert len(lines) == 1 and "interrupted" in lines[0], err
   assert (out / "chunks" / "chunk_00000.npz").exists()
   assert not [p for p in (out / "chunks").iterdir() if ".tmp" in p.name]
+
+
+@pytest.mark.parametrize("text,field", [
+    (b"[protocol]\npeak_bounds_pct = [15.0]\n", "list of 2"),
+    (b"[protocol]\npeak_bounds_pct = ['a', 'b']\n", "element 0 ('a') must be a number"),
+    (b"[protocol.personalizer]\nmethod = 'lspi'\nexplore_std_pct = [1.0, 'x']\n", "protocol.personalizer.explore_std_pct"),
+    (b"subjects = 3\n", "subjects = 3 is not allowed at the top level"),
+    (b"\xff\xfe\x00garbage", "not UTF-8"),
+    (b"[study\n", "not valid TOML"),
+])
+def test_config_errors_name_the_file_and_the_field(tmp_path, capsys, text, field):
+  cfg = tmp_path / "bad.toml"
+  cfg.write_bytes(text)
+  assert cli.main(["run", "--config", str(cfg), "--out", str(tmp_path / "o")]) == runtime.EXIT_BAD_INPUT
+  line = one_line(capsys)
+  assert str(cfg) in line and field in line, line
+  assert not (tmp_path / "o").exists()
+
+
+def test_empty_config_means_all_defaults(tmp_path, capsys):
+  from hipexo_jax import config
+  cfg = tmp_path / "empty.toml"
+  cfg.write_text("")
+  assert config.study_spec(str(cfg)) == config.study_spec(None)
+  assert "all defaults" in one_line(capsys)
