@@ -298,9 +298,7 @@ class LSPIConfig:
   @property
   def subject_params(self):
     """With a prior, the per-subject parameters' hook (`trials.run`, the study runner); else None."""
-    if self.prior is None:
-      return None
-    return lambda subjects, subject_ids, seed, cfg: prior_lib.subject_params(self, subjects, cfg)
+    return prior_lib.hook(self)
 
   def traced(self) -> LSPIParams:
     f = lambda v: np.asarray(v, np.float32)

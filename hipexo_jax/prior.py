@@ -126,6 +126,13 @@ def subject_params(config, subjects, cfg) -> list:
   return [base.replace(init_timing=config.prior.timing(s, bounds, cfg.min_gap_pct)) for s in subjects]
 
 
+def hook(config):
+  """The `subject_params` hook of a personalizer config with a `prior` field: None without one."""
+  if config.prior is None:
+    return None
+  return lambda subjects, subject_ids, seed, cfg: subject_params(config, subjects, cfg)
+
+
 def coerce(config) -> None:
   """In a personalizer config's __post_init__: a `prior` given as a path or a table becomes a Prior."""
   if config.prior is not None and not isinstance(config.prior, Prior):
