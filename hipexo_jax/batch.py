@@ -11,6 +11,7 @@ count and placed with the subject axis sharded (`sharding.py`); callers keep the
 `len(subjects)` results.
 """
 
+import os
 from typing import Sequence
 
 import jax
@@ -64,6 +65,32 @@ def pad(values: list, n_pad: int) -> list:
   return list(values) + [values[-1]] * (n_pad - len(values))
 
 
+# Memory a batch needs per subject (measured at this commit on the 2-core CPU; see check_size):
+# the host's per-subject models and parameters while building (marginal RSS of a 2,000-subject
+# `build`: 145 KB), and the compiled protocol loop's arguments, outputs and temporaries per lane
+# (XLA's memory analysis of a 16-lane loop: 32 KB).
+HOST_BYTES_PER_SUBJECT = 150 * 1024
+DEVICE_BYTES_PER_LANE = 32 * 1024
+
+
+def available_memory_bytes() -> int:
+  """Free host memory (what the batch is built in; on the CPU also where it runs)."""
+  try:
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+  except (ValueError, OSError):
+    return 1 << 62
+
+
+def check_size(n: int, what: str = "subjects"):
+  """Refuses, before anything is built, a batch whose estimated memory (twice the measured
+  per-subject figures above, for headroom) exceeds the free host memory."""
+  need = 2 * n * (HOST_BYTES_PER_SUBJECT + DEVICE_BYTES_PER_LANE)
+  have = available_memory_bytes()
+  if need > have:
+    raise ValueError(f"{what}={n} is not allowed: one batch of {n} would need about {need / 2 ** 30:.1f} GiB, "
+                     f"{have / 2 ** 30:.1f} GiB is free; use fewer (or a smaller --chunk-size)")
+
+
 def build(subjects: Sequence[subjects_lib.Subject], seed: int = 0, exo=None, ctrl=None,
           subject_ids=None, protocol: Sequence | None = None, built=None) -> SubjectBatch:
   """The batch of `subjects`, padded to the device count and placed on the devices.
@@ -76,6 +103,7 @@ def build(subjects: Sequence[subjects_lib.Subject], seed: int = 0, exo=None, ctr
   n = len(subjects)
   if n < 1:
     raise ValueError("subjects: need at least 1 subject")
+  check_size(n)
   ids = np.arange(n) if subject_ids is None else np.asarray(subject_ids)
   if ids.shape != (n,):
     raise ValueError(f"subject_ids: need one id per subject ({n}), got shape {ids.shape}")

@@ -50,6 +50,8 @@ def cmd_simulate(args):
   subject = _subject(args)
   if args.subjects < 1:
     raise ValueError(f"subjects={args.subjects!r} is not allowed: must be an integer >= 1")
+  from hipexo_jax import batch
+  batch.check_size(args.subjects)
   evaluate.check_timing(args.peak, args.offset)
   r = evaluate.simulate([subject] * args.subjects, args.mode, timing_pct=(args.peak, args.offset),
                         n_cycles=args.cycles, seed=args.seed, ctrl=_ctrl_overrides(args),

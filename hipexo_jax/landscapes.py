@@ -27,7 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
-from hipexo_jax import evaluate, profile
+from hipexo_jax import batch as batch_lib, evaluate, profile
 from hipexo_jax.subjects import Subject
 from hipexo_jax.validation import check_range
 
@@ -61,6 +61,7 @@ def run(subjects: Sequence[Subject], subject_ids=None, seed: int = 0, peaks=PEAK
   grid = cells(peaks, offsets, min_gap_pct)
   if not grid:
     raise ValueError("peaks, offsets: no valid timing in the grid")
+  batch_lib.check_size(n * len(grid), f"subjects × grid cells ({n} × {len(grid)})")
   still = [dataclasses.replace(s, event_time_s=math.inf, **({} if adapted else {"adaptation": "none"}))
            for s in subjects]
   lanes = [(i, c) for i in range(n) for c in range(len(grid))]
@@ -172,6 +173,7 @@ def population(preset: str = "adults", n: int = 16, seed: int = 0, chunk_size: i
   for name, v in (("subjects", n), ("chunk_size", chunk_size)):
     if not isinstance(v, int) or isinstance(v, bool) or v < 1:
       raise ValueError(f"{name}={v!r} is not allowed: must be an integer >= 1")
+  batch_lib.check_size(min(chunk_size, n) * len(cells()), f"chunk_size × grid cells ({min(chunk_size, n)} × {len(cells())})")
   subs, meta = population_lib.sample(preset, n, seed, adaptation=adaptation)
   parts = []
   starts = range(0, n, chunk_size)

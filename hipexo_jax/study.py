@@ -34,7 +34,7 @@ import zipfile
 import numpy as np
 
 import hipexo_jax
-from hipexo_jax import failures, population, storage, trials
+from hipexo_jax import batch, failures, population, storage, trials
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.runtime import git_commit
 from hipexo_jax.validation import SEED_MAX, Integer, OneOf, check_fields, field
@@ -235,6 +235,7 @@ def run_study(spec: StudySpec, out_dir, progress: bool = True) -> pathlib.Path:
   """Runs (or resumes) a study into `out_dir`; returns the path of `study.nc`. One writer at a
   time (`locked`)."""
   out = pathlib.Path(out_dir)
+  batch.check_size(spec.chunk_size, "chunk_size")  # before anything is sampled or built
   with locked(out):
     return _run_study(spec, out, progress)
 
@@ -335,6 +336,8 @@ def _run_as_lanes(settings, out: pathlib.Path, progress: bool):
   """Every setting's chunk i in one call: lanes = settings × the chunk's subjects, each lane with
   its setting's traced parameters and its subject's own stream, so each setting's chunk file is the
   one its own study would write. Resumable per chunk index."""
+  batch.check_size(len(settings) * settings[0][1].chunk_size, f"settings × chunk_size ({len(settings)} × "
+                   f"{settings[0][1].chunk_size})")
   with contextlib.ExitStack() as stack:
     for name, _ in settings:
       stack.enter_context(locked(out / name))

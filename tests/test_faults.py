@@ -126,3 +126,15 @@ def test_empty_config_means_all_defaults(tmp_path, capsys):
   cfg.write_text("")
   assert config.study_spec(str(cfg)) == config.study_spec(None)
   assert "all defaults" in one_line(capsys)
+
+
+@pytest.mark.parametrize("argv", [["simulate", "--subjects", "10000000"],
+                                  ["landscape", "--preset", "adults", "--subjects", "100000", "--chunk-size", "100000"],
+                                  ["run", "--subjects", "10000000", "--chunk-size", "10000000"]])
+def test_oversized_batches_are_refused_with_the_estimate(tmp_path, capsys, argv):
+  """A batch beyond the free memory is refused before it is built, with the estimate and the limit."""
+  argv = argv + (["--out", str(tmp_path / "o")] if argv[0] != "simulate" else [])
+  assert cli.main(argv) == runtime.EXIT_BAD_INPUT
+  line = one_line(capsys)
+  assert "GiB" in line and "free" in line, line
+  assert not (tmp_path / "o" / "chunks").exists() or not list((tmp_path / "o" / "chunks").iterdir())
