@@ -64,8 +64,9 @@ def plots(studies: dict, out: pathlib.Path, cfg: protocol.ProtocolConfig):
   names = list(studies)
   times = [ds["assisted_time_s"].values[ds["converged"].values.astype(bool)] for ds in studies.values()]
   ax[0].boxplot([t if len(t) else [np.nan] for t in times])
+  many = dict(rotation=35, ha="right", fontsize=8) if len(names) > 5 else {}
   ax[0].set_xticks(range(1, len(names) + 1),
-                   [f"{n}\n{np.mean(ds['converged'].values):.2f} conv." for n, ds in studies.items()])
+                   [f"{n}\n{np.mean(ds['converged'].values):.2f} conv." for n, ds in studies.items()], **many)
   ax[0].set_ylabel("assisted time to reach and hold (s), converged")
   edges = np.arange(0.0, cfg.max_assist_s + 1, 30.0)
   for name, ds in studies.items():
@@ -94,6 +95,8 @@ def plots(studies: dict, out: pathlib.Path, cfg: protocol.ProtocolConfig):
                       for ds in studies.values()])
     ax[2].bar(names, share, bottom=bottom, label=c.replace("_", " "))
     bottom += np.nan_to_num(share)
+  if many:
+    ax[2].tick_params(axis="x", labelrotation=35, labelsize=8)
   ax[2].set_ylabel("share of subjects")
   ax[2].set_title("outcome: converged, or why not")
   ax[2].legend(fontsize=7, loc="upper right")

@@ -137,7 +137,7 @@ def _matches(data, spec, index) -> bool:
 
 
 def _write_chunk(path: pathlib.Path, data: dict, spec: StudySpec, index: int):
-  data = {**data, "_fingerprint": np.array(fingerprint(spec, index))}
+  data = {**data, "_fingerprint": np.array(fingerprint(spec, index)), "_git_commit": np.array(git_commit())}
   data["_sha256"] = np.array(_checksum(data))
   _atomic_write_bytes(path, lambda p: _savez(p, data))
 
@@ -265,7 +265,7 @@ def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
   """Joins the chunk files into one xarray dataset, written atomically as study.nc."""
   import xarray as xr
   n_chunks = -(-spec.subjects // spec.chunk_size)
-  parts = []
+  parts, commits = [], set()
   for i in range(n_chunks):
     path = out / "chunks" / f"chunk_{i:05d}.npz"
     data, problem = read_chunk(path)
@@ -273,6 +273,7 @@ def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
       raise ValueError(f"out={str(out)!r} is not allowed: {path.name}: {problem or 'another study'}; "
                        "rerun the study to recompute it")
     data.pop("_fingerprint")
+    commits.add(str(data.pop("_git_commit", "unknown (a chunk from before chunks recorded it)")))
     parts.append(data)
   # Keys every chunk has (a chunk written by an earlier version may lack a later diagnostic).
   cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if all(k in p for p in parts)}
@@ -300,7 +301,10 @@ def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
       ds, cfg.eta_target, cfg.stop_tol, cfg.stop_count, (cfg.peak_bounds_pct, cfg.offset_bounds_pct)).astype(str))
   ds.attrs.update({"title": "hipexo_jax population study", "preset": spec.preset, "seed": spec.seed,
                    "subjects": spec.subjects, "config": json.dumps(spec.manifest()),
-                   "version": hipexo_jax.__version__, "git_commit": git_commit(),
+                   "version": hipexo_jax.__version__,
+                   # The code that computed the chunks (several if a resumed study spans commits),
+                   # and the one that joined them.
+                   "git_commit": ",".join(sorted(commits)), "assembled_at_commit": git_commit(),
                    "units": "time s; timings % of gait cycle; power W; effort N·m (RMS hip extensor torque)"})
   return write_dataset(ds, out / "study.nc")
 

@@ -97,8 +97,10 @@ def test_schema_and_attributes(reference):
   for v in ("converged", "action_updates", "assisted_time_s", "body_mass_kg", "zero_torque_eta",
             "assisted_human_effort_nm", "policy_updates", "unstable_policy_updates", "policy_fallbacks"):
     assert ds[v].dims == ("subject",)
-  for a in ("config", "seed", "version", "git_commit", "preset"):
+  for a in ("config", "seed", "version", "git_commit", "assembled_at_commit", "preset"):
     assert a in ds.attrs
+  from hipexo_jax import runtime
+  assert ds.attrs["git_commit"] == runtime.git_commit()  # every chunk computed by this process's code
   assert list(ds.subject.values) == [0, 1, 2, 3, 4]
 
 
