@@ -85,7 +85,7 @@ def test_write_failure_mid_run_keeps_finished_chunks_and_leaves_no_temporary_fil
 
 def test_ctrl_c_exits_130_in_one_line_and_keeps_finished_chunks(tmp_path):
   cfg = tmp_path / "c.toml"
-  cfg.write_text(f"[study]\nsubjects = {2 * CHUNK}\nchunk_size = {CHUNK}\nseed = 4\n" + SHORT_TOML)
+  cfg.write_text(f"[study]\nsubjects = {4 * CHUNK}\nchunk_size = {CHUNK}\nseed = 4\n" + SHORT_TOML)
   out = tmp_path / "o"
   proc = subprocess.Popen([sys.executable, "-m", "hipexo_jax.cli", "run", "--config", str(cfg), "--out", str(out),
                            "--json"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
