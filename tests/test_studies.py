@@ -96,7 +96,7 @@ def test_heldout_study(tmp_path):
   assert res["tuned_on"]["seed"] != res["held_out"]["seed"]
   assert set(res["methods"]) == {"lspi", "lspi_shrink", "lspi_forget", "lspi_prior", "lspi_all", "bayesopt",
                                  "bayesopt_fit", "cmaes", "cmaes_prior", "oracle"}
-  ids = {m: xr.load_dataset(out / "test" / m / "study.nc")["subject_id"].values.tolist() for m in res["methods"]}
+  ids = {m: xr.load_dataset(out / "test" / m / "study.nc")["subject"].values.tolist() for m in res["methods"]}
   assert len({tuple(v) for v in ids.values()}) == 1
   for m, row in res["methods"].items():
     lo, hi = row["success_ci95"]
