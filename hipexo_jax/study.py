@@ -336,27 +336,27 @@ def lane_groups(settings) -> list:
   return [g for g in groups.values() if len(g) > 1]
 
 
-def _run_as_lanes(settings, out: pathlib.Path, progress: bool):
+def _run_as_lanes(group, progress: bool):
   """Every setting's chunk i in one call: lanes = settings × the chunk's subjects, each lane with
   its setting's traced parameters and its subject's own stream, so each setting's chunk file is the
-  one its own study would write. Resumable per chunk index."""
-  batch.check_size(len(settings) * settings[0][1].chunk_size, f"settings × chunk_size ({len(settings)} × "
-                   f"{settings[0][1].chunk_size})")
+  one its own study would write. `group`: (folder, spec) pairs. Resumable per chunk index."""
+  batch.check_size(len(group) * group[0][1].chunk_size, f"settings × chunk_size ({len(group)} × "
+                   f"{group[0][1].chunk_size})")
   with contextlib.ExitStack() as stack:
-    for name, _ in settings:
-      stack.enter_context(locked(out / name))
-    _run_lanes_locked(settings, out, progress)
+    for folder, _ in group:
+      stack.enter_context(locked(folder))
+    _run_lanes_locked(group, progress)
 
 
-def _run_lanes_locked(settings, out: pathlib.Path, progress: bool):
-  specs = [s for _, s in settings]
+def _run_lanes_locked(group, progress: bool):
+  specs = [s for _, s in group]
   base = specs[0]
-  for name, spec in settings:
-    (out / name / "chunks").mkdir(parents=True, exist_ok=True)
-    _check_manifest(out / name, spec)
+  for folder, spec in group:
+    (folder / "chunks").mkdir(parents=True, exist_ok=True)
+    _check_manifest(folder, spec)
   n_chunks = -(-base.subjects // base.chunk_size)
-  path = lambda name, i: out / name / "chunks" / f"chunk_{i:05d}.npz"
-  todo = [i for i in range(n_chunks) if not all([_verified(out / name, sp, i) for name, sp in settings])]
+  path = lambda folder, i: folder / "chunks" / f"chunk_{i:05d}.npz"
+  todo = [i for i in range(n_chunks) if not all([_verified(folder, sp, i) for folder, sp in group])]
   bar = None
   if progress:
     from tqdm import tqdm
@@ -372,13 +372,36 @@ def _run_lanes_locked(settings, out: pathlib.Path, progress: bool):
       pp += own
     r = trials.run(subs * len(specs), base.protocol, seed=base.seed, subject_ids=np.tile(ids, len(specs)),
                    protocol_params=pp)
-    for j, (name, _) in enumerate(settings):
+    for j, (folder, spec) in enumerate(group):
       data = _payload({key: v[j * k:(j + 1) * k] for key, v in r.items()}, subs, meta, n)
-      _write_chunk(path(name, i), data, settings[j][1], i)
+      _write_chunk(path(folder, i), data, spec, i)
     if bar is not None:
       bar.update(1)
   if bar is not None:
     bar.close()
+
+
+def compute(studies: list, progress: bool = True) -> None:
+  """Computes (or resumes) the chunks of many studies, given as (folder, StudySpec) pairs, in as few
+  compiled loops as they allow: the studies that differ only in traced fields (`lane_groups`) run
+  as lanes of one loop, in the order their groups first appear; the others one after another.
+  Each folder then holds what its own `run_study` would write there (which only assembles it)."""
+  pairs = [(pathlib.Path(f), sp) for f, sp in studies]
+  folders = [f.resolve() for f, _ in pairs]
+  if len(set(folders)) != len(folders):
+    raise ValueError("studies: two studies share a folder; each needs its own")
+  groups = lane_groups([(j, sp) for j, (_, sp) in enumerate(pairs)])
+  group_of = {j: g for g in groups for j, _ in g}
+  done = set()
+  for j, (folder, spec) in enumerate(pairs):
+    if j in done:
+      continue
+    if j in group_of:
+      _run_as_lanes([pairs[i] for i, _ in group_of[j]], progress)
+      done.update(i for i, _ in group_of[j])
+    else:
+      run_study(spec, folder, progress=progress)
+      done.add(j)
 
 
 def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = True):
@@ -392,7 +415,7 @@ def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = T
   if len(set(names)) != len(names) or any(not n or "/" in n for n in names):
     raise ValueError(f"settings={names!r} is not allowed: names must be unique, non-empty, without '/'")
   for group in lane_groups(settings):  # settings that differ only in traced fields: one loop
-    _run_as_lanes(group, out, progress)
+    _run_as_lanes([(out / name, sp) for name, sp in group], progress)
   studies = {}
   for name, spec in settings:
     studies[name] = xr.load_dataset(run_study(spec, out / name, progress=progress))

@@ -1,0 +1,68 @@
+"""The held-out study (`heldout.py`) and the tuning study (`sensitivity.py`) at population scale, in
+the fewest compiled loops: a GPU lease pays ~1 min of compile and ~150 s of per-step latency per
+loop whatever its lane count, so every LSPI setting of both studies (25 × the subjects) runs as
+lanes of one loop, and the oracle, BO, BO with the hyperparameter fit and CMA-ES (with and without
+the prior) as one loop each. Then the speed- and load-change runs (`heldout.py --changes`), last.
+
+It only computes chunks, most valuable first, into OUT/heldout/ and OUT/sensitivity/ exactly as the
+two scripts would (the same specs, so the same fingerprints); a run cut off resumes. Afterwards the
+two scripts, pointed at those folders with the same arguments, find every chunk done and only
+assemble (on any machine):
+
+  python studies/at_scale.py --subjects 256 --train-subjects 256 --out out/scale      # one GPU
+  python studies/heldout.py --subjects 256 --train-subjects 256 --chunk-size 256 --changes --out out/scale/heldout
+  python studies/sensitivity.py --subjects 256 --chunk-size 256 --out out/scale/sensitivity
+"""
+
+import dataclasses
+import pathlib
+import shutil
+import sys
+
+import _common
+import heldout
+import sensitivity
+from hipexo_jax import study
+
+
+def main(argv=None):
+  ap = _common.parser(__doc__, subjects=256, out="out/scale")
+  ap.add_argument("--train-seed", type=int, default=1)
+  ap.add_argument("--train-subjects", type=int, default=256)
+  ap.add_argument("--no-changes", action="store_true", help="skip the speed- and load-change runs")
+  ap.add_argument("--change-after", type=float, default=240.0, help="as heldout.py's (default 240 s)")
+  args = ap.parse_args(argv)
+  args.chunk_size = args.chunk_size or args.subjects
+  base = _common.base_spec(args)
+  out = pathlib.Path(args.out)
+  h, s = out / "heldout", out / "sensitivity"
+  h.mkdir(parents=True, exist_ok=True)
+  sens = dict(sensitivity.settings(base))
+  prior = heldout.train_prior(args, h)  # the training population's landscapes, then the prior
+  named = dict(heldout.settings(base, dict(heldout.DEFAULT_LEVELS), prior))
+  # The tuning study's default and oracle are the held-out study's lspi and oracle where their specs
+  # are equal (with the package's default protocol they are): computed once, the files copied.
+  same = {a: b for a, b in (("default", "lspi"), ("oracle", "oracle")) if sens[a] == named[b]}
+  lspi = [n for n in named if n.startswith("lspi")]
+  order = ([(h / "test" / n, named[n]) for n in lspi] +
+           [(s / n, sp) for n, sp in sens.items() if n not in same] +
+           [(h / "test" / n, named[n]) for n in ("oracle", "bayesopt", "cmaes", "cmaes_prior", "bayesopt_fit")])
+  study.compute(order, progress=not args.quiet)
+  for a, b in same.items():  # the chunks (and manifest) are the same files
+    dst = s / a
+    if not (dst / "study.nc").exists():
+      shutil.copytree(h / "test" / b, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.lock", "study.nc"))
+  if not args.no_changes:
+    p = base.protocol
+    t = p.zero_torque_s + args.change_after
+    for kind, ev in (("speed", {"event_speed_factor": 1.2}), ("load", {"event_load_kg": 10.0})):
+      runs = []
+      for m in ("lspi", "lspi_all", "bayesopt", "cmaes"):
+        spec = dataclasses.replace(named[m], event_time_s=t, **ev)
+        runs.append((h / "changes" / kind / m, dataclasses.replace(spec, protocol=spec.protocol.replace(stop_count=10 ** 6))))
+      study.compute(runs, progress=not args.quiet)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(_common.run(main))
