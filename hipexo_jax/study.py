@@ -414,11 +414,8 @@ def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = T
   names = [n for n, _ in settings]
   if len(set(names)) != len(names) or any(not n or "/" in n for n in names):
     raise ValueError(f"settings={names!r} is not allowed: names must be unique, non-empty, without '/'")
-  for group in lane_groups(settings):  # settings that differ only in traced fields: one loop
-    _run_as_lanes([(out / name, sp) for name, sp in group], progress)
-  studies = {}
-  for name, spec in settings:
-    studies[name] = xr.load_dataset(run_study(spec, out / name, progress=progress))
+  compute([(out / name, sp) for name, sp in settings], progress)  # traced-only differences: lanes of one loop
+  studies = {name: xr.load_dataset(run_study(spec, out / name, progress=progress)) for name, spec in settings}
   keys = ("success_rate", "median_action_updates", "median_assisted_time_s", "median_effort_reduction")
   rows = [report.summarize(ds) for ds in studies.values()]
   data = {k: (("setting",), np.array([np.nan if r[k] is None else r[k] for r in rows], float)) for k in keys}
