@@ -12,14 +12,6 @@ The public API (everything else is reachable through its module):
   (`compare.run`).
 """
 
-import contextlib as _contextlib
-import io as _io
-
-# mujoco.mjx prints "Failed to import warp" to stdout when the optional Warp backend is absent;
-# keep stdout clean for `--json` output by importing it once here, quietly.
-with _contextlib.redirect_stdout(_io.StringIO()):
-  from mujoco import mjx as _mjx  # noqa: F401
-
 __version__ = "0.1.0"
 
 # name: (module, attribute), imported on first use so that `import hipexo_jax` stays light.

@@ -17,9 +17,9 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
 
 from hipexo_jax import defaults, model, sharding, sim, subjects as subjects_lib
+from hipexo_jax.model import mjx
 from hipexo_jax.pytrees import pytree, static
 
 

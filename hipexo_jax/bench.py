@@ -15,9 +15,9 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
 
 from hipexo_jax import model, protocol, sim, subjects as subjects_lib, trials
+from hipexo_jax.model import mjx
 
 
 DISTINCT_BODIES = 512

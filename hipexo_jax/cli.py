@@ -7,12 +7,13 @@ import sys
 
 import numpy as np
 
-from hipexo_jax import evaluate, model, personalizers, runtime, sim, study
-from hipexo_jax.subjects import Subject
+# Only light modules at import: `hipexo --help` must not wait for JAX and MuJoCo (each command
+# imports what it needs when it runs).
+from hipexo_jax import limits, runtime
 from hipexo_jax.validation import SEED_MAX, Integer, check_range
 
 def _out_folder(args):
-  """The folder a command writes into (None: it writes nothing)."""
+  """The folder a command writes into (default: it writes nothing)."""
   if args.command in ("run", "compare"):
     return args.out
   if args.command == "paper":
@@ -34,15 +35,17 @@ def _json_safe(obj):
   return report.json_safe(obj)
 
 
-def _subject(args) -> Subject:
+def _subject(args):
+  from hipexo_jax.subjects import Subject
   return Subject(body_mass_kg=args.mass, height_m=args.height, speed_mps=args.speed)
 
 
 def _add_subject_args(p):
-  p.add_argument("--mass", type=float, default=80.0, help="body mass, kg (default 80: the paper's subject)")
-  p.add_argument("--height", type=float, default=1.72, help="height, m (default 1.72)")
-  p.add_argument("--speed", type=float, default=1.3, help="treadmill speed, m/s (default 1.3)")
-  p.add_argument("--seed", type=int, default=0)
+  m, h, v = (limits.SUBJECT_RANGES[k] for k in ("body_mass_kg", "height_m", "speed_mps"))
+  p.add_argument("--mass", type=float, default=80.0, help=f"body mass, kg ({m[0]:g}-{m[1]:g}; 80: the paper's subject)")
+  p.add_argument("--height", type=float, default=1.72, help=f"height, m ({h[0]:g}-{h[1]:g})")
+  p.add_argument("--speed", type=float, default=1.3, help=f"treadmill speed, m/s ({v[0]:g}-{v[1]:g})")
+  p.add_argument("--seed", type=int, default=0, help="the noise's seed (0..2**32-1)")
   p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
@@ -50,7 +53,7 @@ def cmd_simulate(args):
   subject = _subject(args)
   if args.subjects < 1:
     raise ValueError(f"subjects={args.subjects!r} is not allowed: must be an integer >= 1")
-  from hipexo_jax import batch
+  from hipexo_jax import batch, evaluate
   batch.check_size(args.subjects)
   evaluate.check_timing(args.peak, args.offset)
   r = evaluate.simulate([subject] * args.subjects, args.mode, timing_pct=(args.peak, args.offset),
@@ -138,6 +141,7 @@ def cmd_landscape(args):
     args.cycles = 20 if args.preset else 10
   if args.preset:
     return cmd_population_landscape(args)
+  from hipexo_jax import evaluate
   subject = _subject(args)
   land = evaluate.landscape(subject, n_cycles=args.cycles, seed=args.seed, ctrl=_ctrl_overrides(args))
   out = {k: (np.asarray(v).tolist() if k not in ("peak_pct", "offset_pct") else v) for k, v in land.items()}
@@ -190,6 +194,7 @@ def cmd_bench(args):
           f"success {r['success_rate']:.2f}")
     return
   if args.kernels or args.profile:
+    from hipexo_jax import model
     if model.resolve_impl(args.impl) != "jax":
       raise ValueError("impl='warp' is not allowed with --kernels/--profile: they read XLA's own "
                        "kernels, so only impl='jax'")
@@ -248,7 +253,7 @@ def _write_result(args, name: str, result: dict) -> bool:
 
 def cmd_compare(args):
   from hipexo_jax import compare
-  spec = _study_spec(args, chunk_size=args.subjects or 64)
+  spec = _study_spec(args, chunk_size=64)
   res = compare.run(spec, args.out, args.methods, progress=not args.json)
   if _write_result(args, "compare.json", res):
     return
@@ -280,63 +285,87 @@ def cmd_run(args):
   print(f"wrote {path}, {args.out}/summary.json and plots")
 
 
-def _add_study_args(p, out: str):
-  p.add_argument("--config", help="TOML with [study] (see studies/adults.toml) and [protocol] tables")
-  p.add_argument("--subjects", type=int, default=None)
-  p.add_argument("--seed", type=int, default=None)
-  p.add_argument("--chunk-size", dest="chunk_size", type=int, default=None)
-  p.add_argument("--out", default=out)
+class _Help(argparse.RawDescriptionHelpFormatter):
+  """Help that shows every option's default (an option without one says what it falls back to)."""
+
+  def _get_help_string(self, action):
+    h = action.help or ""
+    if action.default not in (None, False, argparse.SUPPRESS) and "%(default)" not in h:
+      h += " (default: %(default)s)"
+    return h
+
+
+_P, _O = limits.PEAK_BOUNDS_PCT, limits.OFFSET_BOUNDS_PCT
+_ST = limits.STUDY
+
+
+def _add_study_args(p, out: str, chunk: int):
+  p.add_argument("--config", help="TOML with [study] (see studies/adults.toml) and [protocol] tables; "
+                 "the options below override its [study]")
+  p.add_argument("--subjects", type=int, default=None,
+                 help=f"subjects of the population, 0..N-1 (integer >= 1; default: the config's, else {_ST['subjects']})")
+  p.add_argument("--seed", type=int, default=None,
+                 help=f"the population's seed (0..2**32-1; default: the config's, else {_ST['seed']})")
+  p.add_argument("--chunk-size", dest="chunk_size", type=int, default=None,
+                 help=f"subjects per compiled chunk, each written atomically (default: the config's, else "
+                      f"min({chunk}, subjects))")
+  p.add_argument("--out", default=out, help="folder of the study (resumable: finished chunks are kept)")
+  p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout (no progress)")
 
 
 def _add_velocity_arg(p):
   p.add_argument("--velocity-cutoff-hz", dest="velocity_cutoff_hz", type=float, default=None,
-                 help="cut-off of the encoder-velocity filter behind the power and eta, Hz (10-500; "
-                      "default 40, the device's)")
+                 help=f"cut-off of the encoder-velocity filter behind the power and eta, Hz "
+                      f"({VELOCITY_CUTOFF_HZ[0]:g}-{VELOCITY_CUTOFF_HZ[1]:g}; default: the device's 40)")
 
 
 def parser():
-  ap = argparse.ArgumentParser(prog="hipexo", description=__doc__)
-  sub = ap.add_subparsers(dest="command", required=True)
-  p = sub.add_parser("simulate", help="simulate subjects in one mode and print per-cycle results")
-  p.add_argument("--mode", choices=sim.MODES, default="zero-torque")
-  p.add_argument("--peak", type=float, default=25.0, help="t_peak, %% of cycle (15-40)")
-  p.add_argument("--offset", type=float, default=35.0, help="t_offset, %% of cycle (30-55)")
-  p.add_argument("--subjects", type=int, default=1)
-  p.add_argument("--cycles", type=int, default=10)
+  ap = argparse.ArgumentParser(prog="hipexo", description=__doc__, formatter_class=_Help)
+  sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+  add = lambda name, help: sub.add_parser(name, help=help, description=help, formatter_class=_Help)
+  p = add("simulate", "simulate subjects in one mode (free walking, the exo worn at zero torque, or "
+          "assisting at one timing) and print per-cycle results")
+  p.add_argument("--mode", choices=limits.MODES, default="zero-torque", help="what the exo does")
+  p.add_argument("--peak", type=float, default=25.0, help=f"t_peak with --mode assist, %% of gait cycle ({_P[0]:g}-{_P[1]:g})")
+  p.add_argument("--offset", type=float, default=35.0,
+                 help=f"t_offset with --mode assist, %% of gait cycle ({_O[0]:g}-{_O[1]:g}, greater than t_peak)")
+  p.add_argument("--subjects", type=int, default=1, help="copies of the subject (integer >= 1), each with its own noise")
+  p.add_argument("--cycles", type=int, default=10, help="gait cycles recorded per subject")
   _add_subject_args(p)
   _add_velocity_arg(p)
   p.set_defaults(fn=cmd_simulate)
-  p = sub.add_parser("landscape", help="assisted eta, power and effort over the (peak, offset) grid; "
-                     "with --preset, of every subject of a population")
-  p.add_argument("--cycles", type=int, default=None, help="cycles per grid cell (default 10; with --preset 20)")
-  p.add_argument("--out", help="also write the grid to this JSON file (with --preset: a folder, default out/landscapes)")
-  p.add_argument("--preset", choices=("adults", "paper-nominal"), help="a population: every subject's landscape")
+  p = add("landscape", "assisted eta, power and effort over the (peak, offset) grid of one subject; "
+          "with --preset, of every subject of a population")
+  p.add_argument("--cycles", type=int, default=None, help="cycles per grid cell (default: 10; with --preset 20, >= 10)")
+  p.add_argument("--out", help="also write the grid to this JSON file (with --preset: a folder; default there: out/landscapes)")
+  p.add_argument("--preset", choices=limits.PRESETS, help="a population: every subject's landscape")
   p.add_argument("--subjects", type=int, default=16, help="with --preset: subjects 0..N-1")
-  p.add_argument("--chunk-size", type=int, default=None, help="with --preset: subjects per compiled chunk (default min(N, 8))")
+  p.add_argument("--chunk-size", type=int, default=None, help="with --preset: subjects per compiled chunk (default: min(N, 8))")
   _add_subject_args(p)
   _add_velocity_arg(p)
   p.set_defaults(fn=cmd_landscape)
-  p = sub.add_parser("paper", help="the paper's LSPI experiment on its nominal subject")
-  p.add_argument("--trials", type=int, default=4)
-  p.add_argument("--seed", type=int, default=0)
+  p = add("paper", "the paper's LSPI experiment on its nominal subject (80 kg, 1.72 m, 1.3 m/s)")
+  p.add_argument("--trials", type=int, default=4, help="independent trials (integer >= 1)")
+  p.add_argument("--seed", type=int, default=0, help="the trials' seed (0..2**32-1)")
   p.add_argument("--out", default="out/paper", help="folder for summary.json and plots ('' for none)")
   p.add_argument("--config", help="TOML file with a [protocol] table (fields of ProtocolConfig)")
-  p.add_argument("--json", action="store_true")
+  p.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
   p.set_defaults(fn=cmd_paper)
-  p = sub.add_parser("run", help="a population study (resumable) into --out")
-  _add_study_args(p, "out/run")
-  p.add_argument("--json", action="store_true")
+  p = add("run", f"a population study (resumable) into --out: the protocol for every subject, with the "
+          f"config's personalizer (default the paper's LSPI); defaults {_ST['subjects']} {_ST['preset']}, seed {_ST['seed']}")
+  _add_study_args(p, "out/run", _ST["chunk_size"])
   p.set_defaults(fn=cmd_run)
-  p = sub.add_parser("compare", help="LSPI vs Bayesian optimization, CMA-ES and a fixed timing, same subjects")
-  _add_study_args(p, "out/compare")
-  p.add_argument("--methods", nargs="+", default=list(personalizers.NAMES), choices=personalizers.NAMES)
-  p.add_argument("--json", action="store_true")
+  p = add("compare", "the personalizers on the same subjects (one resumable study each): LSPI, Bayesian "
+          "optimization, CMA-ES, a fixed timing and the oracle (the ceiling)")
+  _add_study_args(p, "out/compare", 64)
+  p.add_argument("--methods", nargs="+", default=list(limits.PERSONALIZERS), choices=limits.PERSONALIZERS,
+                 help="which personalizers")
   p.set_defaults(fn=cmd_compare)
-  p = sub.add_parser("bench", help="steps/s of the bare MJX step and of the full stack")
-  p.add_argument("--subjects", type=int, default=1024)
+  p = add("bench", "steps/s of the bare MJX step and of the full stack (heavy on a CPU: try --subjects 64 --seconds 0.5)")
+  p.add_argument("--subjects", type=int, default=1024, help="subjects stepped at once")
   p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per subject")
-  p.add_argument("--impl", default=None, choices=model.IMPLS,
-                 help="MJX implementation of the physics step (default $HIPEXO_IMPL or jax; warp needs "
+  p.add_argument("--impl", default=None, choices=limits.IMPLS,
+                 help="MJX implementation of the physics step (default: $HIPEXO_IMPL, else jax; warp needs "
                       "warp-lang; not with --kernels/--profile)")
   mode = p.add_mutually_exclusive_group()
   mode.add_argument("--protocol", action="store_true",
@@ -345,7 +374,7 @@ def parser():
                     help="instead: kernels (fusions, copies, custom calls) per loop iteration of the compiled bare and full loops")
   mode.add_argument("--profile", action="store_true",
                     help="instead: where the full stack's time goes, by source file and line (one traced call of --seconds)")
-  p.add_argument("--json", action="store_true")
+  p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
   p.set_defaults(fn=cmd_bench)
   return ap
 
@@ -359,6 +388,7 @@ def main(argv=None):
   from hipexo_jax import storage
 
   def go():
+    from hipexo_jax import model
     model.default_impl()  # a bad $HIPEXO_IMPL fails here, before anything is built or written
     if getattr(args, "seed", None) is not None:
       Integer(0, SEED_MAX)("seed", args.seed)

@@ -13,7 +13,7 @@ import pathlib
 import sys
 import tomllib
 
-from hipexo_jax import personalizers
+from hipexo_jax import limits, personalizers
 from hipexo_jax.protocol import ProtocolConfig
 
 
@@ -153,8 +153,13 @@ def study_spec(path, defaults: dict | None = None, overrides: dict | None = None
   with naming(path):
     data = read_toml(path) if path else {}
     check_sections(data, ("study", "protocol"))
-    table = {"preset": "adults", **(defaults or {}), **data.get("study", {})}
+    table = {**(defaults or {}), **data.get("study", {})}
     table.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    asked = "chunk_size" in data.get("study", {}) or (overrides or {}).get("chunk_size") is not None
+    n = table.get("subjects", limits.STUDY["subjects"])
+    if not asked and isinstance(n, int) and not isinstance(n, bool) and n >= 1:
+      # a chunk is never larger than the population unless asked: padding costs a whole chunk
+      table["chunk_size"] = min(table.get("chunk_size", limits.STUDY["chunk_size"]), n)
     if "protocol" in table:
       raise ValueError("study.protocol is not allowed: use a [protocol] table")
     spec = build_dataclass(study.StudySpec, table, "study")

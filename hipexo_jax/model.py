@@ -7,7 +7,9 @@ returned `in_axes` tree says which (Brax's `domain_randomize` pattern), so a one
 vmapped over the batch.
 """
 
+import contextlib
 import functools
+import io
 import os
 from importlib import resources
 from typing import Sequence
@@ -16,9 +18,13 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
-from hipexo_jax import anthropometry
+# mujoco.mjx prints "Failed to import warp" to stdout when the optional Warp backend is absent;
+# keep stdout clean for `--json` output: every module takes mjx from here (`from hipexo_jax.model import mjx`).
+with contextlib.redirect_stdout(io.StringIO()):
+  from mujoco import mjx
+
+from hipexo_jax import anthropometry, limits
 
 TEMPLATE = resources.files("hipexo_jax") / "assets" / "subject.xml"
 SIDES = ("l", "r")
@@ -81,7 +87,7 @@ def _mj_field(m: mujoco.MjModel, name: str) -> np.ndarray:
   return np.asarray(obj)
 
 
-IMPLS = ("jax", "warp")
+IMPLS = limits.IMPLS
 
 
 def default_impl() -> str:

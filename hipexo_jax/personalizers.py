@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hipexo_jax import bayesopt, cmaes, lspi
+from hipexo_jax import bayesopt, cmaes, limits, lspi
 from hipexo_jax.personalizer import Personalizer, Problem, StaticConfig, Window
 from hipexo_jax.pytrees import pytree
 from hipexo_jax.validation import Integer, Numbers, field
@@ -126,6 +126,7 @@ class OracleConfig:
 
 METHODS = {c.name: c for c in (lspi.LSPIConfig, bayesopt.BOConfig, cmaes.CMAESConfig, FixedConfig, OracleConfig)}
 NAMES = tuple(METHODS)
+assert NAMES == limits.PERSONALIZERS, NAMES  # the command line's choices (`limits.py`)
 
 
 def config(method: str, **fields):

@@ -33,10 +33,10 @@ import math
 import jax
 import numpy as np
 
-from hipexo_jax import human
+from hipexo_jax import human, limits
 from hipexo_jax.subjects import EFFORT_FG_DEFAULT, RANGES, TWO_STATE_SMITH_2006, Subject
 
-PRESETS = ("paper-nominal", "adults")
+PRESETS = limits.PRESETS
 ADAPTATION = ("mixed",) + human.ADAPTATION_MODELS
 EVENT_FIELDS = ("event_time_s", "event_speed_factor", "event_load_kg")
 RATE_SPREAD = 0.3  # log-SD of the per-subject adaptation rates

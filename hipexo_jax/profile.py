@@ -13,11 +13,11 @@ slope at onset, peak and offset. Timings are in percent of the cycle.
 
 import jax.numpy as jnp
 
+from hipexo_jax.limits import OFFSET_BOUNDS_PCT, PEAK_BOUNDS_PCT  # noqa: F401  (% of cycle; the paper's bounds)
+
 # Paper, Sec. III.A: peak torque "30 % body weight", read here as 0.3 N·m per kg of body mass
 # (24 N·m for the 80 kg subject).
 PEAK_NM_PER_KG = 0.3
-PEAK_BOUNDS_PCT = (15.0, 40.0)
-OFFSET_BOUNDS_PCT = (30.0, 55.0)
 
 
 def min_jerk(x):

@@ -13,12 +13,12 @@ import os
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
 
-from hipexo_jax import controller, human, metrics, model, sensors
+from hipexo_jax import controller, human, limits, metrics, model, sensors
+from hipexo_jax.model import mjx
 from hipexo_jax.pytrees import pytree, static
 
-MODES = ("free", "zero-torque", "assist")
+MODES = limits.MODES
 FREE, ZERO_TORQUE, ASSIST = range(3)
 BLOCK_STEPS = 50  # steps per scan block inside the trial loop
 

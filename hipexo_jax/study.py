@@ -34,7 +34,7 @@ import zipfile
 import numpy as np
 
 import hipexo_jax
-from hipexo_jax import batch, failures, population, storage, trials
+from hipexo_jax import batch, failures, limits, population, storage, trials
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.runtime import git_commit
 from hipexo_jax.validation import SEED_MAX, Integer, OneOf, check_fields, field
@@ -50,10 +50,10 @@ METRICS = tuple(f"{part}_{k}" for part in ("assisted", "zero_torque")
 @dataclasses.dataclass(frozen=True)
 class StudySpec:
   """A population and the protocol to run on it (each field with its allowed values)."""
-  preset: str = field("adults", OneOf(population.PRESETS))
-  subjects: int = field(48, Integer(1))
-  seed: int = field(0, Integer(0, SEED_MAX))
-  chunk_size: int = field(24, Integer(1))  # subjects per compiled chunk (each written atomically)
+  preset: str = field(limits.STUDY["preset"], OneOf(population.PRESETS))
+  subjects: int = field(limits.STUDY["subjects"], Integer(1))
+  seed: int = field(limits.STUDY["seed"], Integer(0, SEED_MAX))
+  chunk_size: int = field(limits.STUDY["chunk_size"], Integer(1))  # subjects per compiled chunk (each written atomically)
   adaptation: str = field("mixed", OneOf(population.ADAPTATION))  # "mixed": sampled per subject
   event_time_s: float = math.inf  # a treadmill-speed / load change for everyone (inf: none)
   event_speed_factor: float = 1.0

@@ -8,20 +8,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hipexo_jax import gait, human, model
+from hipexo_jax import gait, human, limits, model
 from hipexo_jax.validation import check_range
 
-# Allowed ranges (adults; see README). Checked before anything is built or compiled.
-RANGES = {
-    "body_mass_kg": (30.0, 200.0),
-    "height_m": (1.2, 2.2),
-    "speed_mps": (0.4, 2.0),
-    "stride_cv": (0.0, 0.1),
-    "amp_cv": (0.0, 0.1),
-    "load_scale": (0.0, 3.0),
-    "event_speed_factor": (0.5, 1.5),
-    "event_load_kg": (0.0, 60.0),
-}
+RANGES = limits.SUBJECT_RANGES  # allowed ranges, checked before anything is built or compiled
 # Two-state model (Smith, Ghazizadeh & Shadmehr 2006, PLoS Biol 4:e179): A_f, B_f, A_s, B_s.
 TWO_STATE_SMITH_2006 = (0.92, 0.03, 0.996, 0.004)
 # Error-effort model u <- f u + g e (Emken et al. 2007). The papers fit f, g per subject and

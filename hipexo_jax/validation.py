@@ -12,6 +12,8 @@ import math
 
 import numpy as np
 
+from hipexo_jax.limits import SEED_MAX  # noqa: F401  (the PRNG's seeds: 32-bit unsigned)
+
 
 def check_range(name: str, value, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False):
   """Raises ValueError naming the field and its allowed range, for a non-finite or out-of-range value."""
@@ -65,7 +67,6 @@ class Integer:
       raise ValueError(f"{name}={value!r} is not allowed: must be an integer {rng}")
 
 
-SEED_MAX = 2 ** 32 - 1  # the PRNG's seeds: 32-bit unsigned
 
 
 @dataclasses.dataclass(frozen=True)

@@ -133,3 +133,48 @@ def test_velocity_cutoff_corners_work():
   assert np.all((eta >= 0) & (eta <= 1)) and np.all(np.isfinite(true))
   bias = np.abs(np.mean(eta - true, axis=1))
   assert np.all(bias[3:] < bias[:3])
+
+
+def test_help_imports_no_heavy_library():
+  """`hipexo --help` and every command's help come without importing JAX or MuJoCo (the reason it
+  takes ~0.15 s, not seconds)."""
+  code = ("import sys, contextlib, io\nfrom hipexo_jax import cli\nap = cli.parser()\n"
+          "for a in ([], ['simulate'], ['landscape'], ['paper'], ['run'], ['compare'], ['bench']):\n"
+          "  with contextlib.redirect_stdout(io.StringIO()):\n"
+          "    try: ap.parse_args(a + ['--help'])\n"
+          "    except SystemExit: pass\n"
+          "print(sorted(m for m in ('jax', 'mujoco', 'xarray', 'matplotlib') if m in sys.modules))")
+  r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+  assert r.returncode == 0 and r.stdout.strip() == "[]", (r.stdout, r.stderr)
+
+
+def test_every_option_has_help_and_the_ranges_are_stated():
+  from hipexo_jax import limits
+  ap = cli.parser()
+  subs = next(a for a in ap._actions if isinstance(a, __import__("argparse")._SubParsersAction)).choices
+  for name, p in subs.items():
+    for a in p._actions:
+      assert a.help, (name, a.dest)
+  m, h, v = (limits.SUBJECT_RANGES[k] for k in ("body_mass_kg", "height_m", "speed_mps"))
+  text = subs["simulate"].format_help()
+  for lo, hi in (m, h, v, limits.PEAK_BOUNDS_PCT, limits.OFFSET_BOUNDS_PCT):
+    assert f"{lo:g}-{hi:g}" in text
+  assert "greater than t_peak" in text
+  run = subs["run"].format_help()
+  assert f"else {limits.STUDY['subjects']}" in run and "out/run" in run and f"min({limits.STUDY['chunk_size']}" in run
+
+
+@pytest.mark.parametrize("defaults,overrides,study_table,chunk", [
+    ({}, {"subjects": 8}, "", 8),  # never padded above the population
+    ({}, {"subjects": 100}, "", 24),
+    ({}, {"subjects": 8, "chunk_size": 24}, "", 24),  # unless asked
+    ({"chunk_size": 64}, {"subjects": 48}, "", 48),  # compare's default
+    ({}, {}, "[study]\nsubjects = 5\n", 5),
+    ({}, {}, "[study]\nsubjects = 5\nchunk_size = 16\n", 16)])
+def test_chunk_never_larger_than_population_unless_asked(tmp_path, defaults, overrides, study_table, chunk):
+  from hipexo_jax import config
+  path = None
+  if study_table:
+    path = tmp_path / "c.toml"
+    path.write_text(study_table)
+  assert config.study_spec(path, defaults, overrides).chunk_size == chunk
