@@ -251,6 +251,10 @@ def _write_result(args, name: str, result: dict) -> bool:
   return bool(args.json)
 
 
+_TABLE_NOTE = ("median time: assisted walking to converge, of the converged subjects only; effort red.: "
+               "1 - assisted / zero-torque human effort, a fraction (median over subjects)")
+
+
 def cmd_compare(args):
   from hipexo_jax import compare
   spec = _study_spec(args, chunk_size=64)
@@ -262,6 +266,7 @@ def cmd_compare(args):
   for m, r in res.items():
     print(f"  {m:9s} {_fmt(r['success_rate'], '7.2f')} {_fmt(r['median_time_to_converge_s'], '15.0f')} "
           f"{_fmt(r['effort_reduction'], '11.3f')}")
+  print(f"  {_TABLE_NOTE}")
   print(f"wrote {args.out}/compare.json, compare.png and one study per method")
 
 
@@ -282,6 +287,7 @@ def cmd_run(args):
     print(f"  {m:13s} {st['subjects']:5d} {_fmt(st['success_rate'], '7.2f')} "
           f"{_fmt(st['median_action_updates'], '14.1f')} {_fmt(st['median_assisted_time_s'], '15.1f')} "
           f"{_fmt(st['median_effort_reduction'], '11.3f')}")
+  print(f"  {_TABLE_NOTE}; updates: action updates to converge, median of the converged")
   print(f"wrote {path}, {args.out}/summary.json and plots")
 
 

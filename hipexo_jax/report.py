@@ -81,46 +81,71 @@ def summarize(ds) -> dict:
   return out
 
 
+def title(ds) -> str:
+  """A study's size, population, seed and personalizer, for figure titles."""
+  cfg = json.loads(ds.attrs["config"])
+  method = cfg["protocol"].get("personalizer", {}).get("method", "?")
+  return f"{ds.sizes['subject']} subjects ({cfg['preset']}, seed {cfg['seed']}), personalizer {method}"
+
+
 def plots(ds, out_dir) -> list[pathlib.Path]:
-  """η and timings over action updates (median, 10-90 % band), updates-to-stop histogram,
-  success by body-mass and speed bins, final timings scatter."""
+  """convergence.png: η and timings over action updates (median and 10-90 % band of the subjects
+  still learning, with their number); population.png: action updates to stop, success by
+  body-mass and speed quartile (n per bar), final timings of the converged subjects."""
   plt = pyplot()
   if plt is None:
     return []
   out = pathlib.Path(out_dir)
   paths = []
+  proto = json.loads(ds.attrs["config"])["protocol"]
+  eta_t, tol = proto["eta_target"], proto["stop_tol"]
   k = ds["update"].values
-  fig, ax = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
-  for a, (v, label) in zip(ax, (("eta", "η (window mean)"), ("t_peak", "peak timing (%)"),
-                                ("t_offset", "offset timing (%)"))):
+  n_all = ds.sizes["subject"]
+  fig, ax = plt.subplots(4, 1, figsize=(7, 9.5), sharex=True, gridspec_kw={"height_ratios": [3, 3, 3, 1.4]})
+  for a, (v, label) in zip(ax, (("eta", "η, window mean"), ("t_peak", "t_peak (% of gait cycle)"),
+                                ("t_offset", "t_offset (% of gait cycle)"))):
     x = ds[v].values
     n = np.sum(np.isfinite(x), 0)
     keep = n >= max(3, 0.1 * x.shape[0])
     with np.errstate(all="ignore"):
       lo, med, hi = (np.nanpercentile(x[:, keep], q, 0) for q in (10, 50, 90))
-    a.fill_between(k[keep], lo, hi, alpha=0.3, label="10-90 %")
+    a.fill_between(k[keep], lo, hi, alpha=0.3, label="10-90 % of subjects still learning")
     a.plot(k[keep], med, label="median")
     a.set_ylabel(label)
-  ax[0].axhspan(0.15, 0.17, color="g", alpha=0.1)
-  ax[0].legend()
-  ax[-1].set_xlabel("action update (subjects still learning)")
+  ax[0].axhspan(eta_t - tol, eta_t + tol, color="g", alpha=0.15, label=f"target η_t = {eta_t:g} ± {tol:g}")
+  ax[0].legend(fontsize=8)
+  n = np.sum(np.isfinite(ds["eta"].values), 0)
+  ax[3].plot(k, n, color="0.3")
+  ax[3].set_ylabel("subjects\nstill learning")
+  ax[3].set_ylim(0, n_all * 1.05)
+  ax[3].set_xlabel("action update (one per window of gait cycles)")
+  fig.suptitle(f"Convergence: {title(ds)}\n(bands drawn while >= 10 % of the subjects still learn)", fontsize=10)
   paths.append(save(fig, out / "convergence.png"))
 
   conv = ds["converged"].values.astype(bool)
-  fig, ax = plt.subplots(2, 2, figsize=(10, 7))
+  fig, ax = plt.subplots(2, 2, figsize=(10, 7.5))
   ax[0, 0].hist(ds["action_updates"].values[conv], bins=20)
-  ax[0, 0].set_xlabel("action updates to stop (converged)")
-  for a, v, label in ((ax[0, 1], "body_mass_kg", "body mass (kg)"), (ax[1, 0], "speed_mps", "speed (m/s)")):
+  ax[0, 0].set_xlabel(f"action updates to stop (the {int(conv.sum())} converged subjects)")
+  ax[0, 0].set_ylabel("subjects")
+  for a, v, label in ((ax[0, 1], "body_mass_kg", "body-mass quartile (kg)"), (ax[1, 0], "speed_mps", "speed quartile (m/s)")):
     x = ds[v].values
     edges = np.quantile(x, np.linspace(0, 1, 5))
     idx = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, 3)
-    a.bar(range(4), [conv[idx == b].mean() if np.any(idx == b) else 0 for b in range(4)])
+    counts = [int(np.sum(idx == b)) for b in range(4)]
+    rates = [conv[idx == b].mean() if counts[b] else 0 for b in range(4)]
+    bars = a.bar(range(4), rates)
+    for b, bar in enumerate(bars):
+      a.annotate(f"n={counts[b]}", (bar.get_x() + bar.get_width() / 2, bar.get_height()), ha="center",
+                 va="bottom", fontsize=8)
     a.set_xticks(range(4), [f"{edges[b]:.2f}-{edges[b + 1]:.2f}" for b in range(4)], fontsize=7)
     a.set_xlabel(label)
     a.set_ylabel("success rate")
+    a.set_ylim(0, 1.1)
   ax[1, 1].scatter(ds["final_t_peak"].values[conv], ds["final_t_offset"].values[conv], s=8)
-  ax[1, 1].set_xlabel("final t_peak (%)")
-  ax[1, 1].set_ylabel("final t_offset (%)")
+  ax[1, 1].set_xlabel("final t_peak (% of gait cycle)")
+  ax[1, 1].set_ylabel("final t_offset (% of gait cycle)")
+  ax[1, 1].set_title(f"converged subjects only (n={int(conv.sum())})", fontsize=9)
+  fig.suptitle(f"Population: {title(ds)}; success {conv.mean():.2f}", fontsize=10)
   paths.append(save(fig, out / "population.png"))
   return paths
 

@@ -27,18 +27,27 @@ def tiny_dataset(tmp_path_factory):
   return study.run_study(study.StudySpec(subjects=CHUNK, seed=2, chunk_size=CHUNK, protocol=SHORT), out, progress=False)
 
 
-def test_notebook_runs_on_a_study_dataset(tiny_dataset):
-  import nbclient
+def test_notebook_runs_as_the_readme_says(tiny_dataset, tmp_path):
+  """`jupyter execute notebooks/convergence.ipynb` from the project's root (the README's line), and
+  from notebooks/ with a root-relative HIPEXO_STUDY (the path is resolved from the root)."""
   import nbformat
-  nb = nbformat.read(ROOT / "notebooks" / "convergence.ipynb", as_version=4)
-  os.environ["HIPEXO_STUDY"] = str(tiny_dataset)
+  jupyter = pathlib.Path(sys.executable).parent / "jupyter"
+  (ROOT / "out").mkdir(exist_ok=True)
+  link = ROOT / "out" / f"nbtest_{os.getpid()}.nc"
+  link.symlink_to(tiny_dataset)
   try:
-    nbclient.NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
+    for cwd, target in ((ROOT, str(tiny_dataset)), (ROOT / "notebooks", str(link.relative_to(ROOT)))):
+      out = tmp_path / f"{cwd.name}.ipynb"
+      r = subprocess.run([str(jupyter), "execute", "notebooks/convergence.ipynb" if cwd == ROOT else "convergence.ipynb",
+                          "--output", str(out)], cwd=cwd, env={**os.environ, "HIPEXO_STUDY": target},
+                         capture_output=True, text=True, timeout=600)
+      assert r.returncode == 0, r.stderr[-2000:]
+      nb = nbformat.read(out, as_version=4)
+      text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+      assert '"success_rate"' in text and '"by_adaptation_model"' in text
+      assert sum(o.get("output_type") == "display_data" for c in nb.cells for o in c.get("outputs", [])) >= 3
   finally:
-    del os.environ["HIPEXO_STUDY"]
-  text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
-  assert '"success_rate"' in text and '"by_adaptation_model"' in text
-  assert any(o.get("output_type") == "display_data" for c in nb.cells for o in c.get("outputs", []))
+    link.unlink()
 
 
 def test_adaptation_study(tmp_path):
