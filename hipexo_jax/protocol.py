@@ -193,9 +193,9 @@ def init(cfg: ProtocolConfig, p: ProtocolParams, key) -> ProtocolState:
       p.personalizer, problem(p), random_timing(problem(p), k_t), k_l)  # the initial timing is shared
   ring = lambda: metrics.CycleMetrics(*(jnp.full((mc,), jnp.nan) for _ in range(3)))
   return ProtocolState(
-      phase=jnp.asarray(ZERO_TORQUE), t_assist_start=z, t_stop=jnp.asarray(jnp.nan),
+      phase=jnp.asarray(ZERO_TORQUE), t_assist_start=z, t_stop=jnp.asarray(jnp.nan, jnp.float32),
       cycles_in_phase=zi, window_sum=z, window_n=zi, timing=timing, in_tol=zi,
-      n_updates=zi, converged=jnp.zeros((), bool), last_eta=jnp.asarray(jnp.nan),
+      n_updates=zi, converged=jnp.zeros((), bool), last_eta=jnp.asarray(jnp.nan, jnp.float32),
       records=Records(nan, nan, nan, jnp.full((cap, 2), jnp.nan), nan, nan), personalizer=pz_state,
       ring_zt=ring(), ring_as=ring(), n_zt=zi, n_as=zi)
 
@@ -290,16 +290,37 @@ def inputs(cfg: ProtocolConfig, s: ProtocolState) -> sim.SimInputs:
                        ramp_cycles=jnp.asarray(cfg.ramp_cycles, jnp.float32))
 
 
-def run(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams, key,
-        max_time_s: float) -> TrialResult:
-  """The whole protocol for one subject: one `lax.while_loop` over blocks of 1 kHz steps."""
+@pytree
+class Loop:
+  """A subject's protocol between two calls of `advance`: the simulation's and the protocol's
+  state, the blocks run so far, the loop's key and the timing it started from."""
+  ss: sim.SimState
+  ps: ProtocolState
+  blocks: jax.Array
+  key: jax.Array
+  initial: jax.Array  # (2,) the starting timing, % of cycle
+
+
+def max_blocks(max_time_s: float, dt: float) -> int:
+  """The protocol's bound in blocks of `sim.BLOCK_STEPS` steps of `dt` s."""
+  return int(math.ceil(max_time_s / (sim.BLOCK_STEPS * dt)))
+
+
+def start(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams, key) -> Loop:
+  """A subject's protocol at its first step."""
   k_sim, k_proto, k_loop = jax.random.split(key, 3)
   ps = init(cfg, p, k_proto)
   ss = sim.init(m, sim_params, inputs(cfg, ps), k_sim)
+  return Loop(ss=ss, ps=ps, blocks=jnp.zeros((), jnp.int32), key=k_loop, initial=ps.timing)
+
+
+def advance(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams, loop: Loop,
+            until_blocks) -> Loop:
+  """Runs the protocol's blocks of 1 kHz steps (one `lax.while_loop`) until it is done or has run
+  `until_blocks` blocks in all. Splitting a run into several calls gives the same result as one
+  call (each block is the same computation on the same carry): the host can report progress and
+  take a Ctrl-C between calls."""
   side = cfg.learner_side
-  pz = cfg.personalizer.make()
-  initial = ps.timing
-  max_blocks = int(math.ceil(max_time_s / (sim.BLOCK_STEPS * sim_params.dt)))
 
   def block(carry):
     ss, ps, i, key = carry
@@ -326,9 +347,28 @@ def run(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams, ke
 
   def cond(carry):
     _, ps, i, _ = carry
-    return (ps.phase != DONE) & (i < max_blocks)
+    return (ps.phase != DONE) & (i < until_blocks)
 
-  ss, ps, _, _ = jax.lax.while_loop(cond, block, (ss, ps, 0, k_loop))
+  ss, ps, i, key = jax.lax.while_loop(cond, block, (loop.ss, loop.ps, loop.blocks, loop.key))
+  return Loop(ss=ss, ps=ps, blocks=i, key=key, initial=loop.initial)
+
+
+def running(loop: Loop) -> jax.Array:
+  """Whether the subject's protocol has not stopped (it goes on in the next `advance`, if any)."""
+  return loop.ps.phase != DONE
+
+
+def run(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams, key,
+        max_time_s: float) -> TrialResult:
+  """The whole protocol for one subject in one call: `start`, `advance` to the bound, `finish`."""
+  loop = start(cfg, m, sim_params, p, key)
+  return finish(cfg, advance(cfg, m, sim_params, p, loop, max_blocks(max_time_s, sim_params.dt)))
+
+
+def finish(cfg: ProtocolConfig, loop: Loop) -> TrialResult:
+  """A subject's results from its protocol's last state."""
+  ss, ps, initial = loop.ss, loop.ps, loop.initial
+  pz = cfg.personalizer.make()
   mean = lambda ring: jax.tree.map(lambda r: jnp.nanmean(r, 0), ring)
   return TrialResult(
       records=ps.records, converged=ps.converged, action_updates=ps.n_updates,

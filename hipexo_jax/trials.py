@@ -7,7 +7,7 @@ from typing import Sequence
 
 import jax
 
-from hipexo_jax import batch as batch_lib, metrics, protocol, sharding
+from hipexo_jax import batch as batch_lib, metrics, protocol, sharding, sim
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.subjects import Subject
 
@@ -18,6 +18,75 @@ def run_batch(b: batch_lib.SubjectBatch, *, cfg: ProtocolConfig, max_time_s: flo
   a config's `static()` part (its traced fields come from the batch)."""
   return jax.vmap(lambda b: protocol.run(cfg, b.model, b.sim, b.protocol, b.key(), max_time_s),
                   in_axes=(b.in_axes(),))(b)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def start_batch(b: batch_lib.SubjectBatch, *, cfg: ProtocolConfig) -> protocol.Loop:
+  """`protocol.start` vmapped over the batch."""
+  return jax.vmap(lambda b: protocol.start(cfg, b.model, b.sim, b.protocol, b.key()), in_axes=(b.in_axes(),))(b)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def advance_batch(b: batch_lib.SubjectBatch, loop: protocol.Loop, until_blocks, *, cfg: ProtocolConfig):
+  """`protocol.advance` vmapped over the batch, to `until_blocks` blocks (a traced bound: every
+  segment of a run is one compile); with each lane's simulated time and whether it goes on."""
+  loop = jax.vmap(lambda b, l: protocol.advance(cfg, b.model, b.sim, b.protocol, l, until_blocks),
+                  in_axes=(b.in_axes(), 0))(b, loop)
+  return loop, loop.ss.time_s, protocol.running(loop)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def finish_batch(loop: protocol.Loop, *, cfg: ProtocolConfig) -> protocol.TrialResult:
+  return jax.vmap(lambda l: protocol.finish(cfg, l))(loop)
+
+
+@dataclasses.dataclass(frozen=True)
+class Progress:
+  """Where a batched protocol run stands, after a segment (what `run(progress=...)` receives)."""
+  subjects: int
+  compile_s: float  # wall time of the first, empty segment: compilation (0 when cached)
+  wall_s: float  # wall time since the compile
+  sim_time_s: object  # (subjects,) each subject's simulated time so far, s
+  running: object  # (subjects,) bool: not stopped (at the bound, the run ends anyway)
+  max_time_s: float  # the bound of simulated time
+  finished: bool = False
+
+
+FIRST_SEGMENT_S = 10.0  # simulated seconds in the first segment after the compile (an ETA early)
+SEGMENT_WALL_S = 4.0  # later segments are sized for about this many wall seconds
+
+
+def run_segments(b: batch_lib.SubjectBatch, cfg: ProtocolConfig, max_time_s: float, n: int,
+                 progress=None) -> protocol.TrialResult:
+  """The protocol for the batch as a series of `advance_batch` calls (segments) up to
+  `max_time_s`: the same results as one call (`protocol.advance`), with `progress(Progress)`
+  called after each segment and a Ctrl-C taken between segments (within a few seconds)."""
+  import time
+  import numpy as np
+  cfg = cfg.static()
+  dt = b.sim.dt
+  total = protocol.max_blocks(max_time_s, dt)
+  block_s = sim.BLOCK_STEPS * dt
+  t0 = time.perf_counter()
+  loop = start_batch(b, cfg=cfg)
+  loop, t, alive = advance_batch(b, loop, 0, cfg=cfg)  # no block runs: this call is the compile
+  jax.block_until_ready(alive)
+  compile_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  until, step = 0, max(1, int(FIRST_SEGMENT_S / block_s))
+  while True:
+    until = min(total, until + step)
+    ts = time.perf_counter()
+    loop, t, alive = advance_batch(b, loop, until, cfg=cfg)
+    alive = np.asarray(alive)[:n]
+    going = bool(alive.any()) and until < total
+    if progress is not None:
+      progress(Progress(n, compile_s, time.perf_counter() - t0, np.asarray(t)[:n], alive, max_time_s, not going))
+    if not going:
+      break
+    per_block = (time.perf_counter() - ts) / step
+    step = int(min(total, max(1, SEGMENT_WALL_S / max(per_block, 1e-6))))
+  return finish_batch(loop, cfg=cfg)
 
 
 def max_time_s(cfg: ProtocolConfig, subjects: Sequence[Subject], protocol_params=None) -> float:
@@ -66,9 +135,9 @@ def flatten(out: protocol.TrialResult, n: int) -> dict:
 
 def run(subjects: Sequence[Subject], cfg: ProtocolConfig | None = None, seed: int = 0,
         exo=None, ctrl=None, protocol_params: Sequence[protocol.ProtocolParams] | None = None,
-        built=None, subject_ids=None) -> dict:
+        built=None, subject_ids=None, progress=None) -> dict:
   """Runs the protocol for every subject; subject i uses stream fold_in(key(seed), subject_ids[i])
-  (default ids 0..N-1).
+  (default ids 0..N-1). In segments (`run_segments`), with `progress(Progress)` after each.
 
   A personalizer whose parameters are per subject (`subject_params`, e.g. the oracle's landscape)
   gets them here unless `protocol_params` are given. Returns NumPy arrays with a leading subject
@@ -80,5 +149,5 @@ def run(subjects: Sequence[Subject], cfg: ProtocolConfig | None = None, seed: in
     ids = list(range(len(subjects))) if subject_ids is None else [int(i) for i in subject_ids]
     protocol_params = [cfg.traced().replace(personalizer=q) for q in per_subject(subjects, ids, seed, cfg)]
   b = prepare(subjects, cfg, seed, exo, ctrl, protocol_params, built, subject_ids)
-  out = run_batch(b, cfg=cfg.static(), max_time_s=max_time_s(cfg, subjects, protocol_params))
+  out = run_segments(b, cfg, max_time_s(cfg, subjects, protocol_params), len(subjects), progress)
   return flatten(out, len(subjects))
