@@ -171,7 +171,7 @@ def cmd_paper(args):
       cfg = config.protocol_config(data)
   if args.trials < 1:
     raise ValueError(f"trials={args.trials!r} is not allowed: must be an integer >= 1")
-  r = paper.run(args.trials, args.seed, cfg)
+  r = paper.run(args.trials, args.seed, cfg, progress=not args.json)
   summary = paper.summarize(r, args.seed, cfg)
   if args.out:
     paper.write(summary, r, args.out, cfg)

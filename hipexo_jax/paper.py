@@ -31,11 +31,20 @@ PAPER = {
 }
 
 
-def run(n_trials: int = 4, seed: int = 0, cfg: ProtocolConfig | None = None) -> dict:
+def run(n_trials: int = 4, seed: int = 0, cfg: ProtocolConfig | None = None, progress: bool = False) -> dict:
+  """`n_trials` trials of the nominal subject, one batch (`progress`: a bar in simulated time)."""
   if n_trials < 1:
     raise ValueError(f"trials={n_trials!r} is not allowed: must be an integer >= 1")
   cfg = cfg or ProtocolConfig()
-  return trials_lib.run([Subject()] * n_trials, cfg, seed=seed)
+  from hipexo_jax import progress as progress_lib
+  bar = progress_lib.study_bar(progress, 1, desc="paper")
+  if bar is not None:
+    bar.chunk_started(n_trials)
+  try:
+    return trials_lib.run([Subject()] * n_trials, cfg, seed=seed, progress=bar)
+  finally:
+    if bar is not None:
+      bar.close()
 
 
 METRICS = ("eta", "peak_positive_power_w", "human_effort_nm")

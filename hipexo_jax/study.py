@@ -35,6 +35,7 @@ import numpy as np
 
 import hipexo_jax
 from hipexo_jax import batch, failures, limits, population, storage, trials
+from hipexo_jax import progress as progress_lib
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.runtime import git_commit
 from hipexo_jax.validation import SEED_MAX, Integer, OneOf, check_fields, field
@@ -209,10 +210,13 @@ def _chunk_subjects(spec: StudySpec, index: int):
   return subs + [subs[-1]] * pad, np.concatenate([ids, np.full(pad, ids[-1])]), meta, n
 
 
-def run_chunk(spec: StudySpec, index: int) -> dict:
-  """The protocol for chunk `index`: arrays over the chunk's real subjects."""
+def run_chunk(spec: StudySpec, index: int, bar=None) -> dict:
+  """The protocol for chunk `index`: arrays over the chunk's real subjects (`bar`: a
+  `progress.StudyBar` told of every segment)."""
   subs, ids, meta, n = _chunk_subjects(spec, index)
-  return _payload(trials.run(subs, spec.protocol, seed=spec.seed, subject_ids=ids), subs, meta, n)
+  if bar is not None:
+    bar.chunk_started(len(subs))
+  return _payload(trials.run(subs, spec.protocol, seed=spec.seed, subject_ids=ids, progress=bar), subs, meta, n)
 
 
 def _payload(r: dict, subs, meta, n: int) -> dict:
@@ -245,17 +249,12 @@ def _run_study(spec: StudySpec, out: pathlib.Path, progress: bool) -> pathlib.Pa
   _check_manifest(out, spec)
   n_chunks = -(-spec.subjects // spec.chunk_size)
   todo = [i for i in range(n_chunks) if not _verified(out, spec, i)]
-  bar = None
-  if progress:
-    from tqdm import tqdm
-    bar = tqdm(total=n_chunks, initial=n_chunks - len(todo), unit="chunk", desc="study")
-  t0 = time.time()
+  bar = progress_lib.study_bar(progress and bool(todo), n_chunks, n_chunks - len(todo))
   for i in todo:
-    data = run_chunk(spec, i)
+    data = run_chunk(spec, i, bar)
     _write_chunk(out / "chunks" / f"chunk_{i:05d}.npz", data, spec, i)
     if bar is not None:
-      bar.update(1)
-      bar.set_postfix(simulated_s=f"{float(np.sum(data['sim_time_s'])):.0f}", wall_s=f"{time.time() - t0:.0f}")
+      bar.chunk_done()
   if bar is not None:
     bar.close()
   return assemble(spec, out)
@@ -357,10 +356,8 @@ def _run_lanes_locked(group, progress: bool):
   n_chunks = -(-base.subjects // base.chunk_size)
   path = lambda folder, i: folder / "chunks" / f"chunk_{i:05d}.npz"
   todo = [i for i in range(n_chunks) if not all([_verified(folder, sp, i) for folder, sp in group])]
-  bar = None
-  if progress:
-    from tqdm import tqdm
-    bar = tqdm(total=n_chunks, initial=n_chunks - len(todo), unit="chunk", desc=f"sweep ({len(specs)} settings as lanes)")
+  bar = progress_lib.study_bar(progress and bool(todo), n_chunks, n_chunks - len(todo),
+                               desc=f"{len(specs)} settings as lanes")
   for i in todo:
     subs, ids, meta, n = _chunk_subjects(base, i)
     k = len(subs)
@@ -370,13 +367,15 @@ def _run_lanes_locked(group, progress: bool):
       own = [sp.protocol.traced()] * k if hook is None else [
           sp.protocol.traced().replace(personalizer=q) for q in hook(subs, [int(i) for i in ids], base.seed, sp.protocol)]
       pp += own
+    if bar is not None:
+      bar.chunk_started(len(subs) * len(specs))
     r = trials.run(subs * len(specs), base.protocol, seed=base.seed, subject_ids=np.tile(ids, len(specs)),
-                   protocol_params=pp)
+                   protocol_params=pp, progress=bar)
     for j, (folder, spec) in enumerate(group):
       data = _payload({key: v[j * k:(j + 1) * k] for key, v in r.items()}, subs, meta, n)
       _write_chunk(path(folder, i), data, spec, i)
     if bar is not None:
-      bar.update(1)
+      bar.chunk_done()
   if bar is not None:
     bar.close()
 

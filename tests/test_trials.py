@@ -72,3 +72,21 @@ def test_population_prior_sets_each_subjects_start(bodies, pair):
   np.testing.assert_array_equal(r["initial_gain"], np.tile(np.float32(p.gain), (len(subs), 1)))
   assert not np.array_equal(pair["initial_timing"], want)
   assert np.all(r["action_updates"] > 0)
+
+
+def test_segments_do_not_change_results_and_report_progress(bodies, pair, monkeypatch):
+  """A run split into many short segments (0.3 s of simulated time each, the progress callback
+  after each) gives bit-identical results to the same run in ~4 s-wall segments; the callback sees
+  every subject's simulated time grow, and the last report is the finished run."""
+  seen = []
+  monkeypatch.setattr(trials, "FIRST_SEGMENT_S", 0.3)
+  monkeypatch.setattr(trials, "SEGMENT_WALL_S", 1e-9)  # every later segment: one block
+  r = trials.run([bodies[i] for i in BATCH], SHORT, seed=7, progress=seen.append)
+  for k in KEYS + ("sim_time_s", "rec_time_s"):
+    np.testing.assert_array_equal(r[k], pair[k], err_msg=k)
+  assert len(seen) > 20
+  times = np.stack([p.sim_time_s for p in seen])
+  assert np.all(np.diff(times, axis=0) >= 0) and seen[-1].finished and not any(p.finished for p in seen[:-1])
+  np.testing.assert_allclose(seen[-1].sim_time_s, r["sim_time_s"])
+  assert seen[-1].running.sum() == 0 or np.max(seen[-1].sim_time_s) >= seen[-1].max_time_s - 0.1
+  assert all(p.subjects == len(BATCH) and p.compile_s >= 0 for p in seen)
