@@ -6,6 +6,7 @@ import math
 from typing import Sequence
 
 import jax
+import jax.numpy as jnp
 
 from hipexo_jax import batch as batch_lib, metrics, protocol, sharding, sim
 from hipexo_jax.protocol import ProtocolConfig
@@ -28,11 +29,12 @@ def start_batch(b: batch_lib.SubjectBatch, *, cfg: ProtocolConfig) -> protocol.L
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def advance_batch(b: batch_lib.SubjectBatch, loop: protocol.Loop, until_blocks, *, cfg: ProtocolConfig):
-  """`protocol.advance` vmapped over the batch, to `until_blocks` blocks (a traced bound: every
-  segment of a run is one compile); with each lane's simulated time and whether it goes on."""
-  loop = jax.vmap(lambda b, l: protocol.advance(cfg, b.model, b.sim, b.protocol, l, until_blocks),
-                  in_axes=(b.in_axes(), 0))(b, loop)
-  return loop, loop.ss.time_s, protocol.running(loop)
+  """`protocol.advance` vmapped over the batch, each lane to its own `until_blocks` (a traced
+  (lanes,) bound: every segment of a run is one compile); with each lane's blocks so far, its
+  simulated time and whether it has not stopped."""
+  loop = jax.vmap(lambda b, l, u: protocol.advance(cfg, b.model, b.sim, b.protocol, l, u),
+                  in_axes=(b.in_axes(), 0, 0))(b, loop, until_blocks)
+  return loop, loop.blocks, loop.ss.time_s, protocol.running(loop)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -68,8 +70,10 @@ def run_segments(b: batch_lib.SubjectBatch, cfg: ProtocolConfig, max_time_s: flo
   total = protocol.max_blocks(max_time_s, dt)
   block_s = sim.BLOCK_STEPS * dt
   t0 = time.perf_counter()
+  lanes = b.size
+  bound = lambda k: jnp.full((lanes,), k, jnp.int32)
   loop = start_batch(b, cfg=cfg)
-  loop, t, alive = advance_batch(b, loop, 0, cfg=cfg)  # no block runs: this call is the compile
+  loop, _, t, alive = advance_batch(b, loop, bound(0), cfg=cfg)  # no block runs: this call is the compile
   jax.block_until_ready(alive)
   compile_s = time.perf_counter() - t0
   t0 = time.perf_counter()
@@ -77,7 +81,7 @@ def run_segments(b: batch_lib.SubjectBatch, cfg: ProtocolConfig, max_time_s: flo
   while True:
     until = min(total, until + step)
     ts = time.perf_counter()
-    loop, t, alive = advance_batch(b, loop, until, cfg=cfg)
+    loop, _, t, alive = advance_batch(b, loop, bound(until), cfg=cfg)
     alive = np.asarray(alive)[:n]
     going = bool(alive.any()) and until < total
     if progress is not None:
@@ -87,6 +91,137 @@ def run_segments(b: batch_lib.SubjectBatch, cfg: ProtocolConfig, max_time_s: flo
     per_block = (time.perf_counter() - ts) / step
     step = int(min(total, max(1, SEGMENT_WALL_S / max(per_block, 1e-6))))
   return finish_batch(loop, cfg=cfg)
+
+
+@jax.jit
+def _put_lanes(b: batch_lib.SubjectBatch, loop: protocol.Loop, new_b: batch_lib.SubjectBatch,
+               new_loop: protocol.Loop, lanes):
+  """`b` and `loop` with lanes `lanes` replaced by the new subjects' (an index equal to the lane
+  count is dropped: a padding entry). Shared model leaves (vmap axis None) stay."""
+  put = lambda x, y: x.at[lanes].set(y, mode="drop")
+  leaves, treedef = jax.tree.flatten(b.model)
+  m = treedef.unflatten([x if ax is None else put(x, y)
+                         for x, y, ax in zip(leaves, jax.tree.leaves(new_b.model), b.axes)])
+  rest = jax.tree.map(put, (b.sim, b.keys, b.protocol), (new_b.sim, new_b.keys, new_b.protocol))
+  b = dataclasses.replace(b, model=m, sim=rest[0], keys=rest[1], protocol=rest[2])
+  return b, jax.tree.map(put, loop, new_loop)
+
+
+def _on_structure_of(ref: batch_lib.SubjectBatch, b: batch_lib.SubjectBatch) -> batch_lib.SubjectBatch:
+  """`b` with `ref`'s model structure: its per-subject leaves, `ref`'s shared leaves and static
+  metadata (MJX keeps a few body-dependent NumPy arrays there that no step reads: see
+  `model.stack_models`), so that every refill batch has one jit signature."""
+  leaves, treedef = jax.tree.flatten(ref.model)
+  mixed = [x if ax is None else y for x, y, ax in zip(leaves, jax.tree.leaves(b.model), ref.axes)]
+  return dataclasses.replace(b, model=treedef.unflatten(mixed))
+
+
+@dataclasses.dataclass(frozen=True)
+class StreamStats:
+  """What a streamed run did: lanes, segments, and the lane occupancy (lane-blocks spent on a
+  subject still walking, of all lane-blocks while subjects were queued or walking)."""
+  lanes: int
+  segments: int
+  compile_s: float
+  wall_s: float
+  occupancy: float
+  occupancy_while_queued: float
+
+
+def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, progress=None,
+           refill: int | None = None):
+  """Streams `jobs` through `lanes` lanes of one compiled loop: when a lane's subject stops, the
+  lane takes the next job between segments, with no recompilation. A job is (subject, subject_id,
+  traced ProtocolParams or None); each job's result is the one `run` gives it alone (its stream
+  and parameters are its own, and nothing in a subject's computation reads another lane).
+
+  `on_done(job_indices, results)`: called with each group of finished jobs (flat NumPy arrays,
+  `flatten`'s names, one row per job). `refill`: lanes replaced per call (default lanes // 4, one
+  compile). Returns `StreamStats`."""
+  import time
+  import numpy as np
+  jobs = list(jobs)
+  if not jobs:
+    raise ValueError("jobs: need at least one")
+  lanes = int(min(lanes, len(jobs)))
+  refill = int(max(1, min(refill or max(1, lanes // 4), lanes)))
+  static = cfg.static()
+  pp = lambda js: [j[2] if j[2] is not None else cfg.traced() for j in js]
+  build = lambda js: prepare([j[0] for j in js], cfg, seed, protocol_params=pp(js),
+                             subject_ids=[j[1] for j in js])
+  bound_s = max_time_s(cfg, [j[0] for j in jobs], pp(jobs))
+  t0 = time.perf_counter()
+  b = build(jobs[:lanes])
+  total = protocol.max_blocks(bound_s, b.sim.dt)
+  block_s = sim.BLOCK_STEPS * b.sim.dt
+  width = b.size  # lanes plus device padding
+  job_of = np.full(width, -1)
+  job_of[:lanes] = np.arange(lanes)
+  queued = lanes
+  loop = start_batch(b, cfg=static)
+  loop, blocks, t, alive = advance_batch(b, loop, jnp.zeros((width,), jnp.int32), cfg=static)
+  jax.block_until_ready(alive)
+  compile_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  blocks = np.zeros(width, np.int64)
+  step = max(1, int(FIRST_SEGMENT_S / block_s))
+  segments, busy, spent, busy_q, spent_q = 0, 0, 0, 0, 0
+  finished = 0
+  while True:
+    active = job_of >= 0
+    until = np.where(active, np.minimum(blocks + step, total), blocks)
+    ts = time.perf_counter()
+    loop, blk, t, alive = advance_batch(b, loop, jnp.asarray(until, jnp.int32), cfg=static)
+    blk, alive = np.asarray(blk).astype(np.int64), np.asarray(alive)
+    segments += 1
+    ran = blk - blocks
+    busy += int(ran[active].sum())
+    spent += int(step * width)
+    if queued < len(jobs):
+      busy_q, spent_q = busy_q + int(ran[active].sum()), spent_q + int(step * width)
+    blocks = blk
+    done = active & (~alive | (blocks >= total))
+    if done.any():
+      r = flatten(finish_batch(loop, cfg=static), width)
+      idx = np.flatnonzero(done)
+      if on_done is not None:
+        on_done(job_of[idx].copy(), {k: v[idx] for k, v in r.items()})
+      finished += len(idx)
+      job_of[idx] = -1
+      free = list(idx)
+      while free and queued < len(jobs):  # refill, `refill` lanes per call (one compiled shape)
+        take, free = free[:refill], free[refill:]
+        take = take[:len(jobs) - queued]
+        new = jobs[queued:queued + len(take)]
+        nb = _on_structure_of(b, build(batch_lib.pad(new, refill)))
+        nl = start_batch(nb, cfg=static)
+        dest = np.full(nb.size, width)  # padding entries: dropped
+        dest[:len(take)] = take
+        b, loop = _put_lanes(b, loop, nb, nl, jnp.asarray(dest))
+        job_of[take] = np.arange(queued, queued + len(take))
+        blocks[take] = 0
+        queued += len(take)
+    if progress is not None:
+      progress(StreamProgress(len(jobs), finished, int((job_of >= 0).sum()), lanes, compile_s, time.perf_counter() - t0,
+                              busy / max(spent, 1)))
+    if finished == len(jobs):
+      break
+    per_block = (time.perf_counter() - ts) / step
+    step = int(min(total, max(1, SEGMENT_WALL_S / max(per_block, 1e-6))))
+  return StreamStats(lanes, segments, compile_s, time.perf_counter() - t0, busy / max(spent, 1),
+                     busy_q / spent_q if spent_q else float("nan"))
+
+
+@dataclasses.dataclass(frozen=True)
+class StreamProgress:
+  """Where a streamed run stands after a segment."""
+  jobs: int
+  finished: int
+  walking: int
+  lanes: int
+  compile_s: float
+  wall_s: float
+  occupancy: float
 
 
 def max_time_s(cfg: ProtocolConfig, subjects: Sequence[Subject], protocol_params=None) -> float:
