@@ -54,3 +54,31 @@ class StudyBar:
 def study_bar(enabled: bool, chunks: int, done: int = 0, desc: str = "study"):
   """A `StudyBar`, or None when progress is off."""
   return StudyBar(chunks, done, desc) if enabled else None
+
+
+class StreamBar:
+  """A streamed run's bar: subject runs finished of all, lanes walking, lane occupancy."""
+
+  def __init__(self, jobs: int, desc: str):
+    from tqdm import tqdm
+    forced = os.environ.get("HIPEXO_PROGRESS") == "1"
+    self.bar = tqdm(total=jobs, unit="subject", desc=desc, disable=False if forced else None,
+                    mininterval=10.0 if forced else 0.1)
+    self.bar.set_postfix_str("compiling / building", refresh=True)
+    self.started = False
+
+  def __call__(self, p):
+    """A `trials.StreamProgress` after one segment."""
+    if not self.started:  # the ETA starts counting after the compile
+      self.bar.start_t, self.started = time.time() - p.wall_s, True
+    self.bar.n = p.finished
+    self.bar.set_postfix_str(f"start-up {p.compile_s:.0f} s (compile); {p.walking}/{p.lanes} lanes walking, "
+                             f"occupancy {p.occupancy:.2f}", refresh=True)
+
+  def close(self):
+    self.bar.close()
+
+
+def stream_bar(enabled: bool, jobs: int, desc: str = "stream"):
+  """A `StreamBar`, or None when progress is off."""
+  return StreamBar(jobs, desc) if enabled else None

@@ -219,6 +219,42 @@ def run_chunk(spec: StudySpec, index: int, bar=None) -> dict:
   return _payload(trials.run(subs, spec.protocol, seed=spec.seed, subject_ids=ids, progress=bar), subs, meta, n)
 
 
+def stream_chunks(studies, todo, lanes: int, progress: bool = False) -> trials.StreamStats:
+  """Chunks `todo` of `studies` ((folder, spec) pairs of one population and compiled loop: the
+  same spec but for traced fields) streamed through `lanes` lanes: jobs are settings × subjects
+  in chunk order, and each setting's chunk file is written (atomically) once its last subject
+  finishes, the file its chunked run writes. Returns the run's `trials.StreamStats`."""
+  base = studies[0][1]
+  jobs, where, chunks = [], [], {}
+  for i in todo:
+    subs, ids, meta, n = _chunk_subjects(base, i)
+    for s_i, (_, sp) in enumerate(studies):
+      hook = getattr(sp.protocol.personalizer, "subject_params", None)
+      own = [sp.protocol.traced()] * n if hook is None else [
+          sp.protocol.traced().replace(personalizer=q) for q in hook(subs[:n], [int(k) for k in ids[:n]], base.seed, sp.protocol)]
+      chunks[(s_i, i)] = {"subs": subs, "meta": meta, "n": n, "rows": [None] * n}
+      for j in range(n):
+        jobs.append((subs[j], int(ids[j]), own[j]))
+        where.append((s_i, i, j))
+  bar = progress_lib.stream_bar(progress, len(jobs), desc=f"{len(jobs)} subject runs through {min(lanes, len(jobs))} lanes")
+
+  def on_done(idx, r):
+    for row, job in enumerate(idx):
+      s_i, i, j = where[job]
+      c = chunks[(s_i, i)]
+      c["rows"][j] = {k: v[row] for k, v in r.items()}
+      if all(x is not None for x in c["rows"]):
+        folder, sp = studies[s_i]
+        data = {k: np.stack([x[k] for x in c["rows"]]) for k in c["rows"][0]}
+        _write_chunk(folder / "chunks" / f"chunk_{i:05d}.npz", _payload(data, c["subs"], c["meta"], c["n"]), sp, i)
+        del chunks[(s_i, i)]
+  try:
+    return trials.stream(jobs, base.protocol, lanes, seed=base.seed, on_done=on_done, progress=bar)
+  finally:
+    if bar is not None:
+      bar.close()
+
+
 def _payload(r: dict, subs, meta, n: int) -> dict:
   """A chunk file's arrays: the kept outputs of `trials.run` and the subjects' metadata."""
   reported = set(r) - set(trials.flatten_fields())  # the personalizer's own diagnostics
@@ -235,20 +271,28 @@ def _payload(r: dict, subs, meta, n: int) -> dict:
   return out
 
 
-def run_study(spec: StudySpec, out_dir, progress: bool = True) -> pathlib.Path:
+def run_study(spec: StudySpec, out_dir, progress: bool = True, lanes: int | None = None) -> pathlib.Path:
   """Runs (or resumes) a study into `out_dir`; returns the path of `study.nc`. One writer at a
-  time (`locked`)."""
+  time (`locked`). `lanes`: stream the subjects through this many lanes of one compiled loop
+  (`trials.stream`) instead of running chunk after chunk; the chunk files, and so the dataset,
+  are the same (each written when its last subject finishes)."""
   out = pathlib.Path(out_dir)
-  batch.check_size(spec.chunk_size, "chunk_size")  # before anything is sampled or built
+  if lanes is not None:
+    Integer(1)("lanes", lanes)
+  batch.check_size(lanes or spec.chunk_size, "lanes" if lanes else "chunk_size")  # before anything is built
   with locked(out):
-    return _run_study(spec, out, progress)
+    return _run_study(spec, out, progress, lanes)
 
 
-def _run_study(spec: StudySpec, out: pathlib.Path, progress: bool) -> pathlib.Path:
+def _run_study(spec: StudySpec, out: pathlib.Path, progress: bool, lanes: int | None = None) -> pathlib.Path:
   (out / "chunks").mkdir(parents=True, exist_ok=True)
   _check_manifest(out, spec)
   n_chunks = -(-spec.subjects // spec.chunk_size)
   todo = [i for i in range(n_chunks) if not _verified(out, spec, i)]
+  if lanes is not None:
+    if todo:
+      stream_chunks([(out, spec)], todo, lanes, progress)
+    return assemble(spec, out)
   bar = progress_lib.study_bar(progress and bool(todo), n_chunks, n_chunks - len(todo))
   for i in todo:
     data = run_chunk(spec, i, bar)

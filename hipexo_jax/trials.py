@@ -55,7 +55,17 @@ class Progress:
 
 
 FIRST_SEGMENT_S = 10.0  # simulated seconds in the first segment after the compile (an ETA early)
-SEGMENT_WALL_S = 4.0  # later segments are sized for about this many wall seconds
+SEGMENT_WALL_S = 4.0  # later segments are sized for about this many wall seconds,
+SEGMENT_MAX_FRACTION = 1 / 40  # and at most this fraction of the simulated-time bound: a streamed
+# lane whose subject stops mid-segment idles for the rest of it (occupancy ~ D / (D + segment / 2)
+# for subjects of D s)
+
+
+def _next_step(per_block_s: float, total_blocks: int) -> int:
+  """Blocks in the next segment: about SEGMENT_WALL_S of wall time, at most SEGMENT_MAX_FRACTION
+  of the bound."""
+  cap = max(1, int(total_blocks * SEGMENT_MAX_FRACTION))
+  return int(min(cap, max(1, SEGMENT_WALL_S / max(per_block_s, 1e-6))))
 
 
 def run_segments(b: batch_lib.SubjectBatch, cfg: ProtocolConfig, max_time_s: float, n: int,
@@ -88,8 +98,7 @@ def run_segments(b: batch_lib.SubjectBatch, cfg: ProtocolConfig, max_time_s: flo
       progress(Progress(n, compile_s, time.perf_counter() - t0, np.asarray(t)[:n], alive, max_time_s, not going))
     if not going:
       break
-    per_block = (time.perf_counter() - ts) / step
-    step = int(min(total, max(1, SEGMENT_WALL_S / max(per_block, 1e-6))))
+    step = _next_step((time.perf_counter() - ts) / step, total)
   return finish_batch(loop, cfg=cfg)
 
 
@@ -164,7 +173,7 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
   compile_s = time.perf_counter() - t0
   t0 = time.perf_counter()
   blocks = np.zeros(width, np.int64)
-  step = max(1, int(FIRST_SEGMENT_S / block_s))
+  step = min(max(1, int(FIRST_SEGMENT_S / block_s)), _next_step(0.0, total))
   segments, busy, spent, busy_q, spent_q = 0, 0, 0, 0, 0
   finished = 0
   while True:
@@ -206,8 +215,7 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
                               busy / max(spent, 1)))
     if finished == len(jobs):
       break
-    per_block = (time.perf_counter() - ts) / step
-    step = int(min(total, max(1, SEGMENT_WALL_S / max(per_block, 1e-6))))
+    step = _next_step((time.perf_counter() - ts) / step, total)
   return StreamStats(lanes, segments, compile_s, time.perf_counter() - t0, busy / max(spent, 1),
                      busy_q / spent_q if spent_q else float("nan"))
 
