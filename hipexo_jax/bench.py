@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hipexo_jax import model, protocol, sim, subjects as subjects_lib, trials
+from hipexo_jax import batch as batch_lib, model, protocol, sim, subjects as subjects_lib, trials
 from hipexo_jax.model import mjx
 
 
@@ -137,3 +137,64 @@ def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3, impl: 
       "bare_compile_s": bare_compile, "full_compile_s": full_compile,
       "build_subjects_s": build_s, "scan_unroll": sim.scan_unroll(), "bare_wall_s": bare_s, "full_wall_s": full_s,
   }
+
+
+def population_throughput(n: int, lanes: int, modes=("chunked", "streamed"), preset: str = "adults",
+                          seed: int = 0, cfg: protocol.ProtocolConfig | None = None) -> dict:
+  """The real job for `n` subjects of `preset` through `lanes` lanes, chunk after chunk
+  (`trials.run` on chunks of `lanes`) and streamed (`trials.stream`), one after the other in this
+  process: wall time, start-up (building and compiling, on a cold cache the compile), subjects per
+  minute, subject-steps per second, lane occupancy (lane-steps spent on a subject still walking, of
+  all lane-steps), and whether every subject's results are the same both ways."""
+  from hipexo_jax import population as population_lib
+  check_subjects(n)
+  check_subjects(lanes)
+  for m in modes:
+    if m not in ("chunked", "streamed"):
+      raise ValueError(f"modes={m!r} is not allowed: must be chunked or streamed")
+  cfg = cfg or protocol.ProtocolConfig()
+  subs, _ = population_lib.sample(preset, n, seed)
+  out = {"device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(), "population": n,
+         "preset": preset, "lanes": lanes, "personalizer": cfg.personalizer.name}
+  results = {}
+  for mode in modes:
+    t0 = time.perf_counter()
+    if mode == "chunked":
+      rows, busy, spent, starts = [], 0, 0, []
+      for first in range(0, n, lanes):
+        chunk = subs[first:first + lanes]
+        k = len(chunk)
+        seen = []
+        r = trials.run(batch_lib.pad(chunk, lanes), cfg, seed=seed,
+                       subject_ids=list(range(first, first + k)) + [first + k - 1] * (lanes - k), progress=seen.append)
+        rows.append({key: v[:k] for key, v in r.items()})
+        starts.append(seen[0].compile_s)
+        sim_s = r["sim_time_s"][:k]
+        busy += float(sim_s.sum())
+        spent += float(np.max(r["sim_time_s"])) * lanes
+      wall = time.perf_counter() - t0
+      flat = {key: np.concatenate([x[key] for x in rows]) for key in rows[0]}
+      row = {"wall_s": wall, "start_up_s": float(starts[0]), "start_up_s_all_chunks": float(np.sum(starts)),
+             "occupancy": busy / spent}
+    else:
+      got = {}
+      def on_done(idx, r):
+        for j, i in enumerate(idx):
+          got[int(i)] = {key: v[j] for key, v in r.items()}
+      st = trials.stream([(s, i, None) for i, s in enumerate(subs)], cfg, lanes, seed=seed, on_done=on_done)
+      wall = time.perf_counter() - t0
+      flat = {key: np.stack([got[i][key] for i in range(n)]) for key in got[0]}
+      row = {"wall_s": wall, "start_up_s": st.compile_s, "occupancy": st.occupancy,
+             "occupancy_while_queued": st.occupancy_while_queued, "segments": st.segments}
+    sim_total = float(flat["sim_time_s"].sum())
+    row["run_s"] = wall - row["start_up_s"]  # after the first compile
+    row.update({"subjects_per_min": 60.0 * n / wall, "subject_steps_per_s": sim_total / 0.001 / wall,
+                "success_rate": float(flat["converged"].mean())})
+    out[mode] = row
+    results[mode] = flat
+  if len(results) == 2:
+    a, b = results["chunked"], results["streamed"]
+    out["same_results"] = all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
+    out["speedup_streamed"] = out["chunked"]["wall_s"] / out["streamed"]["wall_s"]  # as run: the first pays the compile
+    out["speedup_streamed_running"] = out["chunked"]["run_s"] / out["streamed"]["run_s"]
+  return out

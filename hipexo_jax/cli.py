@@ -13,7 +13,7 @@ from hipexo_jax import limits, runtime
 from hipexo_jax.validation import SEED_MAX, Integer, check_range
 
 def _out_folder(args):
-  """The folder a command writes into (default: it writes nothing)."""
+  """The folder a command writes into (None: it writes nothing)."""
   if args.command in ("run", "compare"):
     return args.out
   if args.command == "paper":
@@ -22,6 +22,8 @@ def _out_folder(args):
     if args.preset:
       return args.out or "out/landscapes"
     return str(pathlib.Path(args.out).parent) if args.out else None
+  if args.command == "bench" and getattr(args, "out", None):
+    return str(pathlib.Path(args.out).parent)
   return None
 
 
@@ -186,6 +188,34 @@ def cmd_paper(args):
 
 def cmd_bench(args):
   from hipexo_jax import bench
+  if args.population is None and (args.lanes is not None or args.config or args.out):
+    raise ValueError("lanes, config and out are not allowed without --population")
+  if args.population is not None:
+    from hipexo_jax import config
+    cfg = None
+    if args.config:
+      with config.naming(args.config):
+        data = config.read_toml(args.config)
+        config.check_sections(data, ("protocol",))
+        cfg = config.protocol_config(data)
+    lanes = args.lanes or min(args.population, limits.STUDY["chunk_size"])
+    r = bench.population_throughput(args.population, lanes, tuple(args.modes), cfg=cfg)
+    if args.out:
+      from hipexo_jax import report
+      report.write_json(pathlib.Path(args.out), r)
+    if args.json:
+      print(json.dumps(r))
+      return
+    print(f"the whole protocol for {r['population']} {r['preset']} ({r['personalizer']}) through {r['lanes']} lanes "
+          f"on {r['device']}")
+    for m in args.modes:
+      x = r[m]
+      print(f"  {m:9s} wall {x['wall_s']:7.1f} s (start-up {x['start_up_s']:.1f} s)  {x['subjects_per_min']:7.2f} "
+            f"subjects/min  {x['subject_steps_per_s']:.3e} subject-steps/s  occupancy {x['occupancy']:.2f}")
+    if "speedup_streamed" in r:
+      print(f"  streamed / chunked: {r['speedup_streamed']:.2f}x as run ({args.modes[0]} first, paying the compile), "
+            f"{r['speedup_streamed_running']:.2f}x after each one's start-up; same per-subject results: {r['same_results']}")
+    return
   if args.protocol:
     r = bench.protocol_walltime(args.subjects, args.impl)
     print(json.dumps(r) if args.json else
@@ -274,7 +304,7 @@ def cmd_run(args):
   import xarray as xr
   from hipexo_jax import report, study
   spec = _study_spec(args)
-  path = study.run_study(spec, args.out, progress=not args.json)
+  path = study.run_study(spec, args.out, progress=not args.json, lanes=args.lanes)
   ds = xr.load_dataset(path)
   summary = report.summarize(ds)
   report.plots(ds, args.out)
@@ -360,6 +390,9 @@ def parser():
   p = add("run", f"a population study (resumable) into --out: the protocol for every subject, with the "
           f"config's personalizer (default the paper's LSPI); defaults {_ST['subjects']} {_ST['preset']}, seed {_ST['seed']}")
   _add_study_args(p, "out/run", _ST["chunk_size"])
+  p.add_argument("--lanes", type=int, default=None,
+                 help="stream the subjects through this many lanes of one compiled loop, a finished subject's "
+                      "lane taking the next (same results; default: chunk after chunk)")
   p.set_defaults(fn=cmd_run)
   p = add("compare", "the personalizers on the same subjects (one resumable study each): LSPI, Bayesian "
           "optimization, CMA-ES, a fixed timing and the oracle (the ceiling)")
@@ -380,6 +413,15 @@ def parser():
                     help="instead: kernels (fusions, copies, custom calls) per loop iteration of the compiled bare and full loops")
   mode.add_argument("--profile", action="store_true",
                     help="instead: where the full stack's time goes, by source file and line (one traced call of --seconds)")
+  mode.add_argument("--population", type=int, default=None, metavar="N",
+                    help="instead: the real job (the whole protocol for N adults, seed 0) chunked and streamed "
+                         "through --lanes lanes: wall, start-up, subjects/min, subject-steps/s, occupancy")
+  p.add_argument("--lanes", type=int, default=None,
+                 help=f"with --population: lanes (= chunk size when chunked; default min(N, {limits.STUDY['chunk_size']}))")
+  p.add_argument("--modes", nargs="+", default=["chunked", "streamed"], choices=("chunked", "streamed"),
+                 help="with --population: which ways to run it, in this order")
+  p.add_argument("--config", help="with --population: TOML with a [protocol] table (default: the paper's)")
+  p.add_argument("--out", help="with --population: also write the result to this JSON file")
   p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
   p.set_defaults(fn=cmd_bench)
   return ap
