@@ -111,10 +111,14 @@ def test_chunk_size_invariance(reference, tmp_path):
     np.testing.assert_array_equal(other[v].values, reference[v].values, err_msg=v)
 
 
-def test_resume_after_sigkill(reference, tmp_path):
+@pytest.mark.parametrize("lanes", [None, 3])
+def test_resume_after_sigkill(reference, tmp_path, lanes):
+  """Killed after its first chunk file, chunked or streamed; the rerun (either way) gives the
+  uninterrupted dataset."""
   import xarray as xr
   code = ("import sys; from hipexo_jax import study; sys.path.insert(0, %r); import test_study as t; "
-          "study.run_study(t.spec(t.CHUNK), %r, progress=False)") % (str(pathlib.Path(__file__).parent), str(tmp_path))
+          "study.run_study(t.spec(t.CHUNK), %r, progress=False, lanes=%r)") % (str(pathlib.Path(__file__).parent),
+                                                                              str(tmp_path), lanes)
   proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
   chunks = tmp_path / "chunks"
   deadline = time.time() + 600
@@ -125,8 +129,9 @@ def test_resume_after_sigkill(reference, tmp_path):
   os.killpg(proc.pid, signal.SIGKILL)
   proc.wait()
   done = finished()
-  assert len(done) == 1 and not (tmp_path / "study.nc").exists()  # 2 chunks: one finished
-  resumed = xr.load_dataset(study.run_study(spec(CHUNK), tmp_path, progress=False))
+  # 2 chunks: one finished (streamed, both can finish in one segment; the dataset is not yet written)
+  assert len(done) in ((1,) if lanes is None else (1, 2)) and not (tmp_path / "study.nc").exists()
+  resumed = xr.load_dataset(study.run_study(spec(CHUNK), tmp_path, progress=False, lanes=None if lanes else 2))
   for v in reference.data_vars:
     np.testing.assert_array_equal(resumed[v].values, reference[v].values, err_msg=v)
 
