@@ -38,7 +38,7 @@ from hipexo_jax import batch, failures, limits, population, storage, trials
 from hipexo_jax import progress as progress_lib
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.runtime import git_commit
-from hipexo_jax.validation import SEED_MAX, Integer, OneOf, check_fields, field
+from hipexo_jax.validation import SEED_MAX, Integer, OneOf, Range, check_fields, field
 
 # Kept per subject: these, the cycle metrics (`assisted_*`, `zero_torque_*`) and every scalar the
 # personalizer reports (e.g. LSPI's policy-update counts).
@@ -94,17 +94,31 @@ class Locked(RuntimeError):
 @contextlib.contextmanager
 def locked(out: pathlib.Path):
   """One writer at a time: an exclusive lock on `out/.lock` (released when the process ends, even
-  by SIGKILL); a second writer is refused at once, naming the holder's pid."""
+  by SIGKILL); a second writer is refused at once, naming the holder's pid, or, with
+  `$HIPEXO_LOCK_WAIT` = S seconds, waits up to S s for the holder to finish."""
   out.mkdir(parents=True, exist_ok=True)
+  raw = os.environ.get("HIPEXO_LOCK_WAIT") or "0"
+  try:
+    wait_s = float(raw)
+  except ValueError:
+    wait_s = math.nan
+  Range(0.0, 7 * 86400.0)("HIPEXO_LOCK_WAIT", wait_s)  # seconds
   f = open(out / ".lock", "a+")
   try:
-    try:
-      fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-      f.seek(0)
-      holder = f.read().strip() or "?"
-      raise Locked(f"out={str(out)!r}: another run (pid {holder}) is writing into this folder; wait for it "
-                   "or use another folder") from None
+    deadline = time.monotonic() + wait_s
+    while True:
+      try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        break
+      except BlockingIOError:
+        if time.monotonic() < deadline:
+          time.sleep(min(1.0, max(0.0, deadline - time.monotonic())))
+          continue
+        f.seek(0)
+        holder = f.read().strip() or "?"
+        waited = f" after waiting {wait_s:g} s" if wait_s else ""
+        raise Locked(f"out={str(out)!r}: another run (pid {holder}) is writing into this folder{waited}; wait for "
+                     "it (HIPEXO_LOCK_WAIT=seconds waits) or use another folder") from None
     f.seek(0)
     f.truncate()
     f.write(str(os.getpid()))

@@ -250,3 +250,30 @@ def test_second_writer_is_refused_naming_the_holder(tmp_path, capsys):
     holder.stdout.close()
   with study.locked(out):  # released by the holder's death
     pass
+
+
+def test_lock_waits_when_asked(tmp_path, monkeypatch):
+  """With HIPEXO_LOCK_WAIT, a second writer waits for the holder instead of refusing; a bad value
+  is refused in one line naming the variable."""
+  out = tmp_path / "o"
+  code = ("import sys, time, pathlib; from hipexo_jax import study\n"
+          "with study.locked(pathlib.Path(sys.argv[1])):\n  print('held', flush=True); time.sleep(3)\n")
+  holder = subprocess.Popen([sys.executable, "-c", code, str(out)], stdout=subprocess.PIPE, text=True)
+  try:
+    assert holder.stdout.readline().strip() == "held"
+    monkeypatch.setenv("HIPEXO_LOCK_WAIT", "0.5")
+    with pytest.raises(study.Locked, match="after waiting 0.5 s"):
+      with study.locked(out):
+        pass
+    monkeypatch.setenv("HIPEXO_LOCK_WAIT", "120")
+    t0 = time.time()
+    with study.locked(out):  # acquired once the holder exits (~3 s)
+      assert 1.0 < time.time() - t0 < 60  # it waited for the holder (3 s of sleep)
+  finally:
+    holder.kill()
+    holder.wait()
+    holder.stdout.close()
+  monkeypatch.setenv("HIPEXO_LOCK_WAIT", "soon")
+  with pytest.raises(ValueError, match="HIPEXO_LOCK_WAIT"):
+    with study.locked(out):
+      pass
