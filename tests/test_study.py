@@ -1,5 +1,6 @@
 """Population study runner: chunk-size invariance, resume after SIGKILL, dataset schema."""
 
+import contextlib
 import os
 import pathlib
 import signal
@@ -228,26 +229,33 @@ def test_checksum_catches_what_zip_does_not(finished, tmp_path):
   assert got is None and problem == "damaged (checksum mismatch)"
 
 
+@contextlib.contextmanager
+def holding(out, seconds: float):
+  """Another process holding `out`'s lock for `seconds` (killed on exit): yields its Popen."""
+  code = ("import sys, time, pathlib; from hipexo_jax import study\n"
+          "with study.locked(pathlib.Path(sys.argv[1])):\n  print('held', flush=True); time.sleep(float(sys.argv[2]))\n")
+  holder = subprocess.Popen([sys.executable, "-c", code, str(out), str(seconds)], stdout=subprocess.PIPE, text=True)
+  try:
+    assert holder.stdout.readline().strip() == "held"
+    yield holder
+  finally:
+    holder.kill()
+    holder.wait()
+    holder.stdout.close()
+
+
 def test_second_writer_is_refused_naming_the_holder(tmp_path, capsys):
   """While one process holds a study folder, `hipexo run` into it exits 3 with one line naming the
   holder's pid, before anything is computed; the lock goes with its holder."""
   from hipexo_jax import cli, runtime
   out = tmp_path / "o"
-  code = ("import sys, time, pathlib; from hipexo_jax import study\n"
-          "with study.locked(pathlib.Path(sys.argv[1])):\n  print('held', flush=True); time.sleep(60)\n")
-  holder = subprocess.Popen([sys.executable, "-c", code, str(out)], stdout=subprocess.PIPE, text=True)
-  try:
-    assert holder.stdout.readline().strip() == "held"
+  with holding(out, 60) as holder:
     cfg = tmp_path / "c.toml"
     cfg.write_text(f"[study]\nsubjects = 1\nchunk_size = 1\n" + SHORT_TOML)
     assert cli.main(["run", "--config", str(cfg), "--out", str(out)]) == runtime.EXIT_LOCKED
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"pid {holder.pid}" in err[0], err
     assert not (out / "chunks").exists()
-  finally:
-    holder.kill()
-    holder.wait()
-    holder.stdout.close()
   with study.locked(out):  # released by the holder's death
     pass
 
@@ -256,23 +264,15 @@ def test_lock_waits_when_asked(tmp_path, monkeypatch):
   """With HIPEXO_LOCK_WAIT, a second writer waits for the holder instead of refusing; a bad value
   is refused in one line naming the variable."""
   out = tmp_path / "o"
-  code = ("import sys, time, pathlib; from hipexo_jax import study\n"
-          "with study.locked(pathlib.Path(sys.argv[1])):\n  print('held', flush=True); time.sleep(3)\n")
-  holder = subprocess.Popen([sys.executable, "-c", code, str(out)], stdout=subprocess.PIPE, text=True)
-  try:
-    assert holder.stdout.readline().strip() == "held"
+  with holding(out, 3):
     monkeypatch.setenv("HIPEXO_LOCK_WAIT", "0.5")
     with pytest.raises(study.Locked, match="after waiting 0.5 s"):
       with study.locked(out):
         pass
     monkeypatch.setenv("HIPEXO_LOCK_WAIT", "120")
     t0 = time.time()
-    with study.locked(out):  # acquired once the holder exits (~3 s)
+    with study.locked(out):  # acquired once the holder exits
       assert 1.0 < time.time() - t0 < 60  # it waited for the holder (3 s of sleep)
-  finally:
-    holder.kill()
-    holder.wait()
-    holder.stdout.close()
   monkeypatch.setenv("HIPEXO_LOCK_WAIT", "soon")
   with pytest.raises(ValueError, match="HIPEXO_LOCK_WAIT"):
     with study.locked(out):
