@@ -288,7 +288,7 @@ _TABLE_NOTE = ("median time: assisted walking to converge, of the converged subj
 def cmd_compare(args):
   from hipexo_jax import compare
   spec = _study_spec(args, chunk_size=64)
-  res = compare.run(spec, args.out, args.methods, progress=not args.json)
+  res = compare.run(spec, args.out, args.methods, progress=not args.json, lanes=args.lanes)
   if _write_result(args, "compare.json", res):
     return
   print(f"{spec.subjects} subjects ({spec.preset}, seed {spec.seed}, adaptation {spec.adaptation})")
@@ -349,6 +349,12 @@ def _add_study_args(p, out: str, chunk: int):
   p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout (no progress)")
 
 
+def _add_lanes_arg(p):
+  p.add_argument("--lanes", type=int, default=None,
+                 help="stream the subjects through this many lanes of one compiled loop, a finished subject's "
+                      "lane taking the next (same results; default: chunk after chunk)")
+
+
 def _add_velocity_arg(p):
   p.add_argument("--velocity-cutoff-hz", dest="velocity_cutoff_hz", type=float, default=None,
                  help=f"cut-off of the encoder-velocity filter behind the power and eta, Hz "
@@ -390,15 +396,14 @@ def parser():
   p = add("run", f"a population study (resumable) into --out: the protocol for every subject, with the "
           f"config's personalizer (default the paper's LSPI); defaults {_ST['subjects']} {_ST['preset']}, seed {_ST['seed']}")
   _add_study_args(p, "out/run", _ST["chunk_size"])
-  p.add_argument("--lanes", type=int, default=None,
-                 help="stream the subjects through this many lanes of one compiled loop, a finished subject's "
-                      "lane taking the next (same results; default: chunk after chunk)")
+  _add_lanes_arg(p)
   p.set_defaults(fn=cmd_run)
   p = add("compare", "the personalizers on the same subjects (one resumable study each): LSPI, Bayesian "
           "optimization, CMA-ES, a fixed timing and the oracle (the ceiling)")
   _add_study_args(p, "out/compare", 64)
   p.add_argument("--methods", nargs="+", default=list(limits.PERSONALIZERS), choices=limits.PERSONALIZERS,
                  help="which personalizers")
+  _add_lanes_arg(p)
   p.set_defaults(fn=cmd_compare)
   p = add("bench", "steps/s of the bare MJX step and of the full stack (heavy on a CPU: try --subjects 64 --seconds 0.5)")
   p.add_argument("--subjects", type=int, default=1024, help="subjects stepped at once")

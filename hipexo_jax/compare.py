@@ -42,7 +42,7 @@ def method_summary(ds) -> dict:
   return out
 
 
-def run(base: study.StudySpec, out_dir, methods=METHODS, progress: bool = True) -> dict:
+def run(base: study.StudySpec, out_dir, methods=METHODS, progress: bool = True, lanes: int | None = None) -> dict:
   """Runs (or resumes) every method on `base`'s population; returns {method: summary}."""
   for m in methods:
     if m not in METHODS:
@@ -50,7 +50,7 @@ def run(base: study.StudySpec, out_dir, methods=METHODS, progress: bool = True) 
   own = base.protocol.personalizer
   settings = [(m, dataclasses.replace(base, protocol=base.protocol.replace(
       personalizer=own if own.name == m else personalizers.config(m)))) for m in methods]
-  _, studies = study.run_sweep(settings, out_dir, progress=progress)
+  _, studies = study.run_sweep(settings, out_dir, progress=progress, lanes=lanes)
   plots(studies, pathlib.Path(out_dir), base.protocol)
   return {m: method_summary(ds) for m, ds in studies.items()}
 

@@ -393,7 +393,7 @@ def lane_groups(settings) -> list:
   return [g for g in groups.values() if len(g) > 1]
 
 
-def _run_as_lanes(group, progress: bool):
+def _run_as_lanes(group, progress: bool, lanes: int | None = None):
   """Every setting's chunk i in one call: lanes = settings × the chunk's subjects, each lane with
   its setting's traced parameters and its subject's own stream, so each setting's chunk file is the
   one its own study would write. `group`: (folder, spec) pairs. Resumable per chunk index."""
@@ -402,10 +402,10 @@ def _run_as_lanes(group, progress: bool):
   with contextlib.ExitStack() as stack:
     for folder, _ in group:
       stack.enter_context(locked(folder))
-    _run_lanes_locked(group, progress)
+    _run_lanes_locked(group, progress, lanes)
 
 
-def _run_lanes_locked(group, progress: bool):
+def _run_lanes_locked(group, progress: bool, lanes: int | None = None):
   specs = [s for _, s in group]
   base = specs[0]
   for folder, spec in group:
@@ -414,6 +414,10 @@ def _run_lanes_locked(group, progress: bool):
   n_chunks = -(-base.subjects // base.chunk_size)
   path = lambda folder, i: folder / "chunks" / f"chunk_{i:05d}.npz"
   todo = [i for i in range(n_chunks) if not all([_verified(folder, sp, i) for folder, sp in group])]
+  if lanes is not None:  # settings × subjects streamed through `lanes` lanes
+    if todo:
+      stream_chunks(group, todo, lanes, progress)
+    return
   bar = progress_lib.study_bar(progress and bool(todo), n_chunks, n_chunks - len(todo),
                                desc=f"{len(specs)} settings as lanes")
   for i in todo:
@@ -438,11 +442,13 @@ def _run_lanes_locked(group, progress: bool):
     bar.close()
 
 
-def compute(studies: list, progress: bool = True) -> None:
+def compute(studies: list, progress: bool = True, lanes: int | None = None) -> None:
   """Computes (or resumes) the chunks of many studies, given as (folder, StudySpec) pairs, in as few
   compiled loops as they allow: the studies that differ only in traced fields (`lane_groups`) run
   as lanes of one loop, in the order their groups first appear; the others one after another.
   Each folder then holds what its own `run_study` would write there (which only assembles it)."""
+  if lanes is not None:
+    Integer(1)("lanes", lanes)
   pairs = [(pathlib.Path(f), sp) for f, sp in studies]
   folders = [f.resolve() for f, _ in pairs]
   if len(set(folders)) != len(folders):
@@ -454,14 +460,14 @@ def compute(studies: list, progress: bool = True) -> None:
     if j in done:
       continue
     if j in group_of:
-      _run_as_lanes([pairs[i] for i, _ in group_of[j]], progress)
+      _run_as_lanes([pairs[i] for i, _ in group_of[j]], progress, lanes)
       done.update(i for i, _ in group_of[j])
     else:
-      run_study(spec, folder, progress=progress)
+      run_study(spec, folder, progress=progress, lanes=lanes)
       done.add(j)
 
 
-def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = True):
+def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = True, lanes: int | None = None):
   """Runs (or resumes) one study per named setting into `out_dir/<name>/`, then writes
   `out_dir/sweep.nc`: the per-setting population summaries over a `setting` axis. Returns
   (sweep dataset, {name: study dataset})."""
@@ -471,7 +477,7 @@ def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = T
   names = [n for n, _ in settings]
   if len(set(names)) != len(names) or any(not n or "/" in n for n in names):
     raise ValueError(f"settings={names!r} is not allowed: names must be unique, non-empty, without '/'")
-  compute([(out / name, sp) for name, sp in settings], progress)  # traced-only differences: lanes of one loop
+  compute([(out / name, sp) for name, sp in settings], progress, lanes)  # traced-only differences: lanes of one loop
   studies = {name: xr.load_dataset(run_study(spec, out / name, progress=progress)) for name, spec in settings}
   keys = ("success_rate", "median_action_updates", "median_assisted_time_s", "median_effort_reduction")
   rows = [report.summarize(ds) for ds in studies.values()]

@@ -16,6 +16,8 @@ def parser(doc: str, subjects: int, out: str) -> argparse.ArgumentParser:
   ap.add_argument("--config", help="TOML with [study] / [protocol] tables (e.g. a short protocol)")
   ap.add_argument("--out", default=out)
   ap.add_argument("--quiet", action="store_true", help="no progress bars")
+  ap.add_argument("--lanes", type=int, default=None,
+                  help="stream subjects (settings x subjects) through this many lanes (default: chunk after chunk)")
   return ap
 
 

@@ -163,7 +163,7 @@ def main(argv=None):
                                 chunk_size=min(base.chunk_size, args.train_subjects))
     levels = dict(tune(train, out / "train" / "tune", not args.quiet), chosen="tuned on the training population")
   named = dict(settings(base, levels, p))
-  _, studies = study.run_sweep(list(named.items()), out / "test", progress=not args.quiet)
+  _, studies = study.run_sweep(list(named.items()), out / "test", progress=not args.quiet, lanes=args.lanes)
   ceiling = report.summarize(studies["oracle"])["success_rate"]
   res = {"held_out": {"preset": base.preset, "seed": base.seed, "subjects": base.subjects},
          "tuned_on": {"preset": base.preset, "seed": args.train_seed, "subjects": args.train_subjects,

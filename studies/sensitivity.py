@@ -120,7 +120,7 @@ def main(argv=None):
   ap.add_argument("--no-oracle", action="store_true", help="skip the ceiling (it measures every subject's landscape)")
   args = ap.parse_args(argv)
   sweep, studies = study.run_sweep(settings(_common.base_spec(args), args.only, not args.no_oracle), args.out,
-                                   progress=not args.quiet)
+                                   progress=not args.quiet, lanes=args.lanes)
   summary = summarize(sweep, studies)
   _common.write_json(f"{args.out}/sensitivity.json", summary)
   report.sweep_plot(sweep, f"{args.out}/sweep.png", "LSPI sensitivity (one at a time)")

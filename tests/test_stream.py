@@ -58,3 +58,16 @@ def test_bench_population_reports_both_ways(tmp_path):
     assert x["wall_s"] > 0 and 0 < x["occupancy"] <= 1 and x["subjects_per_min"] == pytest.approx(300 / x["wall_s"])
   bad = subprocess.run([sys.executable, "-m", "hipexo_jax.cli", "bench", "--population", "0"], capture_output=True, text=True)
   assert bad.returncode == 2 and "subjects" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_sweep_streams_settings_by_subjects(tmp_path):
+  """Two settings that differ in traced fields, streamed together through 3 lanes (settings ×
+  subjects as jobs): each setting's dataset is its chunked lane group's."""
+  base = study.StudySpec(subjects=CHUNK, seed=6, chunk_size=CHUNK, protocol=SHORT)
+  settings = [("a", base), ("b", base.__class__(**{**base.__dict__, "protocol": SHORT.replace(alpha=14.0)}))]
+  _, chunked = study.run_sweep(settings, tmp_path / "chunked", progress=False)
+  _, streamed = study.run_sweep(settings, tmp_path / "streamed", progress=False, lanes=3)
+  for name in ("a", "b"):
+    for k in chunked[name].data_vars:
+      assert chunked[name][k].equals(streamed[name][k]), (name, k)
+  assert not chunked["a"]["eta"].equals(chunked["b"]["eta"])  # the settings differ
