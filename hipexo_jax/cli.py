@@ -118,7 +118,7 @@ def cmd_population_landscape(args):
     raise ValueError(f"cycles={args.cycles!r} is not allowed: must be >= 10 (two 5-cycle windows) for a population")
   out = pathlib.Path(args.out or "out/landscapes")
   ds = landscapes.population(args.preset, args.subjects, args.seed, chunk_size=args.chunk_size or min(args.subjects, 8),
-                             n_cycles=args.cycles, progress=not args.json, ctrl=_ctrl_overrides(args))
+                             n_cycles=args.cycles, progress=not (args.json or args.quiet), ctrl=_ctrl_overrides(args))
   out.mkdir(parents=True, exist_ok=True)
   study.write_dataset(ds, out / "landscapes.nc")
   landscapes.plot(ds, out / "landscapes.png")
@@ -173,7 +173,7 @@ def cmd_paper(args):
       cfg = config.protocol_config(data)
   if args.trials < 1:
     raise ValueError(f"trials={args.trials!r} is not allowed: must be an integer >= 1")
-  r = paper.run(args.trials, args.seed, cfg, progress=not args.json)
+  r = paper.run(args.trials, args.seed, cfg, progress=not (args.json or args.quiet))
   summary = paper.summarize(r, args.seed, cfg)
   if args.out:
     paper.write(summary, r, args.out, cfg)
@@ -282,20 +282,24 @@ def _write_result(args, name: str, result: dict) -> bool:
 
 
 _TABLE_NOTE = ("median time: assisted walking to converge, of the converged subjects only; effort red.: "
-               "1 - assisted / zero-torque human effort, a fraction (median over subjects)")
+               "the drop of the hip extensor effort from zero-torque to assisted walking, % (median over subjects)")
+
+
+def _pct(v):
+  return None if v is None else 100.0 * v
 
 
 def cmd_compare(args):
   from hipexo_jax import compare
   spec = _study_spec(args, chunk_size=64)
-  res = compare.run(spec, args.out, args.methods, progress=not args.json, lanes=args.lanes)
+  res = compare.run(spec, args.out, args.methods, progress=not (args.json or args.quiet), lanes=args.lanes)
   if _write_result(args, "compare.json", res):
     return
   print(f"{spec.subjects} subjects ({spec.preset}, seed {spec.seed}, adaptation {spec.adaptation})")
-  print(f"  {'method':9s} {'success':>7s} {'median time (s)':>15s} {'effort red.':>11s}")
+  print(f"  {'method':9s} {'success':>7s} {'median time (s)':>15s} {'effort red. (%)':>15s}")
   for m, r in res.items():
     print(f"  {m:9s} {_fmt(r['success_rate'], '7.2f')} {_fmt(r['median_time_to_converge_s'], '15.0f')} "
-          f"{_fmt(r['effort_reduction'], '11.3f')}")
+          f"{_fmt(_pct(r['effort_reduction']), '15.1f')}")
   print(f"  {_TABLE_NOTE}")
   print(f"wrote {args.out}/compare.json, compare.png and one study per method")
 
@@ -304,7 +308,7 @@ def cmd_run(args):
   import xarray as xr
   from hipexo_jax import report, study
   spec = _study_spec(args)
-  path = study.run_study(spec, args.out, progress=not args.json, lanes=args.lanes)
+  path = study.run_study(spec, args.out, progress=not (args.json or args.quiet), lanes=args.lanes)
   ds = xr.load_dataset(path)
   summary = report.summarize(ds)
   report.plots(ds, args.out)
@@ -312,11 +316,11 @@ def cmd_run(args):
     return
   print(f"{summary['subjects']} subjects ({spec.preset}, seed {spec.seed})")
   print(f"  {'adaptation':13s} {'n':>5s} {'success':>7s} {'median updates':>14s} {'median time (s)':>15s} "
-        f"{'effort red.':>11s}")
+        f"{'effort red. (%)':>15s}")
   for m, st in [("all", summary)] + list(summary["by_adaptation_model"].items()):
     print(f"  {m:13s} {st['subjects']:5d} {_fmt(st['success_rate'], '7.2f')} "
           f"{_fmt(st['median_action_updates'], '14.1f')} {_fmt(st['median_assisted_time_s'], '15.1f')} "
-          f"{_fmt(st['median_effort_reduction'], '11.3f')}")
+          f"{_fmt(_pct(st['median_effort_reduction']), '15.1f')}")
   print(f"  {_TABLE_NOTE}; updates: action updates to converge, median of the converged")
   print(f"wrote {path}, {args.out}/summary.json and plots")
 
@@ -347,6 +351,11 @@ def _add_study_args(p, out: str, chunk: int):
                       f"min({chunk}, subjects))")
   p.add_argument("--out", default=out, help="folder of the study (resumable: finished chunks are kept)")
   p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout (no progress)")
+  _add_quiet_arg(p)
+
+
+def _add_quiet_arg(p):
+  p.add_argument("--quiet", action="store_true", help="no progress bar (it is shown only on a terminal anyway)")
 
 
 def _add_lanes_arg(p):
@@ -383,6 +392,7 @@ def parser():
   p.add_argument("--preset", choices=limits.PRESETS, help="a population: every subject's landscape")
   p.add_argument("--subjects", type=int, default=16, help="with --preset: subjects 0..N-1")
   p.add_argument("--chunk-size", type=int, default=None, help="with --preset: subjects per compiled chunk (default: min(N, 8))")
+  _add_quiet_arg(p)
   _add_subject_args(p)
   _add_velocity_arg(p)
   p.set_defaults(fn=cmd_landscape)
@@ -392,6 +402,7 @@ def parser():
   p.add_argument("--out", default="out/paper", help="folder for summary.json and plots ('' for none)")
   p.add_argument("--config", help="TOML file with a [protocol] table (fields of ProtocolConfig)")
   p.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
+  _add_quiet_arg(p)
   p.set_defaults(fn=cmd_paper)
   p = add("run", f"a population study (resumable) into --out: the protocol for every subject, with the "
           f"config's personalizer (default the paper's LSPI); defaults {_ST['subjects']} {_ST['preset']}, seed {_ST['seed']}")
