@@ -235,8 +235,8 @@ def plot(ds, path, max_subjects: int = 12):
       ax[0].contour(offsets, peaks, np.where(np.isfinite(eta), eta, np.nan), levels=[target],
                     colors=[cmap(norm(mass[s]))], linewidths=1.2)
   ax[0].scatter([REFERENCE_PCT[1]], [REFERENCE_PCT[0]], marker="x", color="k", label="generic (25, 35) %")
-  ax[0].set_xlabel("t_offset (%)")
-  ax[0].set_ylabel("t_peak (%)")
+  ax[0].set_xlabel("t_offset (% of gait cycle)")
+  ax[0].set_ylabel("t_peak (% of gait cycle)")
   ax[0].set_title(f"η = {target:g} contours (colour: body mass)")
   ax[0].legend(loc="lower right", fontsize=8)
   fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax[0], label="body mass (kg)")
