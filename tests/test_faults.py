@@ -83,6 +83,45 @@ def test_write_failure_mid_run_keeps_finished_chunks_and_leaves_no_temporary_fil
   assert (tmp_path / "study.nc").exists()
 
 
+def _small_filesystem(path, size: str) -> bool:
+  path.mkdir()
+  if os.geteuid() != 0:
+    return False
+  return subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                        capture_output=True).returncode == 0
+
+
+def test_a_really_full_filesystem(tmp_path):
+  """`hipexo run` into a 64 KiB tmpfs (the chunks fit, the plots do not): exit 4, one line
+  naming the path and 'No space left', no temporary file, the finished chunks kept; the folder
+  copied to a disk with space resumes from them (no chunk recomputed). Needs root to mount."""
+  small = tmp_path / "small"
+  if not _small_filesystem(small, "64k"):
+    pytest.skip("mounting a tmpfs needs root")
+  try:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f"[study]\nsubjects = {CHUNK + 1}\nchunk_size = {CHUNK}\nseed = 8\n" + SHORT_TOML)
+    out = small / "run"
+    r = subprocess.run([sys.executable, "-m", "hipexo_jax.cli", "run", "--config", str(cfg), "--out", str(out), "--quiet"],
+                       capture_output=True, text=True, timeout=900, env=dict(os.environ, HIPEXO_MIN_FREE_MB="0"))
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == runtime.EXIT_OUTPUT and len(err) == 1 and "No space left" in err[0], r.stderr
+    left = sorted(p.name for p in out.rglob("*") if p.is_file())
+    assert not [n for n in left if ".tmp" in n], left
+    chunks = sorted((out / "chunks").glob("chunk_*.npz"))
+    assert chunks, left
+    import shutil
+    roomy = tmp_path / "roomy"
+    shutil.copytree(out, roomy)
+    stamps = {p.name: p.stat().st_mtime_ns for p in (roomy / "chunks").glob("chunk_*.npz")}
+    r = subprocess.run([sys.executable, "-m", "hipexo_jax.cli", "run", "--config", str(cfg), "--out", str(roomy), "--quiet"],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    assert {n: (roomy / "chunks" / n).stat().st_mtime_ns for n in stamps} == stamps and (roomy / "study.nc").exists()
+  finally:
+    subprocess.run(["umount", str(small)], capture_output=True)
+
+
 def test_ctrl_c_exits_130_in_one_line_and_keeps_finished_chunks(tmp_path):
   cfg = tmp_path / "c.toml"
   cfg.write_text(f"[study]\nsubjects = {4 * CHUNK}\nchunk_size = {CHUNK}\nseed = 4\n" + SHORT_TOML)
