@@ -139,6 +139,9 @@ def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3, impl: 
   }
 
 
+POPULATION_MAX = 200_000  # subjects the population benchmark holds (and its results) in host memory
+
+
 def population_throughput(n: int, lanes: int, modes=("chunked", "streamed"), preset: str = "adults",
                           seed: int = 0, cfg: protocol.ProtocolConfig | None = None) -> dict:
   """The real job for `n` subjects of `preset` through `lanes` lanes, chunk after chunk
@@ -148,7 +151,11 @@ def population_throughput(n: int, lanes: int, modes=("chunked", "streamed"), pre
   all lane-steps), and whether every subject's results are the same both ways."""
   from hipexo_jax import population as population_lib
   check_subjects(n)
+  if n > POPULATION_MAX:
+    raise ValueError(f"population={n} is not allowed: at most {POPULATION_MAX} (the benchmark holds the whole "
+                     "population's subjects and results in memory)")
   check_subjects(lanes)
+  batch_lib.check_size(lanes, "lanes")
   for m in modes:
     if m not in ("chunked", "streamed"):
       raise ValueError(f"modes={m!r} is not allowed: must be chunked or streamed")

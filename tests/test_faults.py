@@ -31,9 +31,10 @@ def test_out_under_a_file_is_refused_before_any_work(tmp_path, capsys, argv):
   assert blocker.read_text() == "x"
 
 
-def test_landscape_json_under_a_file_is_refused(tmp_path, capsys):
+@pytest.mark.parametrize("argv", [["landscape"], ["bench", "--population", "2"]])
+def test_json_file_under_a_file_is_refused(tmp_path, capsys, argv):
   (tmp_path / "file").write_text("x")
-  assert cli.main(["landscape", "--out", str(tmp_path / "file" / "grid.json")]) == runtime.EXIT_OUTPUT
+  assert cli.main(argv + ["--out", str(tmp_path / "file" / "result.json")]) == runtime.EXIT_OUTPUT
   assert "not a folder" in one_line(capsys)
 
 
