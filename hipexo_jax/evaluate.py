@@ -34,6 +34,49 @@ def run_batch(b: batch_lib.SubjectBatch, u: sim.SimInputs, *, n_cycles, warmup_c
       in_axes=(b.in_axes(), 0))(b, u)
 
 
+@functools.partial(jax.jit, static_argnames=("n_cycles",))
+def start_batch(b: batch_lib.SubjectBatch, u: sim.SimInputs, *, n_cycles):
+  """`sim.start_cycles` vmapped over the batch."""
+  return jax.vmap(lambda b, u: sim.start_cycles(b.model, b.sim, u, b.key(), n_cycles), in_axes=(b.in_axes(), 0))(b, u)
+
+
+@functools.partial(jax.jit, static_argnames=("n_cycles", "warmup_cycles", "true_power"))
+def advance_batch(b: batch_lib.SubjectBatch, u: sim.SimInputs, carry, until_steps, *, n_cycles, warmup_cycles,
+                  true_power=False):
+  """`sim.advance_cycles` vmapped over the batch to `until_steps` (traced); with each lane's
+  steps so far and whether it still records."""
+  carry = jax.vmap(lambda b, u, c: sim.advance_cycles(b.model, b.sim, u, c, n_cycles, warmup_cycles, until_steps,
+                                                     true_power), in_axes=(b.in_axes(), 0, 0))(b, u, carry)
+  return carry, carry[4], jnp.any(carry[1].recorded < n_cycles, -1)
+
+
+def _segments(b, u, n_cycles, warmup_cycles, max_steps, true_power, n, progress):
+  """`run_batch` as a series of `advance_batch` calls, `progress(progress.Progress)` after each
+  (the same results as one call)."""
+  import time
+  from hipexo_jax import progress as progress_lib, trials
+  dt = b.sim.dt
+  kw = dict(n_cycles=n_cycles, warmup_cycles=warmup_cycles, true_power=true_power)
+  t0 = time.perf_counter()
+  carry = start_batch(b, u, n_cycles=n_cycles)
+  carry, steps, going = advance_batch(b, u, carry, 0, **kw)  # no step: the compile
+  jax.block_until_ready(going)
+  compile_s, t0 = time.perf_counter() - t0, time.perf_counter()
+  total_blocks = -(-max_steps // sim.BLOCK_STEPS)
+  until, step = 0, min(max(1, int(trials.FIRST_SEGMENT_S / (sim.BLOCK_STEPS * dt))), total_blocks)
+  while True:
+    until = min(total_blocks, until + step)
+    ts = time.perf_counter()
+    carry, steps, going = advance_batch(b, u, carry, until * sim.BLOCK_STEPS, **kw)
+    going = np.asarray(going)[:n]
+    more = bool(going.any()) and until < total_blocks
+    progress(progress_lib.Progress(n, compile_s, time.perf_counter() - t0, np.asarray(steps)[:n] * dt, going,
+                                   max_steps * dt, not more))
+    if not more:
+      return carry[1]
+    step = max(1, min(total_blocks, int(trials.SEGMENT_WALL_S * step / max(time.perf_counter() - ts, 1e-6))))
+
+
 def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=None, subject_ids=None,
             ramp_cycles: float = RAMP_CYCLES):
   """Validated (SubjectBatch, batched SimInputs) for a list of subjects in fixed modes.
@@ -59,13 +102,14 @@ def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=
              n_cycles: int = 20, warmup_cycles: int = 5, seed: int = 0,
              exo: Sequence[dict] | dict | None = None, ctrl: Sequence[dict] | dict | None = None,
              assist_sides=(True, False), built=None, true_power: bool = False,
-             subject_ids=None) -> dict:
+             subject_ids=None, progress=None) -> dict:
   """Runs each subject for `n_cycles` recorded cycles; returns per-cycle NumPy arrays.
 
   `true_power` also scores η from the true torque × velocity (`eta_true`; `sim.run_cycles`).
 
   `mode`, `timing_pct` (shape (2,) or (N, 2)), `exo` and `ctrl` (override dicts) may be given per
   subject. Subject i uses PRNG stream fold_in(key(seed), subject_ids[i]) (default ids 0..N-1).
+  `progress`: called with a `progress.Progress` after each segment of the run (the same results).
   """
   n = len(subjects)
   if n < 1:
@@ -74,8 +118,11 @@ def simulate(subjects: Sequence[Subject], mode: str | Sequence[str], timing_pct=
     raise ValueError(f"cycles={n_cycles!r} is not allowed: must be an integer >= 1")
   b, u = prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built, subject_ids)
   max_steps = int((warmup_cycles + n_cycles + 3) * 1.3 * max(s.stride_s for s in subjects) / 0.001)
-  table = run_batch(b, u, n_cycles=n_cycles, warmup_cycles=warmup_cycles, max_steps=max_steps,
-               true_power=true_power)
+  if progress is None:
+    table = run_batch(b, u, n_cycles=n_cycles, warmup_cycles=warmup_cycles, max_steps=max_steps,
+                      true_power=true_power)
+  else:
+    table = _segments(b, u, n_cycles, warmup_cycles, max_steps, true_power, n, progress)
   return {k: sharding.to_host(v)[:n] for k, v in vars(table).items()}
 
 

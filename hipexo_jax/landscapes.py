@@ -43,7 +43,7 @@ def cells(peaks=PEAKS_PCT, offsets=OFFSETS_PCT, min_gap_pct: float = 5.0) -> lis
 
 def run(subjects: Sequence[Subject], subject_ids=None, seed: int = 0, peaks=PEAKS_PCT, offsets=OFFSETS_PCT,
         n_cycles: int = 20, window_cycles: int = 5, warmup_cycles: int = 5, min_gap_pct: float = 5.0,
-        ctrl=None, adapted: bool = False) -> dict:
+        ctrl=None, adapted: bool = False, progress=None) -> dict:
   """Grids (subject, peak, offset) of η (mean), η̄'s window SD, peak power (W) and effort (N·m),
   NaN at invalid cells. Events are off; so is the adaptation model, unless `adapted` (then each
   cell is measured after `warmup_cycles` of walking at it with the subject's own model)."""
@@ -68,7 +68,7 @@ def run(subjects: Sequence[Subject], subject_ids=None, seed: int = 0, peaks=PEAK
   timing = np.array([(peaks[grid[c][0]], offsets[grid[c][1]]) for _, c in lanes], np.float32)
   r = evaluate.simulate([still[i] for i, _ in lanes], "assist", timing_pct=timing, n_cycles=n_cycles,
                         warmup_cycles=warmup_cycles, seed=seed, ctrl=ctrl,
-                        subject_ids=[int(ids[i]) * len(grid) + c for i, c in lanes])
+                        subject_ids=[int(ids[i]) * len(grid) + c for i, c in lanes], progress=progress)
   n_w = n_cycles // window_cycles
   shape = (n, len(peaks), len(offsets))
   out = {k: np.full(shape, np.nan) for k in ("eta", "window_sd", "peak_positive_power_w", "human_effort_nm")}
@@ -177,19 +177,19 @@ def population(preset: str = "adults", n: int = 16, seed: int = 0, chunk_size: i
   subs, meta = population_lib.sample(preset, n, seed, adaptation=adaptation)
   parts = []
   starts = range(0, n, chunk_size)
-  bar = None
-  if progress:
-    from tqdm import tqdm
-    bar = tqdm(total=n, unit="subject", desc="landscapes")
+  from hipexo_jax import progress as progress_lib
+  bar = progress_lib.study_bar(progress, len(starts), desc="landscapes")
   for a in starts:
     chunk = subs[a:a + chunk_size]
     pad = chunk_size - len(chunk)  # one compiled shape for every chunk
     ids = list(meta["subject_id"][a:a + chunk_size])
+    if bar is not None:
+      bar.chunk_started(chunk_size * len(cells()))
     r = run(chunk + [chunk[-1]] * pad, ids + [ids[-1]] * pad, seed=seed, n_cycles=n_cycles,
-            window_cycles=window_cycles, ctrl=ctrl)
+            window_cycles=window_cycles, ctrl=ctrl, progress=bar)
     parts.append({k: (v[:len(chunk)] if k not in ("peak_pct", "offset_pct") else v) for k, v in r.items()})
     if bar is not None:
-      bar.update(len(chunk))
+      bar.chunk_done()
   if bar is not None:
     bar.close()
   land = {k: (parts[0][k] if k in ("peak_pct", "offset_pct") else np.concatenate([p[k] for p in parts]))

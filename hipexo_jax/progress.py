@@ -8,10 +8,23 @@ line turns it off with `--json` (and the study scripts with `--quiet`); `HIPEXO_
 on a non-terminal too (a log), every 10 s at most. Results never depend on it.
 """
 
+import dataclasses
 import os
 import time
 
 import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class Progress:
+  """Where a batched run stands after a segment (what `trials.run` and `evaluate.simulate` pass to `progress`)."""
+  subjects: int
+  compile_s: float  # wall time of the first, empty segment: compilation (0 when cached)
+  wall_s: float  # wall time since the compile
+  sim_time_s: object  # (subjects,) each subject's simulated time so far, s
+  running: object  # (subjects,) bool: not stopped (at the bound, the run ends anyway)
+  max_time_s: float  # the bound of simulated time
+  finished: bool = False
 
 
 class StudyBar:

@@ -188,20 +188,20 @@ class CycleTable:
   recorded: jax.Array  # (2,) int
 
 
-def run_cycles(m: mjx.Model, params: SimParams, inputs: SimInputs, key, n_cycles: int,
-               warmup_cycles: int, max_steps: int, true_power: bool = False) -> CycleTable:
-  """Simulates one subject until `n_cycles` whole cycles past `warmup_cycles` are recorded on
-  both sides, or `max_steps`. One compiled loop; `n_cycles`, `warmup_cycles`, `max_steps` static.
-
-  `true_power` (static) also scores each cycle's η from the true torque and velocity
-  (`eta_true`, else NaN). It is off by default because it changes how XLA fuses the measured
-  torque's arithmetic, and with it the last bits of the measured η."""
+def start_cycles(m: mjx.Model, params: SimParams, inputs: SimInputs, key, n_cycles: int):
+  """`run_cycles`' loop carry at its first step: (state, table, completed cycles, true work, steps, key)."""
   key, k0 = jax.random.split(key)
   state = init(m, params, inputs, k0)
   nan = jnp.full((2, n_cycles), jnp.nan)
   table = CycleTable(nan, nan, nan, nan, nan, nan, nan, jnp.zeros(2, jnp.int32))
-  complete = jnp.zeros(2, jnp.int32)
-  true_w0 = jnp.zeros((2, 2))  # true W+, W- of each side's current cycle, J
+  return (state, table, jnp.zeros(2, jnp.int32), jnp.zeros((2, 2)), 0, key)
+
+
+def advance_cycles(m: mjx.Model, params: SimParams, inputs: SimInputs, carry, n_cycles: int,
+                   warmup_cycles: int, until_steps, true_power: bool = False):
+  """Runs `run_cycles`' loop from `carry` until its cycles are recorded or it has run
+  `until_steps` steps in all (a traced bound: a run split into several calls gives the one-call
+  result). Returns the carry."""
 
   def record(carry, out: StepOutputs):
     table, complete, true_w = carry
@@ -238,10 +238,22 @@ def run_cycles(m: mjx.Model, params: SimParams, inputs: SimInputs, key, n_cycles
 
   def cond(carry):
     _, table, _, _, i, _ = carry
-    return jnp.any(table.recorded < n_cycles) & (i < max_steps)
+    return jnp.any(table.recorded < n_cycles) & (i < until_steps)
 
-  _, table, _, _, _, _ = jax.lax.while_loop(cond, block, (state, table, complete, true_w0, 0, key))
-  return table
+  return jax.lax.while_loop(cond, block, carry)
+
+
+def run_cycles(m: mjx.Model, params: SimParams, inputs: SimInputs, key, n_cycles: int,
+               warmup_cycles: int, max_steps: int, true_power: bool = False) -> CycleTable:
+  """Simulates one subject until `n_cycles` whole cycles past `warmup_cycles` are recorded on
+  both sides, or `max_steps`. One compiled loop; `n_cycles`, `warmup_cycles`, `max_steps` static
+  (`start_cycles`, then `advance_cycles` to `max_steps`).
+
+  `true_power` (static) also scores each cycle's η from the true torque and velocity
+  (`eta_true`, else NaN). It is off by default because it changes how XLA fuses the measured
+  torque's arithmetic, and with it the last bits of the measured η."""
+  carry = start_cycles(m, params, inputs, key, n_cycles)
+  return advance_cycles(m, params, inputs, carry, n_cycles, warmup_cycles, max_steps, true_power)[1]
 
 
 def rollout(m: mjx.Model, params: SimParams, inputs: SimInputs, key, n_steps: int) -> StepOutputs:

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from hipexo_jax import batch as batch_lib, metrics, protocol, sharding, sim
+from hipexo_jax.progress import Progress
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.subjects import Subject
 
@@ -40,18 +41,6 @@ def advance_batch(b: batch_lib.SubjectBatch, loop: protocol.Loop, until_blocks, 
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def finish_batch(loop: protocol.Loop, *, cfg: ProtocolConfig) -> protocol.TrialResult:
   return jax.vmap(lambda l: protocol.finish(cfg, l))(loop)
-
-
-@dataclasses.dataclass(frozen=True)
-class Progress:
-  """Where a batched protocol run stands, after a segment (what `run(progress=...)` receives)."""
-  subjects: int
-  compile_s: float  # wall time of the first, empty segment: compilation (0 when cached)
-  wall_s: float  # wall time since the compile
-  sim_time_s: object  # (subjects,) each subject's simulated time so far, s
-  running: object  # (subjects,) bool: not stopped (at the bound, the run ends anyway)
-  max_time_s: float  # the bound of simulated time
-  finished: bool = False
 
 
 FIRST_SEGMENT_S = 10.0  # simulated seconds in the first segment after the compile (an ETA early)

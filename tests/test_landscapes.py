@@ -97,3 +97,21 @@ def test_oracle_landscape_at_the_corners_of_the_body_range():
     assert np.all((pts >= lo - 1e-4) & (pts <= hi + 1e-4)) and np.all(pts[:, 1] - pts[:, 0] >= cfg.min_gap_pct - 1e-4)
     i, k = np.unravel_index(np.nanargmin(np.abs(eta - cfg.eta_target)), eta.shape)
     np.testing.assert_array_equal(q.closest, [P[i], O[k]])
+
+
+def test_fixed_mode_runs_in_segments_give_the_one_call_results(monkeypatch):
+  """`evaluate.simulate` with a progress callback runs in segments (here of one 50-step block
+  each after the first 0.3 s): the same per-cycle arrays as one call, and reports that grow."""
+  from hipexo_jax import evaluate, trials
+  from hipexo_jax.subjects import Subject
+  bodies = [Subject(), Subject(body_mass_kg=200.0, height_m=2.2, speed_mps=0.4)]
+  kw = dict(timing_pct=(25.0, 40.0), n_cycles=3, warmup_cycles=2, seed=2)
+  one = evaluate.simulate(bodies, "assist", **kw)
+  seen = []
+  monkeypatch.setattr(trials, "FIRST_SEGMENT_S", 0.3)
+  monkeypatch.setattr(trials, "SEGMENT_WALL_S", 1e-9)
+  seg = evaluate.simulate(bodies, "assist", progress=seen.append, **kw)
+  for k in one:
+    np.testing.assert_array_equal(seg[k], one[k], err_msg=k)
+  assert len(seen) > 10 and seen[-1].finished and not seen[-1].running.any()
+  assert np.all(np.diff(np.stack([p.sim_time_s for p in seen]), axis=0) >= 0)
