@@ -124,8 +124,11 @@ def test_a_really_full_filesystem(tmp_path):
 
 
 def test_ctrl_c_exits_130_in_one_line_and_keeps_finished_chunks(tmp_path):
+  """SIGINT while the second chunk runs (no subject stops early: 40 s of assisted walking each, a
+  few segments): exit 130 within a segment, one line, the first chunk kept, nothing temporary."""
   cfg = tmp_path / "c.toml"
-  cfg.write_text(f"[study]\nsubjects = {4 * CHUNK}\nchunk_size = {CHUNK}\nseed = 4\n" + SHORT_TOML)
+  toml = SHORT_TOML.replace("stop_count = 3", "stop_count = 1000").replace("max_assist_s = 12.0", "max_assist_s = 40.0")
+  cfg.write_text(f"[study]\nsubjects = {2 * CHUNK}\nchunk_size = {CHUNK}\nseed = 4\n" + toml)
   out = tmp_path / "o"
   proc = subprocess.Popen([sys.executable, "-m", "hipexo_jax.cli", "run", "--config", str(cfg), "--out", str(out),
                            "--json"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
@@ -133,10 +136,11 @@ def test_ctrl_c_exits_130_in_one_line_and_keeps_finished_chunks(tmp_path):
   while time.time() < deadline and not list((out / "chunks").glob("chunk_*.npz")):
     time.sleep(0.2)
   proc.send_signal(signal.SIGINT)
+  t_signal = time.time()
   _, err = proc.communicate(timeout=600)
-  if proc.returncode == 0:
-    pytest.skip("the run finished before the signal")
   assert proc.returncode == runtime.EXIT_INTERRUPTED, err
+  assert time.time() - t_signal < 30  # a segment is ~4 s of wall time
+  assert not (out / "chunks" / "chunk_00001.npz").exists() and not (out / "study.nc").exists()
   lines = [l for l in err.strip().splitlines() if l.strip()]
   assert len(lines) == 1 and "interrupted" in lines[0], err
   assert (out / "chunks" / "chunk_00000.npz").exists()
