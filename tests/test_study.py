@@ -112,7 +112,7 @@ def test_chunk_size_invariance(reference, tmp_path):
     np.testing.assert_array_equal(other[v].values, reference[v].values, err_msg=v)
 
 
-@pytest.mark.parametrize("lanes", [None, 3])
+@pytest.mark.parametrize("lanes", [None, 1])
 def test_resume_after_sigkill(reference, tmp_path, lanes):
   """Killed after its first chunk file, chunked or streamed; the rerun (either way) gives the
   uninterrupted dataset."""
@@ -126,12 +126,12 @@ def test_resume_after_sigkill(reference, tmp_path, lanes):
   def finished():
     return sorted(chunks.glob("chunk_*.npz")) if chunks.exists() else []
   while time.time() < deadline and not finished():
-    time.sleep(0.5)
+    time.sleep(0.05)
   os.killpg(proc.pid, signal.SIGKILL)
   proc.wait()
   done = finished()
-  # 2 chunks: one finished (streamed, both can finish in one segment; the dataset is not yet written)
-  assert len(done) in ((1,) if lanes is None else (1, 2)) and not (tmp_path / "study.nc").exists()
+  # 2 chunks: one finished (streamed through one lane, the 5th subject walks after chunk 0 is written)
+  assert len(done) == 1 and not (tmp_path / "study.nc").exists()
   resumed = xr.load_dataset(study.run_study(spec(CHUNK), tmp_path, progress=False, lanes=None if lanes else 2))
   for v in reference.data_vars:
     np.testing.assert_array_equal(resumed[v].values, reference[v].values, err_msg=v)
