@@ -20,6 +20,7 @@ adaptation model.
 """
 
 import dataclasses
+import json
 import pathlib
 
 import numpy as np
@@ -82,7 +83,7 @@ def plots(studies: dict, out: pathlib.Path, cfg: protocol.ProtocolConfig):
     mid = edges[:-1] + 15
     ax[1].fill_between(mid, q[:, 0], q[:, 2], alpha=0.15)
     ax[1].plot(mid, q[:, 1], label=name)
-  ax[1].axhline(cfg.stop_tol, color="k", lw=0.8, ls="--")
+  ax[1].axhline(cfg.stop_tol, color="k", lw=0.8, ls="--", label=f"stopping tolerance {cfg.stop_tol:g}")
   ax[1].set_yscale("log")
   ax[1].set_xlabel("time since the end of zero-torque walking (s)")
   ax[1].set_ylabel("|η̄ − η_t| of subjects still learning\n(median, 10-90 %)")
@@ -100,4 +101,8 @@ def plots(studies: dict, out: pathlib.Path, cfg: protocol.ProtocolConfig):
   ax[2].set_ylabel("share of subjects")
   ax[2].set_title("outcome: converged, or why not")
   ax[2].legend(fontsize=7, loc="upper right")
+  first = next(iter(studies.values()))
+  cfg0 = json.loads(first.attrs["config"])
+  fig.suptitle(f"Personalizers on the same {first.sizes['subject']} subjects ({cfg0['preset']}, seed {cfg0['seed']}); "
+               "boxes: quartiles of the converged, whiskers 1.5 IQR", fontsize=10)
   report.save(fig, out / "compare.png")
