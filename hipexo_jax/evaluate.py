@@ -63,7 +63,7 @@ def _segments(b, u, n_cycles, warmup_cycles, max_steps, true_power, n, progress)
   jax.block_until_ready(going)
   compile_s, t0 = time.perf_counter() - t0, time.perf_counter()
   total_blocks = -(-max_steps // sim.BLOCK_STEPS)
-  until, step = 0, min(max(1, int(trials.FIRST_SEGMENT_S / (sim.BLOCK_STEPS * dt))), total_blocks)
+  until, step = 0, trials.first_step(sim.BLOCK_STEPS * dt, total_blocks)
   while True:
     until = min(total_blocks, until + step)
     ts = time.perf_counter()
@@ -74,7 +74,7 @@ def _segments(b, u, n_cycles, warmup_cycles, max_steps, true_power, n, progress)
                                    max_steps * dt, not more))
     if not more:
       return carry[1]
-    step = max(1, min(total_blocks, int(trials.SEGMENT_WALL_S * step / max(time.perf_counter() - ts, 1e-6))))
+    step = trials.next_step((time.perf_counter() - ts) / step, total_blocks)
 
 
 def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=None, subject_ids=None,

@@ -50,9 +50,15 @@ SEGMENT_MAX_FRACTION = 1 / 40  # and at most this fraction of the simulated-time
 # for subjects of D s)
 
 
-def _next_step(per_block_s: float, total_blocks: int) -> int:
-  """Blocks in the next segment: about SEGMENT_WALL_S of wall time, at most SEGMENT_MAX_FRACTION
-  of the bound."""
+def first_step(block_s: float, total_blocks: int) -> int:
+  """Blocks in the first segment after the compile: FIRST_SEGMENT_S of simulated time (blocks of
+  `block_s` s), within `next_step`'s cap."""
+  return min(max(1, int(FIRST_SEGMENT_S / block_s)), next_step(0.0, total_blocks))
+
+
+def next_step(per_block_s: float, total_blocks: int) -> int:
+  """Blocks in the next segment: about SEGMENT_WALL_S of wall time (at `per_block_s` s per block),
+  at most SEGMENT_MAX_FRACTION of the bound."""
   cap = max(1, int(total_blocks * SEGMENT_MAX_FRACTION))
   return int(min(cap, max(1, SEGMENT_WALL_S / max(per_block_s, 1e-6))))
 
@@ -76,7 +82,7 @@ def run_segments(b: batch_lib.SubjectBatch, cfg: ProtocolConfig, max_time_s: flo
   jax.block_until_ready(alive)
   compile_s = time.perf_counter() - t0
   t0 = time.perf_counter()
-  until, step = 0, max(1, int(FIRST_SEGMENT_S / block_s))
+  until, step = 0, first_step(block_s, total)
   while True:
     until = min(total, until + step)
     ts = time.perf_counter()
@@ -87,7 +93,7 @@ def run_segments(b: batch_lib.SubjectBatch, cfg: ProtocolConfig, max_time_s: flo
       progress(Progress(n, compile_s, time.perf_counter() - t0, np.asarray(t)[:n], alive, max_time_s, not going))
     if not going:
       break
-    step = _next_step((time.perf_counter() - ts) / step, total)
+    step = next_step((time.perf_counter() - ts) / step, total)
   return finish_batch(loop, cfg=cfg)
 
 
@@ -162,7 +168,7 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
   compile_s = time.perf_counter() - t0
   t0 = time.perf_counter()
   blocks = np.zeros(width, np.int64)
-  step = min(max(1, int(FIRST_SEGMENT_S / block_s)), _next_step(0.0, total))
+  step = first_step(block_s, total)
   segments, busy, spent, busy_q, spent_q = 0, 0, 0, 0, 0
   finished = 0
   while True:
@@ -204,7 +210,7 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
                               busy / max(spent, 1)))
     if finished == len(jobs):
       break
-    step = _next_step((time.perf_counter() - ts) / step, total)
+    step = next_step((time.perf_counter() - ts) / step, total)
   return StreamStats(lanes, segments, compile_s, time.perf_counter() - t0, busy / max(spent, 1),
                      busy_q / spent_q if spent_q else float("nan"))
 
