@@ -15,7 +15,8 @@ from short import CHUNK, SHORT, SHORT_TOML  # noqa: E402  (the suite's shared sh
 
 def test_streamed_subjects_equal_their_runs_alone_at_the_corners():
   """The corners of the accepted bodies and speeds, queued through 2 lanes (each subject's lane
-  is refilled mid-run): every result bit-identical to the same subjects' run as one batch."""
+  is refilled mid-run): every result bit-identical to the same subjects' run as one batch, and the
+  refills compile nothing new."""
   from hipexo_jax.subjects import RANGES, Subject
   m, h, v = RANGES["body_mass_kg"], RANGES["height_m"], RANGES["speed_mps"]
   subs = [Subject(body_mass_kg=m[0], height_m=h[0], speed_mps=v[1]), Subject(body_mass_kg=m[1], height_m=h[1], speed_mps=v[0]),
@@ -26,7 +27,10 @@ def test_streamed_subjects_equal_their_runs_alone_at_the_corners():
     groups.append(list(idx))
     for j, i in enumerate(idx):
       got[int(i)] = {k: x[j] for k, x in r.items()}
+  compiled = trials.advance_batch._cache_size(), trials._put_lanes._cache_size()
   st = trials.stream([(s, i, None) for i, s in enumerate(subs)], SHORT, lanes=2, seed=5, on_done=on_done, refill=1)
+  # one loop signature for the first batch and every refilled one (a refill is not a recompile)
+  assert trials.advance_batch._cache_size() - compiled[0] <= 1 and trials._put_lanes._cache_size() - compiled[1] == 1
   assert sorted(got) == [0, 1, 2, 3] and st.lanes == 2 and st.segments > 1
   for k in ref:
     for i in range(4):
