@@ -115,6 +115,16 @@ def resolve_impl(impl: str | None = None) -> str:
   return impl
 
 
+SHARED_BODY = (80.0, 1.72)  # kg, m: the paper's subject (`subjects.Subject()`)
+
+
+@functools.cache
+def shared_template(impl: str) -> mjx.Model:
+  """The mjx.Model (of SHARED_BODY) whose body-independent leaves and static metadata every
+  batch takes (`stack_models`); cached per MJX implementation."""
+  return mjx.put_model(build_subject_model(*SHARED_BODY), impl=impl)
+
+
 def stack_models(models: Sequence[mujoco.MjModel], impl: str | None = None) -> tuple[mjx.Model, mjx.Model]:
   """One mjx.Model for a batch of subject models, and its vmap `in_axes` tree.
 
@@ -122,15 +132,17 @@ def stack_models(models: Sequence[mujoco.MjModel], impl: str | None = None) -> t
   FFI; batched model fields become its per-world arrays); None: `default_impl()`.
 
   Body-dependent leaves (see `varying_fields`) get a leading subject axis, read straight from
-  each compiled MjModel; the rest are shared with the first subject's mjx.Model. (MJX keeps a
-  few NumPy arrays as static metadata; of those only `geom_rbound_hfield` depends on the body,
-  and it is read only by collision detection, which the template disables.)
+  each compiled MjModel; the rest, and the tree's static metadata, are the paper's subject's
+  (`shared_template`), whoever is in the batch. (MJX keeps a few NumPy arrays as static metadata;
+  of those only `geom_rbound_hfield` depends on the body, and it is read only by collision
+  detection, which the template disables.) So every batch of one size has one jit signature: a
+  study's later chunks and a stream's refills reuse the first one's trace and compile.
   """
   if not models:
     raise ValueError("models: need at least one subject model")
   impl = resolve_impl(impl)
   varying = set(varying_fields())
-  leaves0, treedef = jax.tree_util.tree_flatten_with_path(mjx.put_model(models[0], impl=impl))
+  leaves0, treedef = jax.tree_util.tree_flatten_with_path(shared_template(impl))
   leaves, axes = [], []
   for path, leaf in leaves0:
     name = jax.tree_util.keystr(path)

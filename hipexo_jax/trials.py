@@ -118,15 +118,6 @@ def _committed(b: batch_lib.SubjectBatch) -> batch_lib.SubjectBatch:
   return jax.tree.map(lambda x: jax.device_put(x, x.sharding) if isinstance(x, jax.Array) else x, b)
 
 
-def _on_structure_of(ref: batch_lib.SubjectBatch, b: batch_lib.SubjectBatch) -> batch_lib.SubjectBatch:
-  """`b` with `ref`'s model structure: its per-subject leaves, `ref`'s shared leaves and static
-  metadata (MJX keeps a few body-dependent NumPy arrays there that no step reads: see
-  `model.stack_models`), so that every refill batch has one jit signature."""
-  leaves, treedef = jax.tree.flatten(ref.model)
-  mixed = [x if ax is None else y for x, y, ax in zip(leaves, jax.tree.leaves(b.model), ref.axes)]
-  return dataclasses.replace(b, model=treedef.unflatten(mixed))
-
-
 @dataclasses.dataclass(frozen=True)
 class StreamStats:
   """What a streamed run did: lanes, segments, and the lane occupancy (lane-blocks spent on a
@@ -204,7 +195,7 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
         take, free = free[:refill], free[refill:]
         take = take[:len(jobs) - queued]
         new = jobs[queued:queued + len(take)]
-        nb = _on_structure_of(b, build(batch_lib.pad(new, refill)))
+        nb = build(batch_lib.pad(new, refill))  # one jit signature: see model.stack_models
         nl = start_batch(nb, cfg=static)
         dest = np.full(nb.size, width)  # padding entries: dropped
         dest[:len(take)] = take

@@ -61,3 +61,24 @@ def test_batched_mjx_matches_native(bodies):
     assert np.ptp(qp[:, model.HIP[0]]) > 0.2  # the test moves the leg substantially
     np.testing.assert_allclose(qp_mjx[i], qp, atol=QPOS_ATOL_RAD)
     np.testing.assert_allclose(qv_mjx[i], qv, atol=QVEL_ATOL_RAD_S)
+
+
+def test_shared_leaves_are_every_accepted_bodys_own():
+  """`stack_models` shares the body-independent leaves of one template body: at the four corners of
+  the accepted mass × height box each shared array equals that body's own mjx.Model leaf exactly,
+  and batches of different bodies have one tree structure (one jit signature for every chunk)."""
+  from hipexo_jax.limits import SUBJECT_RANGES
+  (m0, m1), (h0, h1) = SUBJECT_RANGES["body_mass_kg"], SUBJECT_RANGES["height_m"]
+  corners = [(m0, h0), (m0, h1), (m1, h0), (m1, h1)]
+  structures = set()
+  for mass, height in corners:
+    mj = model.build_subject_model(mass, height)
+    batched, in_axes = model.stack_models([mj])
+    own = jax.tree.leaves(mjx.put_model(mj))
+    shared = [x for x, ax in zip(jax.tree.leaves(batched), model.flatten_axes(in_axes)) if ax is None]
+    own_shared = [y for y, ax in zip(own, model.flatten_axes(in_axes)) if ax is None]
+    assert len(shared) == len(own_shared) > 100
+    for x, y in zip(shared, own_shared):
+      np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=f"{mass} kg, {height} m")
+    structures.add(jax.tree.structure(batched))
+  assert len(structures) == 1
