@@ -9,7 +9,9 @@ The public API (everything else is reachable through its module):
   `run_protocol` (`trials.run`: the protocol for a list of subjects);
 - fixed-mode simulation: `simulate` (`evaluate.simulate`);
 - studies: `StudySpec`, `run_study`, `load_study`, `summarize`, `plot_study`, `compare_personalizers`
-  (`compare.run`).
+  (`compare.run`);
+- on a CPU: `use_host_cores()` before JAX starts (`runtime.use_host_cores`: one XLA device per
+  core, as the CLI does).
 """
 
 __version__ = "0.1.0"
@@ -25,6 +27,7 @@ _API = {
     "simulate": ("evaluate", "simulate"), "StudySpec": ("study", "StudySpec"),
     "run_study": ("study", "run_study"), "load_study": ("study", "load"),
     "summarize": ("report", "summarize"), "plot_study": ("report", "plots"), "compare_personalizers": ("compare", "run"),
+    "use_host_cores": ("runtime", "use_host_cores"),
 }
 __all__ = sorted(_API)
 

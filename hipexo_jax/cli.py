@@ -445,6 +445,11 @@ def parser():
 
 def main(argv=None):
   args = parser().parse_args(argv)
+  try:
+    runtime.use_host_cores()  # before JAX starts (runtime.guarded would import it)
+  except ValueError as e:
+    print(f"hipexo: error: {e}", file=sys.stderr)
+    return runtime.EXIT_BAD_INPUT
   runtime.enable_compilation_cache()
   runtime.git_commit()  # the code this run starts with labels its results
   from hipexo_jax import sharding

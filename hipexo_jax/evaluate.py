@@ -54,27 +54,30 @@ def _segments(b, u, n_cycles, warmup_cycles, max_steps, true_power, n, progress)
   """`run_batch` as a series of `advance_batch` calls, `progress(progress.Progress)` after each
   (the same results as one call)."""
   import time
-  from hipexo_jax import progress as progress_lib, trials
+  from hipexo_jax import progress as progress_lib, runtime, trials
   dt = b.sim.dt
   kw = dict(n_cycles=n_cycles, warmup_cycles=warmup_cycles, true_power=true_power)
   t0 = time.perf_counter()
-  carry = start_batch(b, u, n_cycles=n_cycles)
-  carry, steps, going = advance_batch(b, u, carry, 0, **kw)  # no step: the compile
-  jax.block_until_ready(going)
-  compile_s, t0 = time.perf_counter() - t0, time.perf_counter()
-  total_blocks = -(-max_steps // sim.BLOCK_STEPS)
-  until, step = 0, trials.first_step(sim.BLOCK_STEPS * dt, total_blocks)
-  while True:
-    until = min(total_blocks, until + step)
-    ts = time.perf_counter()
-    carry, steps, going = advance_batch(b, u, carry, until * sim.BLOCK_STEPS, **kw)
-    going = np.asarray(going)[:n]
-    more = bool(going.any()) and until < total_blocks
-    progress(progress_lib.Progress(n, compile_s, time.perf_counter() - t0, np.asarray(steps)[:n] * dt, going,
-                                   max_steps * dt, not more))
-    if not more:
-      return carry[1]
-    step = trials.next_step((time.perf_counter() - ts) / step, total_blocks)
+  with runtime.Deferred() as intr:  # a Ctrl-C is taken between segments
+    carry = start_batch(b, u, n_cycles=n_cycles)
+    carry, steps, going = advance_batch(b, u, carry, 0, **kw)  # no step: the compile
+    jax.block_until_ready(going)
+    intr.check()
+    compile_s, t0 = time.perf_counter() - t0, time.perf_counter()
+    total_blocks = -(-max_steps // sim.BLOCK_STEPS)
+    until, step = 0, trials.first_step(sim.BLOCK_STEPS * dt, total_blocks)
+    while True:
+      until = min(total_blocks, until + step)
+      ts = time.perf_counter()
+      carry, steps, going = advance_batch(b, u, carry, until * sim.BLOCK_STEPS, **kw)
+      going = np.asarray(going)[:n]
+      intr.check()
+      more = bool(going.any()) and until < total_blocks
+      progress(progress_lib.Progress(n, compile_s, time.perf_counter() - t0, np.asarray(steps)[:n] * dt, going,
+                                     max_steps * dt, not more))
+      if not more:
+        return jax.block_until_ready(carry[1])
+      step = trials.next_step((time.perf_counter() - ts) / step, total_blocks)
 
 
 def prepare(subjects, mode, timing_pct, seed, exo, ctrl, assist_sides, built=None, subject_ids=None,

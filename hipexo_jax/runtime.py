@@ -30,6 +30,43 @@ def _read_commit() -> str:
     return "unknown"
 
 
+HOST_DEVICES_ENV = "HIPEXO_HOST_DEVICES"
+
+
+def host_devices() -> int:
+  """XLA host (CPU) devices to ask for: $HIPEXO_HOST_DEVICES if set, else one per CPU core this
+  process may use."""
+  v = os.environ.get(HOST_DEVICES_ENV, "").strip()
+  if v:
+    try:
+      n = int(v)
+    except ValueError:
+      n = 0
+    if n < 1:
+      raise ValueError(f"{HOST_DEVICES_ENV}={v!r} is not allowed: must be an integer >= 1 (1: one CPU device)")
+    return n
+  try:
+    return max(1, len(os.sched_getaffinity(0)))
+  except AttributeError:  # not Linux
+    return max(1, os.cpu_count() or 1)
+
+
+def use_host_cores():
+  """Before JAX starts: one XLA CPU device per core (`host_devices`), so that on a CPU the batch's
+  subject axis is split over the cores like over GPUs (`sharding.py`; results are bit-identical:
+  tests/test_sharding.py). XLA's CPU client runs one device's vmapped loop on about one core; on
+  the 2-core CPU this halves a batch's wall time (docs/throughput.md). Does nothing when JAX is
+  already imported, when XLA_FLAGS already names a host device count, or under
+  HIPEXO_DISTRIBUTED=1. Raises ValueError on a bad $HIPEXO_HOST_DEVICES."""
+  import sys
+  n = host_devices()
+  flags = os.environ.get("XLA_FLAGS", "")
+  if "jax" in sys.modules or "xla_force_host_platform_device_count" in flags or os.environ.get("HIPEXO_DISTRIBUTED") == "1":
+    return
+  if n > 1:
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
 def cache_dir() -> str | None:
   """JAX's persistent compilation cache: $HIPEXO_CACHE_DIR if set ('' disables it), else
   $XDG_CACHE_HOME/hipexo_jax/jax, else ~/.cache/hipexo_jax/jax."""
@@ -80,4 +117,56 @@ def guarded(fn, prog: str) -> int:
   except OSError as e:
     return fail(f"error: {e.filename or ''}: {e.strerror or e}; finished results are kept", EXIT_OUTPUT)
   except KeyboardInterrupt:
+    settle()
     return fail("interrupted; finished chunks are kept (rerun the same command to resume)", EXIT_INTERRUPTED)
+
+
+class Deferred:
+  """Within `with Deferred() as intr:` a first Ctrl-C (SIGINT) is held until `intr.check()`, which
+  raises KeyboardInterrupt; the segment loops call it after each segment's results are on the
+  host, so the interrupt never lands inside JAX (whose dispatch has bare `except:` clauses that
+  can swallow it) nor while a computation is in flight. A second Ctrl-C raises at once. Off the
+  main thread it holds nothing (signals reach only the main thread)."""
+
+  def __init__(self):
+    self.hit = False
+    self._prev = None
+
+  def __enter__(self):
+    import signal
+    import threading
+    if threading.current_thread() is threading.main_thread():
+      self._prev = signal.getsignal(signal.SIGINT)
+      signal.signal(signal.SIGINT, self._handler)
+    return self
+
+  def _handler(self, signum, frame):
+    if self.hit:
+      raise KeyboardInterrupt
+    self.hit = True
+
+  def check(self):
+    if self.hit:
+      raise KeyboardInterrupt
+
+  def __exit__(self, kind, value, tb):
+    import signal
+    if self._prev is not None:
+      signal.signal(signal.SIGINT, self._prev)
+    if kind is None:
+      self.check()  # a Ctrl-C during the last segment: raised now, outside
+    return False
+
+
+def settle():
+  """Waits for every computation still in flight (a Ctrl-C lands between dispatch and result):
+  exiting while XLA's threads still run one crashed the interpreter's teardown (SIGSEGV)."""
+  import sys
+  if "jax" not in sys.modules:
+    return
+  import jax
+  for a in jax.live_arrays():
+    try:
+      a.block_until_ready()
+    except Exception:  # a deleted or failed buffer: nothing left to wait for
+      pass

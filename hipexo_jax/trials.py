@@ -8,7 +8,7 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 
-from hipexo_jax import batch as batch_lib, metrics, protocol, sharding, sim
+from hipexo_jax import batch as batch_lib, metrics, protocol, runtime, sharding, sim
 from hipexo_jax.progress import Progress
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.subjects import Subject
@@ -77,24 +77,27 @@ def run_segments(b: batch_lib.SubjectBatch, cfg: ProtocolConfig, max_time_s: flo
   t0 = time.perf_counter()
   lanes = b.size
   bound = lambda k: jnp.full((lanes,), k, jnp.int32)
-  loop = start_batch(b, cfg=cfg)
-  loop, _, t, alive = advance_batch(b, loop, bound(0), cfg=cfg)  # no block runs: this call is the compile
-  jax.block_until_ready(alive)
-  compile_s = time.perf_counter() - t0
-  t0 = time.perf_counter()
-  until, step = 0, first_step(block_s, total)
-  while True:
-    until = min(total, until + step)
-    ts = time.perf_counter()
-    loop, _, t, alive = advance_batch(b, loop, bound(until), cfg=cfg)
-    alive = np.asarray(alive)[:n]
-    going = bool(alive.any()) and until < total
-    if progress is not None:
-      progress(Progress(n, compile_s, time.perf_counter() - t0, np.asarray(t)[:n], alive, max_time_s, not going))
-    if not going:
-      break
-    step = next_step((time.perf_counter() - ts) / step, total)
-  return finish_batch(loop, cfg=cfg)
+  with runtime.Deferred() as intr:  # a Ctrl-C is taken between segments
+    loop = start_batch(b, cfg=cfg)
+    loop, _, t, alive = advance_batch(b, loop, bound(0), cfg=cfg)  # no block runs: this call is the compile
+    jax.block_until_ready(alive)
+    intr.check()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    until, step = 0, first_step(block_s, total)
+    while True:
+      until = min(total, until + step)
+      ts = time.perf_counter()
+      loop, _, t, alive = advance_batch(b, loop, bound(until), cfg=cfg)
+      alive = np.asarray(alive)[:n]
+      intr.check()
+      going = bool(alive.any()) and until < total
+      if progress is not None:
+        progress(Progress(n, compile_s, time.perf_counter() - t0, np.asarray(t)[:n], alive, max_time_s, not going))
+      if not going:
+        break
+      step = next_step((time.perf_counter() - ts) / step, total)
+    return jax.block_until_ready(finish_batch(loop, cfg=cfg))
 
 
 @jax.jit
@@ -160,37 +163,40 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
   job_of = np.full(width, -1)
   job_of[:lanes] = np.arange(lanes)
   queued = lanes
-  loop = start_batch(b, cfg=static)
-  loop, blocks, t, alive = advance_batch(b, loop, jnp.zeros((width,), jnp.int32), cfg=static)
-  jax.block_until_ready(alive)
-  compile_s = time.perf_counter() - t0
-  t0 = time.perf_counter()
-  blocks = np.zeros(width, np.int64)
-  step = first_step(block_s, total)
-  segments, busy, spent, busy_q, spent_q = 0, 0, 0, 0, 0
-  finished = 0
-  while True:
-    active = job_of >= 0
-    until = np.where(active, np.minimum(blocks + step, total), blocks)
-    ts = time.perf_counter()
-    loop, blk, t, alive = advance_batch(b, loop, jnp.asarray(until, jnp.int32), cfg=static)
-    blk, alive = np.asarray(blk).astype(np.int64), np.asarray(alive)
-    segments += 1
-    ran = blk - blocks
-    busy += int(ran[active].sum())
-    spent += int(step * width)
-    if queued < len(jobs):
-      busy_q, spent_q = busy_q + int(ran[active].sum()), spent_q + int(step * width)
-    blocks = blk
-    done = active & (~alive | (blocks >= total))
-    if done.any():
-      r = flatten(finish_batch(loop, cfg=static), width)
-      idx = np.flatnonzero(done)
-      if on_done is not None:
-        on_done(job_of[idx].copy(), {k: v[idx] for k, v in r.items()})
-      finished += len(idx)
-      job_of[idx] = -1
-      free = list(idx)
+  with runtime.Deferred() as intr:  # a Ctrl-C is taken between segments
+    loop = start_batch(b, cfg=static)
+    loop, blocks, t, alive = advance_batch(b, loop, jnp.zeros((width,), jnp.int32), cfg=static)
+    jax.block_until_ready(alive)
+    intr.check()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    blocks = np.zeros(width, np.int64)
+    step = first_step(block_s, total)
+    segments, busy, spent, busy_q, spent_q = 0, 0, 0, 0, 0
+    finished = 0
+    while True:
+      active = job_of >= 0
+      until = np.where(active, np.minimum(blocks + step, total), blocks)
+      ts = time.perf_counter()
+      loop, blk, t, alive = advance_batch(b, loop, jnp.asarray(until, jnp.int32), cfg=static)
+      blk, alive = np.asarray(blk).astype(np.int64), np.asarray(alive)
+      segments += 1
+      ran = blk - blocks
+      busy += int(ran[active].sum())
+      spent += int(step * width)
+      if queued < len(jobs):
+        busy_q, spent_q = busy_q + int(ran[active].sum()), spent_q + int(step * width)
+      blocks = blk
+      done = active & (~alive | (blocks >= total))
+      if done.any():
+        r = flatten(finish_batch(loop, cfg=static), width)
+        idx = np.flatnonzero(done)
+        if on_done is not None:
+          on_done(job_of[idx].copy(), {k: v[idx] for k, v in r.items()})
+        finished += len(idx)
+        job_of[idx] = -1
+      intr.check()  # after the finished subjects are handed over, before the refill's dispatch
+      free = list(np.flatnonzero(done))
       while free and queued < len(jobs):  # refill, `refill` lanes per call (one compiled shape)
         take, free = free[:refill], free[refill:]
         take = take[:len(jobs) - queued]
@@ -203,14 +209,14 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
         job_of[take] = np.arange(queued, queued + len(take))
         blocks[take] = 0
         queued += len(take)
-    if progress is not None:
-      progress(StreamProgress(len(jobs), finished, int((job_of >= 0).sum()), lanes, compile_s, time.perf_counter() - t0,
-                              busy / max(spent, 1)))
-    if finished == len(jobs):
-      break
-    step = next_step((time.perf_counter() - ts) / step, total)
-  return StreamStats(lanes, segments, compile_s, time.perf_counter() - t0, busy / max(spent, 1),
-                     busy_q / spent_q if spent_q else float("nan"))
+      if progress is not None:
+        progress(StreamProgress(len(jobs), finished, int((job_of >= 0).sum()), lanes, compile_s, time.perf_counter() - t0,
+                                busy / max(spent, 1)))
+      if finished == len(jobs):
+        break
+      step = next_step((time.perf_counter() - ts) / step, total)
+    return StreamStats(lanes, segments, compile_s, time.perf_counter() - t0, busy / max(spent, 1),
+                       busy_q / spent_q if spent_q else float("nan"))
 
 
 @dataclasses.dataclass(frozen=True)

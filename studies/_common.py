@@ -3,8 +3,17 @@
 import argparse
 import dataclasses
 import pathlib
+import sys
 
-from hipexo_jax import config, study
+from hipexo_jax import runtime
+
+try:
+  runtime.use_host_cores()  # before JAX starts: one CPU device per core (runtime.use_host_cores)
+except ValueError as e:
+  print(f"{pathlib.Path(sys.argv[0]).name}: error: {e}", file=sys.stderr)
+  sys.exit(runtime.EXIT_BAD_INPUT)
+
+from hipexo_jax import config, study  # noqa: E402  (imports JAX)
 
 
 def parser(doc: str, subjects: int, out: str) -> argparse.ArgumentParser:
@@ -43,7 +52,6 @@ def write_json(path, obj):
 def run(main) -> int:
   """Runs a study's main with the CLI's compilation cache and its one-line errors and exit codes
   (`runtime.guarded`)."""
-  import sys
   from hipexo_jax import runtime
   runtime.enable_compilation_cache()
   runtime.git_commit()  # the code this run starts with labels its results
