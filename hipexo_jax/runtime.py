@@ -147,6 +147,7 @@ class Deferred:
 
   def check(self):
     if self.hit:
+      self.hit = False  # delivered
       raise KeyboardInterrupt
 
   def __exit__(self, kind, value, tb):

@@ -53,3 +53,51 @@ def test_four_devices_equal_one():
   for i, row in enumerate(four["streamed"]):
     for k, v in row.items():
       np.testing.assert_array_equal(np.asarray(v), np.asarray(one["trials"][k][i]), err_msg=f"streamed.{k}[{i}]")
+
+
+def test_cli_uses_one_device_per_core_and_says_what_a_bad_count_is(tmp_path):
+  """The CLI asks XLA for one CPU device per core (`runtime.use_host_cores`) unless told
+  otherwise; a bad $HIPEXO_HOST_DEVICES is one line, exit 2, before JAX starts."""
+  from hipexo_jax import runtime
+  probe = ("import os, sys; from hipexo_jax import runtime; runtime.use_host_cores(); import jax; "
+           "print(jax.device_count(), os.environ.get('XLA_FLAGS', ''))")
+  env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", runtime.HOST_DEVICES_ENV)}
+  got = lambda **e: subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                                   env={**env, "JAX_PLATFORMS": "cpu", **e}, timeout=120).stdout.split()
+  assert int(got()[0]) == runtime.host_devices() == len(os.sched_getaffinity(0))
+  assert got(HIPEXO_HOST_DEVICES="3")[0] == "3" and got(HIPEXO_HOST_DEVICES="1") == ["1"]
+  assert got(XLA_FLAGS="--xla_force_host_platform_device_count=2", HIPEXO_HOST_DEVICES="3")[0] == "2"  # XLA_FLAGS wins
+  for bad in ("0", "two", "-1"):
+    r = subprocess.run([sys.executable, "-m", "hipexo_jax.cli", "run", "--out", str(tmp_path / "x")],
+                       capture_output=True, text=True, env={**env, "HIPEXO_HOST_DEVICES": bad}, timeout=120)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "HIPEXO_HOST_DEVICES" in lines[0] and ">= 1" in lines[0], r.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_a_first_ctrl_c_waits_for_the_segment_a_second_is_at_once():
+  """`runtime.Deferred`, as the segment loops use it: a first SIGINT is held until `check()`, a
+  second raises at once, one still held when the block ends is raised on leaving it."""
+  import signal
+  import pytest
+  from hipexo_jax import runtime
+  before = signal.getsignal(signal.SIGINT)
+  with runtime.Deferred() as intr:
+    os.kill(os.getpid(), signal.SIGINT)
+    for _ in range(10 ** 5):  # the handler runs between bytecodes: held, nothing raised
+      pass
+    assert intr.hit
+    with pytest.raises(KeyboardInterrupt):
+      intr.check()
+    intr.check()  # delivered once
+  with pytest.raises(KeyboardInterrupt):
+    with runtime.Deferred():
+      os.kill(os.getpid(), signal.SIGINT)
+      os.kill(os.getpid(), signal.SIGINT)
+      for _ in range(10 ** 6):
+        pass
+      pytest.fail("the second SIGINT did not raise")
+  with pytest.raises(KeyboardInterrupt):
+    with runtime.Deferred():
+      os.kill(os.getpid(), signal.SIGINT)
+  assert signal.getsignal(signal.SIGINT) is before  # restored
