@@ -37,7 +37,8 @@ def run_batch(b: batch_lib.SubjectBatch, u: sim.SimInputs, *, n_cycles, warmup_c
 @functools.partial(jax.jit, static_argnames=("n_cycles",))
 def start_batch(b: batch_lib.SubjectBatch, u: sim.SimInputs, *, n_cycles):
   """`sim.start_cycles` vmapped over the batch."""
-  return jax.vmap(lambda b, u: sim.start_cycles(b.model, b.sim, u, b.key(), n_cycles), in_axes=(b.in_axes(), 0))(b, u)
+  return sharding.constrain(jax.vmap(lambda b, u: sim.start_cycles(b.model, b.sim, u, b.key(), n_cycles),
+                                    in_axes=(b.in_axes(), 0))(b, u))
 
 
 @functools.partial(jax.jit, static_argnames=("n_cycles", "warmup_cycles", "true_power"))
@@ -45,8 +46,9 @@ def advance_batch(b: batch_lib.SubjectBatch, u: sim.SimInputs, carry, until_step
                   true_power=False):
   """`sim.advance_cycles` vmapped over the batch to `until_steps` (traced); with each lane's
   steps so far and whether it still records."""
-  carry = jax.vmap(lambda b, u, c: sim.advance_cycles(b.model, b.sim, u, c, n_cycles, warmup_cycles, until_steps,
-                                                     true_power), in_axes=(b.in_axes(), 0, 0))(b, u, carry)
+  carry = sharding.constrain(jax.vmap(lambda b, u, c: sim.advance_cycles(b.model, b.sim, u, c, n_cycles, warmup_cycles,
+                                                                       until_steps, true_power),
+                                      in_axes=(b.in_axes(), 0, 0))(b, u, carry))
   return carry, carry[4], jnp.any(carry[1].recorded < n_cycles, -1)
 
 

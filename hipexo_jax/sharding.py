@@ -40,6 +40,17 @@ def place(tree, batched: bool | object = True, m: Mesh | None = None):
                       tree, batched, is_leaf=lambda x: x is None)
 
 
+def constrain(tree):
+  """Inside jit: every leaf with a leading subject axis laid out split over the devices, as `place`
+  puts the inputs. A loop's state made by `start` would otherwise come out partly replicated
+  (leaves that read no input, such as zeros) and `advance`'s split: two input layouts, two
+  compiles of the loop. One device: unchanged."""
+  if jax.device_count() == 1:
+    return tree
+  split = NamedSharding(mesh(), P(AXIS))
+  return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, split) if getattr(x, "ndim", 0) >= 1 else x, tree)
+
+
 def to_host(x) -> np.ndarray:
   """A (possibly multi-host) global array as a full NumPy array on every process."""
   if jax.process_count() > 1:

@@ -25,7 +25,7 @@ def run_batch(b: batch_lib.SubjectBatch, *, cfg: ProtocolConfig, max_time_s: flo
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def start_batch(b: batch_lib.SubjectBatch, *, cfg: ProtocolConfig) -> protocol.Loop:
   """`protocol.start` vmapped over the batch."""
-  return jax.vmap(lambda b: protocol.start(cfg, b.model, b.sim, b.protocol, b.key()), in_axes=(b.in_axes(),))(b)
+  return sharding.constrain(jax.vmap(lambda b: protocol.start(cfg, b.model, b.sim, b.protocol, b.key()), in_axes=(b.in_axes(),))(b))
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -33,8 +33,8 @@ def advance_batch(b: batch_lib.SubjectBatch, loop: protocol.Loop, until_blocks, 
   """`protocol.advance` vmapped over the batch, each lane to its own `until_blocks` (a traced
   (lanes,) bound: every segment of a run is one compile); with each lane's blocks so far, its
   simulated time and whether it has not stopped."""
-  loop = jax.vmap(lambda b, l, u: protocol.advance(cfg, b.model, b.sim, b.protocol, l, u),
-                  in_axes=(b.in_axes(), 0, 0))(b, loop, until_blocks)
+  loop = sharding.constrain(jax.vmap(lambda b, l, u: protocol.advance(cfg, b.model, b.sim, b.protocol, l, u),
+                                    in_axes=(b.in_axes(), 0, 0))(b, loop, until_blocks))
   return loop, loop.blocks, loop.ss.time_s, protocol.running(loop)
 
 
@@ -105,7 +105,7 @@ def _put_lanes(b: batch_lib.SubjectBatch, loop: protocol.Loop, new_b: batch_lib.
                new_loop: protocol.Loop, lanes):
   """`b` and `loop` with lanes `lanes` replaced by the new subjects' (an index equal to the lane
   count is dropped: a padding entry). Shared model leaves (vmap axis None) stay."""
-  put = lambda x, y: x.at[lanes].set(y, mode="drop")
+  put = lambda x, y: sharding.constrain(x.at[lanes].set(y, mode="drop"))  # laid out as `b` was
   leaves, treedef = jax.tree.flatten(b.model)
   m = treedef.unflatten([x if ax is None else put(x, y)
                          for x, y, ax in zip(leaves, jax.tree.leaves(new_b.model), b.axes)])
