@@ -10,8 +10,8 @@ The public API (everything else is reachable through its module):
 - fixed-mode simulation: `simulate` (`evaluate.simulate`);
 - studies: `StudySpec`, `run_study`, `load_study`, `summarize`, `plot_study`, `compare_personalizers`
   (`compare.run`);
-- on a CPU: `use_host_cores()` before JAX starts (`runtime.use_host_cores`: one XLA device per
-  core, as the CLI does).
+- on a CPU: `use_host_cores()` before JAX starts (`runtime.use_host_cores`: $HIPEXO_HOST_DEVICES
+  XLA devices, as the CLI does).
 """
 
 __version__ = "0.1.0"

@@ -34,30 +34,28 @@ HOST_DEVICES_ENV = "HIPEXO_HOST_DEVICES"
 
 
 def host_devices() -> int:
-  """XLA host (CPU) devices to ask for: $HIPEXO_HOST_DEVICES if set, else one per CPU core this
-  process may use."""
+  """XLA host (CPU) devices to ask for: $HIPEXO_HOST_DEVICES if set, else 1."""
   v = os.environ.get(HOST_DEVICES_ENV, "").strip()
-  if v:
-    try:
-      n = int(v)
-    except ValueError:
-      n = 0
-    if n < 1:
-      raise ValueError(f"{HOST_DEVICES_ENV}={v!r} is not allowed: must be an integer >= 1 (1: one CPU device)")
-    return n
+  if not v:
+    return 1
   try:
-    return max(1, len(os.sched_getaffinity(0)))
-  except AttributeError:  # not Linux
-    return max(1, os.cpu_count() or 1)
+    n = int(v)
+  except ValueError:
+    n = 0
+  if n < 1:
+    raise ValueError(f"{HOST_DEVICES_ENV}={v!r} is not allowed: must be an integer >= 1 (1: one CPU device)")
+  return n
 
 
 def use_host_cores():
-  """Before JAX starts: one XLA CPU device per core (`host_devices`), so that on a CPU the batch's
-  subject axis is split over the cores like over GPUs (`sharding.py`; results are bit-identical:
-  tests/test_sharding.py). XLA's CPU client runs one device's vmapped loop on about one core; on
-  the 2-core CPU this halves a batch's wall time (docs/throughput.md). Does nothing when JAX is
-  already imported, when XLA_FLAGS already names a host device count, or under
-  HIPEXO_DISTRIBUTED=1. Raises ValueError on a bad $HIPEXO_HOST_DEVICES."""
+  """Before JAX starts: $HIPEXO_HOST_DEVICES XLA CPU devices (`host_devices`; e.g. one per core),
+  so that on a CPU the batch's subject axis is split over them like over GPUs (`sharding.py`;
+  results are bit-identical: tests/test_sharding.py). XLA's CPU client runs one device's vmapped
+  loop on about one core; on the 2-core CPU two devices run the LSPI main job 1.8x faster. Off by
+  default: with 2 host devices and 2 or more subjects per device, the Bayesian-optimization
+  personalizer's loop never finishes (docs/throughput.md). Does nothing when JAX is already
+  imported, when XLA_FLAGS already names a host device count, or under HIPEXO_DISTRIBUTED=1.
+  Raises ValueError on a bad $HIPEXO_HOST_DEVICES."""
   import sys
   n = host_devices()
   flags = os.environ.get("XLA_FLAGS", "")

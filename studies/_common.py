@@ -8,7 +8,7 @@ import sys
 from hipexo_jax import runtime
 
 try:
-  runtime.use_host_cores()  # before JAX starts: one CPU device per core (runtime.use_host_cores)
+  runtime.use_host_cores()  # before JAX starts: $HIPEXO_HOST_DEVICES CPU devices (runtime.use_host_cores)
 except ValueError as e:
   print(f"{pathlib.Path(sys.argv[0]).name}: error: {e}", file=sys.stderr)
   sys.exit(runtime.EXIT_BAD_INPUT)

@@ -55,17 +55,17 @@ def test_four_devices_equal_one():
       np.testing.assert_array_equal(np.asarray(v), np.asarray(one["trials"][k][i]), err_msg=f"streamed.{k}[{i}]")
 
 
-def test_cli_uses_one_device_per_core_and_says_what_a_bad_count_is(tmp_path):
-  """The CLI asks XLA for one CPU device per core (`runtime.use_host_cores`) unless told
-  otherwise; a bad $HIPEXO_HOST_DEVICES is one line, exit 2, before JAX starts."""
+def test_cli_host_devices_and_what_a_bad_count_is(tmp_path):
+  """The CLI asks XLA for $HIPEXO_HOST_DEVICES CPU devices (`runtime.use_host_cores`; default 1);
+  a bad value is one line, exit 2, before JAX starts."""
   from hipexo_jax import runtime
   probe = ("import os, sys; from hipexo_jax import runtime; runtime.use_host_cores(); import jax; "
            "print(jax.device_count(), os.environ.get('XLA_FLAGS', ''))")
   env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", runtime.HOST_DEVICES_ENV)}
   got = lambda **e: subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                                    env={**env, "JAX_PLATFORMS": "cpu", **e}, timeout=120).stdout.split()
-  assert int(got()[0]) == runtime.host_devices() == len(os.sched_getaffinity(0))
-  assert got(HIPEXO_HOST_DEVICES="3")[0] == "3" and got(HIPEXO_HOST_DEVICES="1") == ["1"]
+  assert got() == ["1"] and got(HIPEXO_HOST_DEVICES="1") == ["1"]
+  assert got(HIPEXO_HOST_DEVICES="3") == ["3", "--xla_force_host_platform_device_count=3"]
   assert got(XLA_FLAGS="--xla_force_host_platform_device_count=2", HIPEXO_HOST_DEVICES="3")[0] == "2"  # XLA_FLAGS wins
   for bad in ("0", "two", "-1"):
     r = subprocess.run([sys.executable, "-m", "hipexo_jax.cli", "run", "--out", str(tmp_path / "x")],
