@@ -128,6 +128,8 @@ def build(subjects: Sequence[subjects_lib.Subject], seed: int = 0, exo=None, ctr
   if jax.device_count() > 1:
     m, params, keys = sharding.place(m, in_axes), sharding.place(params), sharding.place(keys)
     pp = sharding.place(pp)
+  else:  # committed, as a refill's (jit outputs) are: one cache entry for both
+    m, params, keys, pp = sharding.commit((m, params, jnp.asarray(keys), pp))
   return SubjectBatch(model=m, sim=params, keys=jnp.asarray(keys), protocol=pp,
                       axes=model.flatten_axes(in_axes))
 

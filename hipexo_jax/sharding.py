@@ -40,6 +40,13 @@ def place(tree, batched: bool | object = True, m: Mesh | None = None):
                       tree, batched, is_leaf=lambda x: x is None)
 
 
+def commit(tree):
+  """Every jax.Array of `tree` committed to the device it is on, as jit's outputs are: jit keys its
+  cache on commitment too, so a batch built on one device (uncommitted) and the same batch after a
+  refill (a jit output) would otherwise compile the loop twice. `place`'s arrays are committed."""
+  return jax.tree.map(lambda x: jax.device_put(x, x.sharding) if isinstance(x, jax.Array) else x, tree)
+
+
 def constrain(tree):
   """Inside jit: every leaf with a leading subject axis laid out split over the devices, as `place`
   puts the inputs. A loop's state made by `start` would otherwise come out partly replicated

@@ -114,13 +114,6 @@ def _put_lanes(b: batch_lib.SubjectBatch, loop: protocol.Loop, new_b: batch_lib.
   return b, jax.tree.map(put, loop, new_loop)
 
 
-def _committed(b: batch_lib.SubjectBatch) -> batch_lib.SubjectBatch:
-  """`b` with every array committed to its device(s), as `_put_lanes`'s outputs are: jit keys
-  its cache on commitment too, so a batch built on one device (uncommitted) and the same batch
-  after a refill would otherwise compile `advance_batch` twice."""
-  return jax.tree.map(lambda x: jax.device_put(x, x.sharding) if isinstance(x, jax.Array) else x, b)
-
-
 @dataclasses.dataclass(frozen=True)
 class StreamStats:
   """What a streamed run did: lanes, segments, and the lane occupancy (lane-blocks spent on a
@@ -156,7 +149,7 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
                              subject_ids=[j[1] for j in js])
   bound_s = max_time_s(cfg, [j[0] for j in jobs], pp(jobs))
   t0 = time.perf_counter()
-  b = _committed(build(jobs[:lanes]))
+  b = build(jobs[:lanes])
   total = protocol.max_blocks(bound_s, b.sim.dt)
   block_s = sim.BLOCK_STEPS * b.sim.dt
   width = b.size  # lanes plus device padding
