@@ -294,6 +294,7 @@ def run_study(spec: StudySpec, out_dir, progress: bool = True, lanes: int | None
   if lanes is not None:
     Integer(1)("lanes", lanes)
   batch.check_size(lanes or spec.chunk_size, "lanes" if lanes else "chunk_size")  # before anything is built
+  trials.check_devices(spec.protocol)
   with locked(out):
     return _run_study(spec, out, progress, lanes)
 
@@ -450,6 +451,8 @@ def compute(studies: list, progress: bool = True, lanes: int | None = None) -> N
   if lanes is not None:
     Integer(1)("lanes", lanes)
   pairs = [(pathlib.Path(f), sp) for f, sp in studies]
+  for _, sp in pairs:  # every study's devices checked before the first computes
+    trials.check_devices(sp.protocol)
   folders = [f.resolve() for f, _ in pairs]
   if len(set(folders)) != len(folders):
     raise ValueError("studies: two studies share a folder; each needs its own")

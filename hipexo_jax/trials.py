@@ -236,10 +236,21 @@ def max_time_s(cfg: ProtocolConfig, subjects: Sequence[Subject], protocol_params
   return float(60.0 * math.ceil(t / 60.0))
 
 
+def check_devices(cfg: ProtocolConfig) -> None:
+  """Raises ValueError (one line, before anything compiles) for a personalizer that cannot run on
+  the devices JAX has: one marked `one_cpu_device` (Bayesian optimization) on several CPU devices."""
+  p = cfg.personalizer
+  if getattr(p, "one_cpu_device", False) and jax.default_backend() == "cpu" and jax.device_count() > 1:
+    raise ValueError(f"protocol.personalizer: {p.name} runs on one CPU device only, not {jax.device_count()} "
+                     f"(jaxlib's batched LAPACK solves deadlock XLA:CPU's thread pool); "
+                     f"set {runtime.HOST_DEVICES_ENV}=1 or use a GPU")
+
+
 def prepare(subjects, cfg: ProtocolConfig, seed: int = 0, exo=None, ctrl=None,
             protocol_params=None, built=None, subject_ids=None) -> batch_lib.SubjectBatch:
   """The `SubjectBatch` for `run_batch`: per subject `protocol_params` (default: `cfg.traced()`
   for all)."""
+  check_devices(cfg)
   pp = list(protocol_params or [cfg.traced()] * len(subjects))
   return batch_lib.build(subjects, seed, exo, ctrl, subject_ids, protocol=pp, built=built)
 

@@ -73,6 +73,15 @@ def test_cli_host_devices_and_what_a_bad_count_is(tmp_path):
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "HIPEXO_HOST_DEVICES" in lines[0] and ">= 1" in lines[0], r.stderr
     assert not (tmp_path / "x").exists()
+  # Bayesian optimization on several CPU devices would deadlock (jaxlib's batched LAPACK): refused
+  # in one line, before anything is built or written.
+  toml = tmp_path / "bo.toml"
+  toml.write_text("[protocol.personalizer]\nmethod = 'bayesopt'\n")
+  r = subprocess.run([sys.executable, "-m", "hipexo_jax.cli", "run", "--config", str(toml), "--out", str(tmp_path / "bo")],
+                     capture_output=True, text=True, env={**env, "HIPEXO_HOST_DEVICES": "2", "JAX_PLATFORMS": "cpu"}, timeout=300)
+  lines = r.stderr.strip().splitlines()
+  assert r.returncode == 2 and len(lines) == 1 and "protocol.personalizer: bayesopt" in lines[0], r.stderr
+  assert "HIPEXO_HOST_DEVICES=1" in lines[0] and not (tmp_path / "bo").exists()
 
 
 def test_a_first_ctrl_c_waits_for_the_segment_a_second_is_at_once():
