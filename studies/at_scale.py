@@ -32,6 +32,7 @@ def main(argv=None):
   ap.add_argument("--no-changes", action="store_true", help="skip the speed- and load-change runs")
   ap.add_argument("--change-after", type=float, default=240.0, help="as heldout.py's (default 240 s)")
   args = ap.parse_args(argv)
+  heldout.check_training(args)
   args.chunk_size = args.chunk_size or args.subjects
   base = _common.base_spec(args)
   out = pathlib.Path(args.out)

@@ -42,6 +42,14 @@ NAMES = ("lspi", "lspi_shrink", "lspi_forget", "lspi_prior", "lspi_all", "bayeso
          "cmaes_prior", "oracle")
 
 
+def check_training(args):
+  """The training population's arguments (`--train-seed`, `--train-subjects`), before any work."""
+  if args.train_seed == args.seed:
+    raise ValueError(f"train_seed={args.train_seed} is not allowed: must differ from --seed (the held-out population)")
+  if not isinstance(args.train_subjects, int) or args.train_subjects < 8:
+    raise ValueError(f"train_subjects={args.train_subjects!r} is not allowed: an integer >= 8")
+
+
 def train_prior(args, out: pathlib.Path):
   path = out / "prior.json"
   if path.exists():
@@ -140,10 +148,7 @@ def main(argv=None):
   ap.add_argument("--speed-factor", type=float, default=1.2)
   ap.add_argument("--load-kg", type=float, default=10.0)
   args = ap.parse_args(argv)
-  if args.train_seed == args.seed:
-    raise ValueError(f"train_seed={args.train_seed} is not allowed: must differ from --seed (the held-out population)")
-  if not isinstance(args.train_subjects, int) or args.train_subjects < 8:
-    raise ValueError(f"train_subjects={args.train_subjects!r} is not allowed: an integer >= 8")
+  check_training(args)
   for m in args.change_methods:
     if m not in NAMES:
       raise ValueError(f"change_methods={m!r} is not allowed: must be among {', '.join(NAMES)}")

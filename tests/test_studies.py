@@ -124,3 +124,7 @@ def test_heldout_bad_input_is_one_line(tmp_path, args, field):
   r = script("heldout.py", tmp_path, *args)
   assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and field in r.stderr, r.stderr
   assert not (tmp_path / "out" / "test").exists()
+  if field.startswith("train"):  # at_scale.py checks its training population the same way
+    r = script("at_scale.py", tmp_path, *args)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and field in r.stderr, r.stderr
+    assert not (tmp_path / "out" / "heldout").exists()
