@@ -130,7 +130,7 @@ def build(subjects: Sequence[subjects_lib.Subject], seed: int = 0, exo=None, ctr
     pp = sharding.place(pp)
   else:  # committed, as a refill's (jit outputs) are: one cache entry for both
     m, params, keys, pp = sharding.commit((m, params, jnp.asarray(keys), pp))
-  return SubjectBatch(model=m, sim=params, keys=jnp.asarray(keys), protocol=pp,
+  return SubjectBatch(model=m, sim=params, keys=keys, protocol=pp,
                       axes=model.flatten_axes(in_axes))
 
 

@@ -188,7 +188,7 @@ class BOConfig(StaticConfig):
   fit_learning_rate: float = field(0.05, Range(0.0, 1.0, lo_open=True))  # on log ℓ, log σ_n²
 
   name: ClassVar[str] = "bayesopt"
-  # jaxlib 0.10.2's batched LAPACK kernels (the GP's Cholesky and triangular solves) wait for their
+  # jaxlib 0.10.2's batched LAPACK kernels (seen: the GP's triangular solves) wait for their
   # fan-out inside XLA:CPU's thread pool; with several CPU devices the loop deadlocks
   # (docs/throughput.md). `trials.check_devices` refuses that case before anything compiles.
   one_cpu_device: ClassVar[bool] = True
