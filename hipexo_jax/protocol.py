@@ -119,6 +119,7 @@ class ProtocolConfig:
     return ProtocolParams(
         alpha=f(self.alpha), eta_target=f(self.eta_target),
         window_cycles=np.asarray(self.window_cycles, np.int32), stop_tol=f(self.stop_tol),
+        stop_count=np.asarray(self.stop_count, np.int32),
         max_assist_s=f(self.max_assist_s), zero_torque_s=f(self.zero_torque_s),
         bounds=f([self.peak_bounds_pct, self.offset_bounds_pct]), min_gap_pct=f(self.min_gap_pct),
         personalizer=self.personalizer.traced())
@@ -130,7 +131,7 @@ class ProtocolConfig:
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(ProtocolConfig))
-TRACED_FIELDS = ("alpha", "eta_target", "window_cycles", "stop_tol", "max_assist_s", "zero_torque_s",
+TRACED_FIELDS = ("alpha", "eta_target", "window_cycles", "stop_tol", "stop_count", "max_assist_s", "zero_torque_s",
                  "peak_bounds_pct", "offset_bounds_pct", "min_gap_pct")
 
 
@@ -141,6 +142,7 @@ class ProtocolParams:
   eta_target: jax.Array
   window_cycles: jax.Array  # int: cycles averaged per window
   stop_tol: jax.Array
+  stop_count: jax.Array  # int: consecutive windows in tolerance to stop
   max_assist_s: jax.Array
   zero_torque_s: jax.Array
   bounds: jax.Array  # (2, 2): [[peak lo, hi], [offset lo, hi]], %
@@ -211,7 +213,7 @@ def on_window(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, eta_bar,
   x = p.alpha * (eta_bar - p.eta_target)  # eq. 3
   window_in_tol = jnp.abs(eta_bar - p.eta_target) <= p.stop_tol
   in_tol = jnp.where(window_in_tol, s.in_tol + 1, 0)
-  stop = in_tol >= cfg.stop_count
+  stop = in_tol >= p.stop_count
   window = Window(do=do, eta_bar=eta_bar, x=x, cost=((eta_bar - p.eta_target) / p.stop_tol) ** 2,
                   in_tol=window_in_tol, timing=s.timing)
   pz_state, new_timing = cfg.personalizer.make().tell_ask(p.personalizer, problem(p), s.personalizer,

@@ -34,7 +34,7 @@ import zipfile
 import numpy as np
 
 import hipexo_jax
-from hipexo_jax import batch, failures, limits, population, storage, trials
+from hipexo_jax import batch, failures, limits, personalizers, population, storage, trials
 from hipexo_jax import progress as progress_lib
 from hipexo_jax.protocol import ProtocolConfig
 from hipexo_jax.runtime import git_commit
@@ -239,16 +239,15 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False) -> trials.S
   in chunk order, and each setting's chunk file is written (atomically) once its last subject
   finishes, the file its chunked run writes. Returns the run's `trials.StreamStats`."""
   base = studies[0][1]
+  cfg, wrap, outputs = _lanes_protocol([sp for _, sp in studies])
   jobs, where, chunks = [], [], {}
   for i in todo:
-    subs, ids, meta, n = _chunk_subjects(base, i)
     for s_i, (_, sp) in enumerate(studies):
-      hook = getattr(sp.protocol.personalizer, "subject_params", None)
-      own = [sp.protocol.traced()] * n if hook is None else [
-          sp.protocol.traced().replace(personalizer=q) for q in hook(subs[:n], [int(k) for k in ids[:n]], base.seed, sp.protocol)]
+      subs, ids, meta, n = _chunk_subjects(sp, i)
+      own = _own_params(sp, subs[:n], ids[:n])
       chunks[(s_i, i)] = {"subs": subs, "meta": meta, "n": n, "rows": [None] * n}
       for j in range(n):
-        jobs.append((subs[j], int(ids[j]), own[j]))
+        jobs.append((subs[j], int(ids[j]), wrap(s_i, own[j])))
         where.append((s_i, i, j))
   bar = progress_lib.stream_bar(progress, len(jobs), desc=f"{len(jobs)} subject runs through {min(lanes, len(jobs))} lanes")
 
@@ -256,17 +255,46 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False) -> trials.S
     for row, job in enumerate(idx):
       s_i, i, j = where[job]
       c = chunks[(s_i, i)]
-      c["rows"][j] = {k: v[row] for k, v in r.items()}
+      c["rows"][j] = outputs(s_i, {k: v[row] for k, v in r.items()})
       if all(x is not None for x in c["rows"]):
         folder, sp = studies[s_i]
         data = {k: np.stack([x[k] for x in c["rows"]]) for k in c["rows"][0]}
         _write_chunk(folder / "chunks" / f"chunk_{i:05d}.npz", _payload(data, c["subs"], c["meta"], c["n"]), sp, i)
         del chunks[(s_i, i)]
   try:
-    return trials.stream(jobs, base.protocol, lanes, seed=base.seed, on_done=on_done, progress=bar)
+    return trials.stream(jobs, cfg, lanes, seed=base.seed, on_done=on_done, progress=bar)
   finally:
     if bar is not None:
       bar.close()
+
+
+def _own_params(spec: StudySpec, subs, ids) -> list:
+  """Each subject's traced ProtocolParams of `spec`: its protocol's, with the personalizer's
+  per-subject parameters where it has them (`subject_params`, e.g. the oracle's landscape)."""
+  hook = getattr(spec.protocol.personalizer, "subject_params", None)
+  base = spec.protocol.traced()
+  if hook is None:
+    return [base] * len(subs)
+  return [base.replace(personalizer=q) for q in hook(list(subs), [int(i) for i in ids], spec.seed, spec.protocol)]
+
+
+def _lanes_protocol(specs):
+  """(the loop's ProtocolConfig, wrap(j, params), outputs(j, results)) for specs that run as lanes
+  of one loop. Where their personalizers differ (`compute(methods=True)`), the loop runs them
+  all (`personalizers.Lanes`): `wrap` makes spec j's lane parameters, `outputs` gives back spec
+  j's results under its own method's names."""
+  members = []
+  for sp in specs:
+    m = sp.protocol.static().personalizer
+    if m not in members:
+      members.append(m)
+  if len(members) == 1:
+    return specs[0].protocol, lambda j, q: q, lambda j, r: r
+  lanes = personalizers.Lanes(tuple(members))
+  which = [members.index(sp.protocol.static().personalizer) for sp in specs]
+  cfg = dataclasses.replace(specs[0].protocol, personalizer=lanes)
+  return (cfg, lambda j, q: q.replace(personalizer=lanes.params(which[j], q.personalizer)),
+          lambda j, r: lanes.member_outputs(r, which[j]))
 
 
 def _payload(r: dict, subs, meta, n: int) -> dict:
@@ -384,13 +412,20 @@ def load(path):
   return xr.load_dataset(p)
 
 
-def lane_groups(settings) -> list:
+def lane_groups(settings, methods: bool = False) -> list:
   """The groups (of two or more) of named settings that differ only in traced protocol fields
   (same population, same compiled loop; a personalizer's per-subject parameters, e.g. a prior's
-  initial timings, are traced too): each group runs as lanes of one loop."""
+  initial timings, are traced too): each group runs as lanes of one loop. `methods`: the
+  personalizer and the event (traced per subject) may differ too (`personalizers.Lanes`)."""
   groups = {}
   for name, sp in settings:
-    groups.setdefault(dataclasses.replace(sp, protocol=sp.protocol.static()), []).append((name, sp))
+    st = sp.protocol.static()
+    if methods:
+      key = (sp.preset, sp.subjects, sp.seed, sp.chunk_size, sp.adaptation,
+             tuple((f.name, getattr(st, f.name)) for f in dataclasses.fields(st) if f.name != "personalizer"))
+    else:
+      key = dataclasses.replace(sp, protocol=st)
+    groups.setdefault(key, []).append((name, sp))
   return [g for g in groups.values() if len(g) > 1]
 
 
@@ -421,21 +456,17 @@ def _run_lanes_locked(group, progress: bool, lanes: int | None = None):
     return
   bar = progress_lib.study_bar(progress and bool(todo), n_chunks, n_chunks - len(todo),
                                desc=f"{len(specs)} settings as lanes")
+  cfg, wrap, outputs = _lanes_protocol(specs)
   for i in todo:
-    subs, ids, meta, n = _chunk_subjects(base, i)
-    k = len(subs)
-    pp = []
-    for sp in specs:
-      hook = getattr(sp.protocol.personalizer, "subject_params", None)
-      own = [sp.protocol.traced()] * k if hook is None else [
-          sp.protocol.traced().replace(personalizer=q) for q in hook(subs, [int(i) for i in ids], base.seed, sp.protocol)]
-      pp += own
+    per = [_chunk_subjects(sp, i) for sp in specs]  # the same subjects, but for a per-spec event
+    k = len(per[0][0])
+    pp = [wrap(j, q) for j, (sp, (subs, ids, _, _)) in enumerate(zip(specs, per)) for q in _own_params(sp, subs, ids)]
     if bar is not None:
-      bar.chunk_started(len(subs) * len(specs))
-    r = trials.run(subs * len(specs), base.protocol, seed=base.seed, subject_ids=np.tile(ids, len(specs)),
-                   protocol_params=pp, progress=bar)
-    for j, (folder, spec) in enumerate(group):
-      data = _payload({key: v[j * k:(j + 1) * k] for key, v in r.items()}, subs, meta, n)
+      bar.chunk_started(k * len(specs))
+    r = trials.run([x for subs, *_ in per for x in subs], cfg, seed=base.seed,
+                   subject_ids=np.concatenate([ids for _, ids, _, _ in per]), protocol_params=pp, progress=bar)
+    for j, ((folder, spec), (subs, _, meta, n)) in enumerate(zip(group, per)):
+      data = _payload(outputs(j, {key: v[j * k:(j + 1) * k] for key, v in r.items()}), subs, meta, n)
       _write_chunk(path(folder, i), data, spec, i)
     if bar is not None:
       bar.chunk_done()
@@ -443,10 +474,12 @@ def _run_lanes_locked(group, progress: bool, lanes: int | None = None):
     bar.close()
 
 
-def compute(studies: list, progress: bool = True, lanes: int | None = None) -> None:
+def compute(studies: list, progress: bool = True, lanes: int | None = None, methods: bool = False) -> None:
   """Computes (or resumes) the chunks of many studies, given as (folder, StudySpec) pairs, in as few
   compiled loops as they allow: the studies that differ only in traced fields (`lane_groups`) run
   as lanes of one loop, in the order their groups first appear; the others one after another.
+  `methods`: studies that differ in their personalizer or event too share a loop
+  (`personalizers.Lanes`: every lane pays every method's per-window work; for a GPU).
   Each folder then holds what its own `run_study` would write there (which only assembles it)."""
   if lanes is not None:
     Integer(1)("lanes", lanes)
@@ -456,7 +489,7 @@ def compute(studies: list, progress: bool = True, lanes: int | None = None) -> N
   folders = [f.resolve() for f, _ in pairs]
   if len(set(folders)) != len(folders):
     raise ValueError("studies: two studies share a folder; each needs its own")
-  groups = lane_groups([(j, sp) for j, (_, sp) in enumerate(pairs)])
+  groups = lane_groups([(j, sp) for j, (_, sp) in enumerate(pairs)], methods)
   group_of = {j: g for g in groups for j, _ in g}
   done = set()
   for j, (folder, spec) in enumerate(pairs):

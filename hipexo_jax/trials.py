@@ -238,8 +238,13 @@ def max_time_s(cfg: ProtocolConfig, subjects: Sequence[Subject], protocol_params
 
 def check_devices(cfg: ProtocolConfig) -> None:
   """Raises ValueError (one line, before anything compiles) for a personalizer that cannot run on
-  the devices JAX has: one marked `one_cpu_device` (Bayesian optimization) on several CPU devices."""
+  the devices JAX has: one marked `one_cpu_device` (Bayesian optimization) on several CPU devices,
+  and methods as lanes of one loop marked `gpu_only` (`personalizers.Lanes`) on a CPU."""
   p = cfg.personalizer
+  if getattr(p, "gpu_only", False) and jax.default_backend() == "cpu":
+    raise ValueError(f"protocol.personalizer: {', '.join(m.name for m in p.members)} as lanes of one loop "
+                     "run on a GPU only (two methods' batched LAPACK solves at once hang XLA:CPU); "
+                     "on a CPU run them one after another (study.compute without methods=True)")
   if getattr(p, "one_cpu_device", False) and jax.default_backend() == "cpu" and jax.device_count() > 1:
     raise ValueError(f"protocol.personalizer: {p.name} runs on one CPU device only, not {jax.device_count()} "
                      f"(jaxlib's batched LAPACK solves deadlock XLA:CPU's thread pool); "

@@ -1,8 +1,11 @@
 """The held-out study (`heldout.py`) and the tuning study (`sensitivity.py`) at population scale, in
 the fewest compiled loops: a GPU lease pays ~1 min of compile and ~150 s of per-step latency per
 loop whatever its lane count, so every LSPI setting of both studies (25 × the subjects) runs as
-lanes of one loop, and the oracle, BO, BO with the hyperparameter fit and CMA-ES (with and without
-the prior) as one loop each. Then the speed- and load-change runs (`heldout.py --changes`), last.
+lanes of one loop; then the oracle, BO, BO with the hyperparameter fit, CMA-ES (with and without
+the prior) and the eight speed- and load-change runs (`heldout.py --changes`) as lanes of one more
+(`study.compute(methods=True)`: each lane runs every method and walks its own, bit-identical to
+each method's own run). On a CPU, where a loop's time is its arithmetic and two BO members in
+one loop hang XLA:CPU (`personalizers.Lanes.gpu_only`), those run one loop each instead.
 
 It only computes chunks, most valuable first, into OUT/heldout/ and OUT/sensitivity/ exactly as the
 two scripts would (the same specs, so the same fingerprints); a run cut off resumes. Afterwards the
@@ -18,6 +21,8 @@ import dataclasses
 import pathlib
 import shutil
 import sys
+
+import jax
 
 import _common
 import heldout
@@ -45,23 +50,20 @@ def main(argv=None):
   # are equal (with the package's default protocol they are): computed once, the files copied.
   same = {a: b for a, b in (("default", "lspi"), ("oracle", "oracle")) if sens[a] == named[b]}
   lspi = [n for n in named if n.startswith("lspi")]
-  order = ([(h / "test" / n, named[n]) for n in lspi] +
-           [(s / n, sp) for n, sp in sens.items() if n not in same] +
-           [(h / "test" / n, named[n]) for n in ("oracle", "bayesopt", "cmaes", "cmaes_prior", "bayesopt_fit")])
-  study.compute(order, progress=not args.quiet)
+  study.compute([(h / "test" / n, named[n]) for n in lspi] +
+                [(s / n, sp) for n, sp in sens.items() if n not in same], progress=not args.quiet)
+  runs = [(h / "test" / n, named[n]) for n in ("oracle", "bayesopt", "cmaes", "cmaes_prior", "bayesopt_fit")]
+  if not args.no_changes:
+    t = base.protocol.zero_torque_s + args.change_after
+    for kind, ev in (("speed", {"event_speed_factor": 1.2}), ("load", {"event_load_kg": 10.0})):
+      for m in ("lspi", "lspi_all", "bayesopt", "cmaes"):
+        spec = dataclasses.replace(named[m], event_time_s=t, **ev)
+        runs.append((h / "changes" / kind / m, dataclasses.replace(spec, protocol=spec.protocol.replace(stop_count=10 ** 6))))
+  study.compute(runs, progress=not args.quiet, methods=jax.default_backend() != "cpu")
   for a, b in same.items():  # the chunks (and manifest) are the same files
     dst = s / a
     if not (dst / "study.nc").exists():
       shutil.copytree(h / "test" / b, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.lock", "study.nc"))
-  if not args.no_changes:
-    p = base.protocol
-    t = p.zero_torque_s + args.change_after
-    for kind, ev in (("speed", {"event_speed_factor": 1.2}), ("load", {"event_load_kg": 10.0})):
-      runs = []
-      for m in ("lspi", "lspi_all", "bayesopt", "cmaes"):
-        spec = dataclasses.replace(named[m], event_time_s=t, **ev)
-        runs.append((h / "changes" / kind / m, dataclasses.replace(spec, protocol=spec.protocol.replace(stop_count=10 ** 6))))
-      study.compute(runs, progress=not args.quiet)
   return 0
 
 

@@ -210,6 +210,50 @@ def test_settings_as_lanes_equal_separate_studies(tmp_path):
   assert lanes["varied"]["action_updates"].values.sum() < lanes["default"]["action_updates"].values.sum()
 
 
+def test_methods_as_lanes_equal_separate_studies(tmp_path):
+  """Studies that differ in their personalizer and event (`compute(methods=True)`): the paper's
+  LSPI, Bayesian optimization with a speed change, and the oracle (per-subject landscape params)
+  run as lanes of one loop (3 × 2 subjects), and streamed together through 3 lanes; every study's
+  dataset equals its own run's, variable by variable and bit for bit (NaNs equal)."""
+  import dataclasses
+  import xarray as xr
+  base = study.StudySpec(preset="adults", subjects=2, seed=4, chunk_size=2, protocol=SHORT)
+  settings = [("lspi", base),
+              ("bo_speed", dataclasses.replace(base, event_time_s=6.0, event_speed_factor=1.2,
+                                               protocol=SHORT.replace(personalizer="bayesopt"))),
+              ("oracle", dataclasses.replace(base, protocol=SHORT.replace(personalizer="oracle")))]
+  assert study.lane_groups(settings) == [] and [len(g) for g in study.lane_groups(settings, methods=True)] == [3]
+  study.compute([(tmp_path / "lanes" / n, s) for n, s in settings], progress=False, methods=True)
+  study.compute([(tmp_path / "streamed" / n, s) for n, s in settings], progress=False, lanes=3, methods=True)
+  for name, spec in settings:
+    alone = xr.load_dataset(study.run_study(spec, tmp_path / "alone" / name, progress=False))
+    for way in ("lanes", "streamed"):
+      got = xr.load_dataset(study.run_study(spec, tmp_path / way / name, progress=False))  # only assembles
+      assert set(got.data_vars) == set(alone.data_vars), (way, name, set(got.data_vars) ^ set(alone.data_vars))
+      for v in alone.data_vars:
+        assert got[v].equals(alone[v]), (way, name, v)
+  assert "oracle_t_peak" in alone.data_vars  # the oracle's own diagnostics came back under its names
+
+
+def test_lanes_personalizer_names_and_rules():
+  from hipexo_jax import personalizers
+  lanes = personalizers.Lanes((personalizers.config("lspi"), personalizers.config("bayesopt")))
+  assert lanes.one_cpu_device  # a member's rule is the loop's
+  r = {"converged": 1, "0:n_policy_updates": 2, "1:n_policy_updates": 3, "1:gp_noise": 4}
+  assert lanes.member_outputs(r, 1) == {"converged": 1, "n_policy_updates": 3, "gp_noise": 4}
+  assert lanes.member_outputs(r, 0) == {"converged": 1, "n_policy_updates": 2}
+  p = lanes.params(1, lanes.members[1].traced())
+  assert int(p.which) == 1
+  with pytest.raises(ValueError, match="members"):
+    personalizers.Lanes(())
+  # two members with batched LAPACK solves in one loop: refused on a CPU, before anything compiles
+  from hipexo_jax import trials
+  two_bo = personalizers.Lanes((personalizers.config("bayesopt"), personalizers.config("bayesopt", fit_hypers=True)))
+  assert two_bo.gpu_only and not lanes.gpu_only
+  with pytest.raises(ValueError, match="GPU only"):
+    trials.check_devices(SHORT.replace(personalizer=two_bo))
+
+
 @pytest.mark.parametrize("k,n", [(0, 8), (5, 10), (243, 256), (256, 256)])
 def test_wilson_interval_matches_scipy(k, n):
   from scipy import stats
