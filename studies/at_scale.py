@@ -36,6 +36,8 @@ def main(argv=None):
   ap.add_argument("--train-subjects", type=int, default=256)
   ap.add_argument("--no-changes", action="store_true", help="skip the speed- and load-change runs")
   ap.add_argument("--change-after", type=float, default=240.0, help="as heldout.py's (default 240 s)")
+  ap.add_argument("--part", choices=("all", "lspi", "methods"), default="all",
+                  help="only the LSPI settings' loop, or only the other methods' (a lease too short for both)")
   args = ap.parse_args(argv)
   heldout.check_training(args)
   args.chunk_size = args.chunk_size or args.subjects
@@ -50,8 +52,9 @@ def main(argv=None):
   # are equal (with the package's default protocol they are): computed once, the files copied.
   same = {a: b for a, b in (("default", "lspi"), ("oracle", "oracle")) if sens[a] == named[b]}
   lspi = [n for n in named if n.startswith("lspi")]
-  study.compute([(h / "test" / n, named[n]) for n in lspi] +
-                [(s / n, sp) for n, sp in sens.items() if n not in same], progress=not args.quiet)
+  if args.part in ("all", "lspi"):
+    study.compute([(h / "test" / n, named[n]) for n in lspi] +
+                  [(s / n, sp) for n, sp in sens.items() if n not in same], progress=not args.quiet)
   runs = [(h / "test" / n, named[n]) for n in ("oracle", "bayesopt", "cmaes", "cmaes_prior", "bayesopt_fit")]
   if not args.no_changes:
     t = base.protocol.zero_torque_s + args.change_after
@@ -59,10 +62,11 @@ def main(argv=None):
       for m in ("lspi", "lspi_all", "bayesopt", "cmaes"):
         spec = dataclasses.replace(named[m], event_time_s=t, **ev)
         runs.append((h / "changes" / kind / m, dataclasses.replace(spec, protocol=spec.protocol.replace(stop_count=10 ** 6))))
-  study.compute(runs, progress=not args.quiet, methods=jax.default_backend() != "cpu")
+  if args.part in ("all", "methods"):
+    study.compute(runs, progress=not args.quiet, methods=jax.default_backend() != "cpu")
   for a, b in same.items():  # the chunks (and manifest) are the same files
     dst = s / a
-    if not (dst / "study.nc").exists():
+    if (h / "test" / b).is_dir() and not (dst / "study.nc").exists():
       shutil.copytree(h / "test" / b, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.lock", "study.nc"))
   return 0
 

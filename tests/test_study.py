@@ -210,29 +210,44 @@ def test_settings_as_lanes_equal_separate_studies(tmp_path):
   assert lanes["varied"]["action_updates"].values.sum() < lanes["default"]["action_updates"].values.sum()
 
 
-def test_methods_as_lanes_equal_separate_studies(tmp_path):
-  """Studies that differ in their personalizer and event (`compute(methods=True)`): the paper's
-  LSPI, Bayesian optimization with a speed change, and the oracle (per-subject landscape params)
-  run as lanes of one loop (3 × 2 subjects), and streamed together through 3 lanes; every study's
-  dataset equals its own run's, variable by variable and bit for bit (NaNs equal)."""
+def _methods_settings(oracle: bool):
   import dataclasses
-  import xarray as xr
   base = study.StudySpec(preset="adults", subjects=2, seed=4, chunk_size=2, protocol=SHORT)
-  settings = [("lspi", base),
-              ("bo_speed", dataclasses.replace(base, event_time_s=6.0, event_speed_factor=1.2,
-                                               protocol=SHORT.replace(personalizer="bayesopt"))),
-              ("oracle", dataclasses.replace(base, protocol=SHORT.replace(personalizer="oracle")))]
-  assert study.lane_groups(settings) == [] and [len(g) for g in study.lane_groups(settings, methods=True)] == [3]
-  study.compute([(tmp_path / "lanes" / n, s) for n, s in settings], progress=False, methods=True)
-  study.compute([(tmp_path / "streamed" / n, s) for n, s in settings], progress=False, lanes=3, methods=True)
+  return [("lspi", base),
+          ("bo_speed", dataclasses.replace(base, event_time_s=6.0, event_speed_factor=1.2,
+                                           protocol=SHORT.replace(personalizer="bayesopt")))] + (
+      [("oracle", dataclasses.replace(base, protocol=SHORT.replace(personalizer="oracle")))] if oracle else [])
+
+
+def _assert_methods_equal_alone(tmp_path, settings, way, lanes=None):
+  import xarray as xr
+  study.compute([(tmp_path / way / n, s) for n, s in settings], progress=False, lanes=lanes, methods=True)
   for name, spec in settings:
     alone = xr.load_dataset(study.run_study(spec, tmp_path / "alone" / name, progress=False))
-    for way in ("lanes", "streamed"):
-      got = xr.load_dataset(study.run_study(spec, tmp_path / way / name, progress=False))  # only assembles
-      assert set(got.data_vars) == set(alone.data_vars), (way, name, set(got.data_vars) ^ set(alone.data_vars))
-      for v in alone.data_vars:
-        assert got[v].equals(alone[v]), (way, name, v)
-  assert "oracle_t_peak" in alone.data_vars  # the oracle's own diagnostics came back under its names
+    got = xr.load_dataset(study.run_study(spec, tmp_path / way / name, progress=False))  # only assembles
+    assert set(got.data_vars) == set(alone.data_vars), (way, name, set(got.data_vars) ^ set(alone.data_vars))
+    for v in alone.data_vars:
+      assert got[v].equals(alone[v]), (way, name, v)
+    own = {"bayesopt": "observations", "oracle": "oracle_t_peak"}.get(spec.protocol.personalizer.name)
+    assert own is None or own in got.data_vars, (name, own)  # its own diagnostics, under its own names
+
+
+def test_methods_as_lanes_equal_separate_studies(tmp_path):
+  """Studies that differ in their personalizer and event (`compute(methods=True)`): the paper's
+  LSPI and Bayesian optimization with a speed change run as lanes of one loop (2 × 2 subjects);
+  every study's dataset equals its own run's, variable by variable and bit for bit (NaNs equal)."""
+  settings = _methods_settings(oracle=False)
+  assert study.lane_groups(settings) == [] and [len(g) for g in study.lane_groups(settings, methods=True)] == [2]
+  _assert_methods_equal_alone(tmp_path, settings, "lanes")
+
+
+@pytest.mark.slow
+def test_methods_with_the_oracle_chunked_and_streamed_equal_separate_studies(tmp_path):
+  """With the oracle too (per-subject parameters from its landscape run): as lanes of one loop
+  (3 × 2 subjects) and streamed together through 3 lanes (jobs: studies × subjects)."""
+  settings = _methods_settings(oracle=True)
+  _assert_methods_equal_alone(tmp_path, settings, "lanes")
+  _assert_methods_equal_alone(tmp_path, settings, "streamed", lanes=3)
 
 
 def test_lanes_personalizer_names_and_rules():
