@@ -116,6 +116,38 @@ def test_heldout_study(tmp_path):
   assert not np.array_equal(pri["initial_t_peak"].values, plain["initial_t_peak"].values)
 
 
+@pytest.mark.slow
+def test_at_scale_methods_group_equals_each_study_alone(tmp_path):
+  """The held-out study's non-LSPI methods and change runs as at_scale.py groups them on a GPU
+  (`compute(methods=True)`; on 2 held-out subjects, the short protocol, about 5 min on 2 cores):
+  the oracle, BO, CMA-ES with and without the prior, LSPI with the prior, and three speed-change
+  runs with the stopping rule off (a traced `stop_count`) in one loop; every study equals its own
+  run. BO with the fit is left out: two BO members in one loop are refused on a CPU."""
+  import dataclasses
+  import xarray as xr
+  sys.path.insert(0, str(ROOT / "studies"))
+  import _common
+  import heldout
+  from hipexo_jax import prior as prior_lib
+  cfg = tmp_path / "short.toml"
+  cfg.write_text(SHORT_TOML)
+  args = _common.parser("x", subjects=2, out=str(tmp_path)).parse_args(["--subjects", "2", "--chunk-size", "2", "--config", str(cfg)])
+  base = _common.base_spec(args)
+  named = dict(heldout.settings(base, dict(heldout.DEFAULT_LEVELS), prior_lib.load(str(ROOT / "results" / "landscapes256_seed1" / "prior.json"))))
+  runs = [(n, named[n]) for n in ("oracle", "bayesopt", "cmaes", "cmaes_prior", "lspi_prior")]
+  for m in ("lspi", "lspi_all", "cmaes"):
+    sp = dataclasses.replace(named[m], event_time_s=base.protocol.zero_torque_s + 4.0, event_speed_factor=1.2)
+    runs.append((f"speed_{m}", dataclasses.replace(sp, protocol=sp.protocol.replace(stop_count=10 ** 6))))
+  assert [len(g) for g in study.lane_groups(runs, methods=True)] == [len(runs)]
+  study.compute([(tmp_path / "lanes" / n, sp) for n, sp in runs], progress=False, methods=True)
+  for n, sp in runs:
+    got = xr.load_dataset(study.run_study(sp, tmp_path / "lanes" / n, progress=False))
+    alone = xr.load_dataset(study.run_study(sp, tmp_path / "alone" / n, progress=False))
+    assert set(got.data_vars) == set(alone.data_vars), n
+    for v in alone.data_vars:
+      assert got[v].equals(alone[v]), (n, v)
+
+
 @pytest.mark.parametrize("args,field", [(["--train-seed", "0"], "train_seed"), (["--train-subjects", "3"], "train_subjects"),
                                         (["--change-methods", "nope"], "change_methods"),
                                         (["--changes", "--speed-factor", "9"], "speed_factor"),
