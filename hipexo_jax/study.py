@@ -242,8 +242,7 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False) -> trials.S
   cfg, wrap, outputs = _lanes_protocol([sp for _, sp in studies])
   jobs, where, chunks = [], [], {}
   for i in todo:
-    for s_i, (_, sp) in enumerate(studies):
-      subs, ids, meta, n = _chunk_subjects(sp, i)
+    for s_i, ((_, sp), (subs, ids, meta, n)) in enumerate(zip(studies, _lane_subjects([sp for _, sp in studies], i))):
       own = _own_params(sp, subs[:n], ids[:n])
       chunks[(s_i, i)] = {"subs": subs, "meta": meta, "n": n, "rows": [None] * n}
       for j in range(n):
@@ -266,6 +265,17 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False) -> trials.S
   finally:
     if bar is not None:
       bar.close()
+
+
+def _lane_subjects(specs, index: int) -> list:
+  """`_chunk_subjects(spec, index)` for each spec of a lane group, sampled once per distinct event
+  (the only population field in which a group's specs may differ; 256 subjects take ~2 s)."""
+  memo = {}
+  for sp in specs:
+    key = tuple(sp.event.items())
+    if key not in memo:
+      memo[key] = _chunk_subjects(sp, index)
+  return [memo[tuple(sp.event.items())] for sp in specs]
 
 
 def _own_params(spec: StudySpec, subs, ids) -> list:
@@ -421,7 +431,8 @@ def lane_groups(settings, methods: bool = False) -> list:
   for name, sp in settings:
     st = sp.protocol.static()
     if methods:
-      key = (sp.preset, sp.subjects, sp.seed, sp.chunk_size, sp.adaptation,
+      key = (tuple((f.name, getattr(sp, f.name)) for f in dataclasses.fields(sp)
+                   if f.name != "protocol" and f.name not in population.EVENT_FIELDS),
              tuple((f.name, getattr(st, f.name)) for f in dataclasses.fields(st) if f.name != "personalizer"))
     else:
       key = dataclasses.replace(sp, protocol=st)
@@ -458,7 +469,7 @@ def _run_lanes_locked(group, progress: bool, lanes: int | None = None):
                                desc=f"{len(specs)} settings as lanes")
   cfg, wrap, outputs = _lanes_protocol(specs)
   for i in todo:
-    per = [_chunk_subjects(sp, i) for sp in specs]  # the same subjects, but for a per-spec event
+    per = _lane_subjects(specs, i)  # the same subjects, but for a per-spec event
     k = len(per[0][0])
     pp = [wrap(j, q) for j, (sp, (subs, ids, _, _)) in enumerate(zip(specs, per)) for q in _own_params(sp, subs, ids)]
     if bar is not None:
