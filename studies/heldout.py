@@ -15,7 +15,9 @@
 
 OUT/heldout.json: per setting the success rate with its 95 % Wilson interval, the median and 90th
 percentile assisted time to converge (of those converged), the median effort reduction, the share
-of the oracle's success, per adaptation model too; the tuning population and the chosen levels.
+of the oracle's success, per adaptation model too; each method against the paper's LSPI and the
+oracle on the same subjects (subjects gained and lost, McNemar's exact p, Holm-adjusted); the
+tuning population and the chosen levels.
 OUT/compare.png: the time-to-converge distributions.
 
   python studies/heldout.py --train-subjects 256 --subjects 256 --chunk-size 256 --tune --changes   # one GPU
@@ -116,6 +118,18 @@ def row(ds, ceiling=None) -> dict:
   return out
 
 
+def paired_rows(studies: dict, ceiling) -> dict:
+  """`row` per method, with each method against the paper's LSPI and against the oracle on the
+  same subjects (`report.paired_studies`; success and time p-values Holm-adjusted over the methods)."""
+  rows = {name: row(ds, ceiling) for name, ds in studies.items()}
+  for ref in ("lspi", "oracle"):
+    others = [n for n in studies if n != ref]
+    for n in others:
+      rows[n][f"vs_{ref}"] = report.paired_studies(studies[ref], studies[n])
+    report.adjust_family([rows[n][f"vs_{ref}"] for n in others])
+  return rows
+
+
 def changes(base: study.StudySpec, methods: list, named: dict, args, out: pathlib.Path) -> dict:
   """Re-hold after a speed and a load change (the stopping rule off so that every method goes on)."""
   count, p = base.protocol.stop_count, base.protocol
@@ -173,7 +187,7 @@ def main(argv=None):
   res = {"held_out": {"preset": base.preset, "seed": base.seed, "subjects": base.subjects},
          "tuned_on": {"preset": base.preset, "seed": args.train_seed, "subjects": args.train_subjects,
                       "prior": p.as_dict(), "levels": levels},
-         "methods": {name: row(ds, ceiling) for name, ds in studies.items()},
+         "methods": paired_rows(studies, ceiling),
          "git_commit": studies["lspi"].attrs["git_commit"]}
   if args.changes:
     res["changes"] = changes(base, args.change_methods, named, args, out / "changes")
@@ -182,8 +196,11 @@ def main(argv=None):
   for name, r in res["methods"].items():
     lo, hi = r["success_ci95"]
     t = r["median_time_to_converge_s"]
+    v = r.get("vs_lspi")
+    vs = "" if v is None else (f"  vs lspi +{v['gained']}/-{v['lost']} (Holm p {v['p_holm']:.2g}), paired time "
+                               f"{v['median_time_difference_s'] or 0:+.0f} s (Holm p {v['p_holm_time']:.2g})")
     print(f"  {name:14s} success {r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]  median "
-          f"{'-' if t is None else f'{t:.0f} s'}  share of ceiling {r['share_of_ceiling'] or 0:.2f}")
+          f"{'-' if t is None else f'{t:.0f} s'}  share of ceiling {r['share_of_ceiling'] or 0:.2f}{vs}")
   return 0
 
 

@@ -6,7 +6,9 @@ policy-update period, LSTD-Q on all samples or the last window's, and out-of-bou
 Settings that differ only in traced fields run as lanes of one compiled loop (`study.lane_groups`).
 Each setting is a resumable study in OUT/<setting>/; OUT/sweep.nc holds the per-setting summaries;
 OUT/sensitivity.json the success rate with its 95 % Wilson interval and median time per setting,
-the oracle's ceiling and the largest effects; OUT/sensitivity.png one panel per parameter.
+each against the default on the same subjects (subjects gained and lost, McNemar's exact p and
+Holm's adjustment over the settings), the oracle's ceiling and the largest effects;
+OUT/sensitivity.png one panel per parameter.
 
   python studies/sensitivity.py --subjects 256 --chunk-size 256 --out out/studies/sensitivity   # one GPU
   python studies/sensitivity.py --subjects 8 --out out/studies/sensitivity                      # the CPU
@@ -67,18 +69,29 @@ def settings(base: study.StudySpec, only=None, oracle: bool = True):
 
 
 def summarize(sweep, studies) -> dict:
+  """Per setting: success with its Wilson interval and the median time; against the default on the
+  same subjects (`report.paired_studies`: subjects gained and lost, McNemar's exact p, the paired
+  difference's interval, the paired median time difference and Wilcoxon's p; both p-values
+  Holm-adjusted over the settings)."""
   rows = {}
+  base = studies["default"]
   for name, ds in studies.items():
     conv = ds["converged"].values.astype(bool)
     t = ds["assisted_time_s"].values[conv]
     rows[name] = {"subjects": int(len(conv)), "success_rate": float(conv.mean()),
                   "success_ci95": report.wilson(int(conv.sum()), len(conv)),
                   "median_time_s": float(np.median(t)) if len(t) else None}
-  base = rows["default"]["success_rate"]
-  effects = sorted(((name, r["success_rate"] - base) for name, r in rows.items() if name not in ("default", "oracle")),
-                   key=lambda t: -abs(t[1]))
+    if name != "default":
+      rows[name]["vs_default"] = report.paired_studies(base, ds)
+  others = [n for n in rows if n not in ("default", "oracle")]
+  report.adjust_family([rows[n]["vs_default"] for n in others])
+  effects = sorted(((n, rows[n]["vs_default"]) for n in others), key=lambda t: (-abs(t[1]["difference"]), t[1]["p_mcnemar"]))
   return {"settings": rows, "ceiling_oracle": rows.get("oracle"),
-          "effects_on_success_largest_first": [{"setting": n, "minus_default": d} for n, d in effects]}
+          "effects_on_success_largest_first": [{"setting": n, "minus_default": v["difference"], "gained": v["gained"],
+                                                "lost": v["lost"], "p_mcnemar": v["p_mcnemar"], "p_holm": v["p_holm"],
+                                                "median_time_difference_s": v["median_time_difference_s"],
+                                                "p_holm_time": v["p_holm_time"]}
+                                               for n, v in effects]}
 
 
 def plot(summary, path):
@@ -128,7 +141,11 @@ def main(argv=None):
   for name, r in summary["settings"].items():
     lo, hi = r["success_ci95"]
     t = "-" if r["median_time_s"] is None else f"{r['median_time_s']:.0f} s"
-    print(f"  {name:22s} success {r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]  median time {t}")
+    v = r.get("vs_default")
+    vs = "" if v is None else f"  vs default +{v['gained']}/-{v['lost']} (McNemar p {v['p_mcnemar']:.2g}" + (
+        f", Holm {v['p_holm']:.2g}; paired time {v['median_time_difference_s'] or 0:+.0f} s, Holm p {v['p_holm_time']:.2g})"
+        if "p_holm" in v else ")")
+    print(f"  {name:22s} success {r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]  median time {t}{vs}")
   return 0
 
 

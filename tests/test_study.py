@@ -277,6 +277,53 @@ def test_wilson_interval_matches_scipy(k, n):
   np.testing.assert_allclose(report.wilson(k, n), (ref.low, ref.high), atol=1e-3)  # z = 1.96 vs 1.95996
 
 
+def test_paired_comparison_against_closed_forms():
+  """`report.paired` on scripted outcomes: McNemar's exact p is 2 · 0.5^k when every discordant
+  pair goes one way; the conditional interval's end is the Clopper–Pearson bound (α/2)^(1/k) mapped
+  to (g + l)/n · (2θ − 1); balanced discordance gives p = 1 and an interval symmetric about 0;
+  Wilcoxon's exact p for 5 positive differences is 2 / 2^5."""
+  from hipexo_jax import report
+  base = np.array([1, 1, 0, 0, 0, 0], bool)
+  new = np.array([1, 1, 1, 1, 1, 0], bool)
+  r = report.paired(base, new, [10.0, 20, np.nan, np.nan, np.nan, np.nan], [12.0, 18, 5, 5, 5, np.nan])
+  assert (r["gained"], r["lost"], r["subjects"]) == (3, 0, 6)
+  assert r["difference"] == pytest.approx(0.5)
+  assert r["p_mcnemar"] == pytest.approx(2 * 0.5 ** 3)
+  np.testing.assert_allclose(r["difference_ci95"], (3 / 6 * (2 * 0.025 ** (1 / 3) - 1), 0.5), rtol=1e-6)
+  assert r["time_both_converged"] == 2 and r["median_time_difference_s"] == pytest.approx(0.0)
+  assert report.paired(new, base)["difference_ci95"] == pytest.approx((-0.5, -3 / 6 * (2 * 0.025 ** (1 / 3) - 1)))
+  bal = report.paired(np.array([1, 1, 0, 0, 1], bool), np.array([0, 0, 1, 1, 1], bool))
+  assert bal["p_mcnemar"] == pytest.approx(1.0) and bal["difference"] == 0.0
+  assert bal["difference_ci95"][0] == pytest.approx(-bal["difference_ci95"][1])
+  same = report.paired(base, base)
+  assert same["p_mcnemar"] == 1.0 and same["difference_ci95"] == (0.0, 0.0)
+  ones = np.ones(5, bool)
+  w = report.paired(ones, ones, np.zeros(5), np.arange(1.0, 6.0))
+  assert w["p_wilcoxon_time"] == pytest.approx(2 / 2 ** 5) and w["median_time_difference_s"] == 3.0
+  with pytest.raises(ValueError, match="converged"):
+    report.paired(base, new[:5])
+
+
+def test_holm_adjustment_by_hand():
+  from hipexo_jax import report
+  assert report.holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+  assert report.holm([0.5, 0.001]) == pytest.approx([0.5, 0.002])
+  assert report.holm([0.9, 0.8]) == pytest.approx([1.0, 1.0])
+  fam = [{"p_mcnemar": 0.01, "p_wilcoxon_time": None}, {"p_mcnemar": 0.04, "p_wilcoxon_time": 0.01}]
+  report.adjust_family(fam)
+  assert [c["p_holm"] for c in fam] == pytest.approx([0.02, 0.04])
+  assert [c["p_holm_time"] for c in fam] == pytest.approx([1.0, 0.02])
+
+
+def test_paired_studies_refuse_different_subjects(reference):
+  from hipexo_jax import report
+  r = report.paired_studies(reference, reference)
+  assert r["gained"] == r["lost"] == 0 and r["subjects"] == reference.sizes["subject"]
+  other = reference.assign(body_mass_kg=reference["body_mass_kg"] + 1.0)
+  with pytest.raises(ValueError, match="same subjects"):
+    report.paired_studies(reference, other)
+
+
 def test_checksum_catches_what_zip_does_not(finished, tmp_path):
   """An array changed and the zip rewritten with valid CRCs (a chunk edited by hand or by another
   tool) fails the chunk's own checksum."""
