@@ -122,7 +122,7 @@ def paired_rows(studies: dict, ceiling) -> dict:
   """`row` per method, with each method against the paper's LSPI and against the oracle on the
   same subjects (`report.paired_studies`; success and time p-values Holm-adjusted over the methods)."""
   rows = {name: row(ds, ceiling) for name, ds in studies.items()}
-  for ref in ("lspi", "oracle"):
+  for ref in [r for r in ("lspi", "oracle") if r in studies]:
     others = [n for n in studies if n != ref]
     for n in others:
       rows[n][f"vs_{ref}"] = report.paired_studies(studies[ref], studies[n])
@@ -156,6 +156,7 @@ def main(argv=None):
   ap.add_argument("--train-seed", type=int, default=1, help="the tuning population's seed (default 1; --seed is the held-out one)")
   ap.add_argument("--train-subjects", type=int, default=32)
   ap.add_argument("--tune", action="store_true", help="choose the LSPI variants' levels on the training population")
+  ap.add_argument("--only", nargs="*", help=f"run and report only these methods (default: all of {', '.join(NAMES)})")
   ap.add_argument("--changes", action="store_true", help="also the speed- and load-change comparison")
   ap.add_argument("--change-methods", nargs="*", default=["lspi", "lspi_all", "bayesopt", "cmaes"])
   ap.add_argument("--change-after", type=float, default=240.0, help="s of assisted walking before the change")
@@ -163,9 +164,10 @@ def main(argv=None):
   ap.add_argument("--load-kg", type=float, default=10.0)
   args = ap.parse_args(argv)
   check_training(args)
-  for m in args.change_methods:
-    if m not in NAMES:
-      raise ValueError(f"change_methods={m!r} is not allowed: must be among {', '.join(NAMES)}")
+  for field, ms in (("change_methods", args.change_methods), ("only", args.only or [])):
+    for m in ms:
+      if m not in NAMES:
+        raise ValueError(f"{field}={m!r} is not allowed: must be among {', '.join(NAMES)}")
   base = _common.base_spec(args)
   if args.changes:  # the events' fields checked now, before anything runs
     if not args.change_after > 0:
@@ -182,13 +184,14 @@ def main(argv=None):
                                 chunk_size=min(base.chunk_size, args.train_subjects))
     levels = dict(tune(train, out / "train" / "tune", not args.quiet), chosen="tuned on the training population")
   named = dict(settings(base, levels, p))
-  _, studies = study.run_sweep(list(named.items()), out / "test", progress=not args.quiet, lanes=args.lanes)
-  ceiling = report.summarize(studies["oracle"])["success_rate"]
+  chosen = [(n, sp) for n, sp in named.items() if not args.only or n in args.only]
+  _, studies = study.run_sweep(chosen, out / "test", progress=not args.quiet, lanes=args.lanes)
+  ceiling = report.summarize(studies["oracle"])["success_rate"] if "oracle" in studies else None
   res = {"held_out": {"preset": base.preset, "seed": base.seed, "subjects": base.subjects},
          "tuned_on": {"preset": base.preset, "seed": args.train_seed, "subjects": args.train_subjects,
                       "prior": p.as_dict(), "levels": levels},
          "methods": paired_rows(studies, ceiling),
-         "git_commit": studies["lspi"].attrs["git_commit"]}
+         "git_commit": next(iter(studies.values())).attrs["git_commit"]}
   if args.changes:
     res["changes"] = changes(base, args.change_methods, named, args, out / "changes")
   compare.plots(studies, out, base.protocol)

@@ -150,6 +150,7 @@ def test_at_scale_methods_group_equals_each_study_alone(tmp_path):
 
 @pytest.mark.parametrize("args,field", [(["--train-seed", "0"], "train_seed"), (["--train-subjects", "3"], "train_subjects"),
                                         (["--change-methods", "nope"], "change_methods"),
+                                        (["--only", "lspi", "nope"], "only"),
                                         (["--changes", "--speed-factor", "9"], "speed_factor"),
                                         (["--changes", "--load-kg", "-500"], "load_kg")])
 def test_heldout_bad_input_is_one_line(tmp_path, args, field):
