@@ -199,11 +199,12 @@ def main(argv=None):
   for name, r in res["methods"].items():
     lo, hi = r["success_ci95"]
     t = r["median_time_to_converge_s"]
+    share = "-" if r["share_of_ceiling"] is None else f"{r['share_of_ceiling']:.2f}"
     v = r.get("vs_lspi")
     vs = "" if v is None else (f"  vs lspi +{v['gained']}/-{v['lost']} (Holm p {v['p_holm']:.2g}), paired time "
                                f"{v['median_time_difference_s'] or 0:+.0f} s (Holm p {v['p_holm_time']:.2g})")
     print(f"  {name:14s} success {r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]  median "
-          f"{'-' if t is None else f'{t:.0f} s'}  share of ceiling {r['share_of_ceiling'] or 0:.2f}{vs}")
+          f"{'-' if t is None else f'{t:.0f} s'}  share of ceiling {share}{vs}")
   return 0
 
 
