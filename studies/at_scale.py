@@ -15,6 +15,12 @@ assemble (on any machine):
   python studies/at_scale.py --subjects 256 --train-subjects 256 --out out/scale      # one GPU
   python studies/heldout.py --subjects 256 --train-subjects 256 --chunk-size 256 --changes --out out/scale/heldout
   python studies/sensitivity.py --subjects 256 --chunk-size 256 --out out/scale/sensitivity
+
+On a CPU the same job streams settings x subjects through --lanes lanes and writes each chunk as
+its last subject finishes, so a run cut off loses at most the chunks in flight (then assemble with
+the same --chunk-size):
+
+  python studies/at_scale.py --subjects 256 --train-subjects 256 --chunk-size 32 --lanes 256 --out out/scale_cpu
 """
 
 import dataclasses
@@ -54,7 +60,7 @@ def main(argv=None):
   lspi = [n for n in named if n.startswith("lspi")]
   if args.part in ("all", "lspi"):
     study.compute([(h / "test" / n, named[n]) for n in lspi] +
-                  [(s / n, sp) for n, sp in sens.items() if n not in same], progress=not args.quiet)
+                  [(s / n, sp) for n, sp in sens.items() if n not in same], progress=not args.quiet, lanes=args.lanes)
   runs = [(h / "test" / n, named[n]) for n in ("oracle", "bayesopt", "cmaes", "cmaes_prior", "bayesopt_fit")]
   if not args.no_changes:
     t = base.protocol.zero_torque_s + args.change_after
@@ -63,7 +69,7 @@ def main(argv=None):
         spec = dataclasses.replace(named[m], event_time_s=t, **ev)
         runs.append((h / "changes" / kind / m, dataclasses.replace(spec, protocol=spec.protocol.replace(stop_count=10 ** 6))))
   if args.part in ("all", "methods"):
-    study.compute(runs, progress=not args.quiet, methods=jax.default_backend() != "cpu")
+    study.compute(runs, progress=not args.quiet, lanes=args.lanes, methods=jax.default_backend() != "cpu")
   for a, b in same.items():  # the chunks (and manifest) are the same files
     dst = s / a
     if (h / "test" / b).is_dir() and not (dst / "study.nc").exists():
