@@ -359,8 +359,41 @@ def _run_study(spec: StudySpec, out: pathlib.Path, progress: bool, lanes: int | 
 
 def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
   """Joins the chunk files into one xarray dataset, written atomically as study.nc."""
+  return write_dataset(_dataset(spec, out, -(-spec.subjects // spec.chunk_size)), out / "study.nc")
+
+
+def finished_chunks(spec: StudySpec, out) -> int:
+  """How many leading chunks of the study in `out` are finished, intact and this study's (a run
+  may be writing the others). Read only: nothing is moved, written or recomputed."""
+  out = pathlib.Path(out)
+  path = out / "manifest.json"
+  if path.exists() and json.loads(path.read_text()) != json.loads(json.dumps(spec.manifest())):
+    raise ValueError(f"out={str(out)!r} is not allowed: it holds a different study (manifest.json differs); "
+                     "use another folder")
+  k = 0
+  for i in range(-(-spec.subjects // spec.chunk_size)):
+    c = out / "chunks" / f"chunk_{i:05d}.npz"
+    data, _ = read_chunk(c) if c.exists() else (None, None)
+    if data is None or str(data["_fingerprint"]) != fingerprint(spec, i):
+      break
+    k += 1
+  return k
+
+
+def partial_dataset(spec: StudySpec, out, chunks: int):
+  """The dataset of the first `chunks` chunks of an unfinished study (in memory, never written as
+  study.nc): its subjects are the first ones the finished study will have, bit for bit, and its
+  attrs say how many (`partial`). `finished_chunks` says how many there are."""
+  n = -(-spec.subjects // spec.chunk_size)
+  Integer(1, n)("chunks", chunks)
+  ds = _dataset(spec, pathlib.Path(out), chunks)
+  ds.attrs.update({"subjects": int(ds.sizes["subject"]),
+                   "partial": f"the first {chunks} of {n} chunks: {ds.sizes['subject']} of {spec.subjects} subjects"})
+  return ds
+
+
+def _dataset(spec: StudySpec, out: pathlib.Path, n_chunks: int):
   import xarray as xr
-  n_chunks = -(-spec.subjects // spec.chunk_size)
   parts, commits = [], set()
   for i in range(n_chunks):
     path = out / "chunks" / f"chunk_{i:05d}.npz"
@@ -402,7 +435,7 @@ def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
                    # and the one that joined them.
                    "git_commit": ",".join(sorted(commits)), "assembled_at_commit": git_commit(),
                    "units": "time s; timings % of gait cycle; power W; effort N·m (RMS hip extensor torque)"})
-  return write_dataset(ds, out / "study.nc")
+  return ds
 
 
 def write_dataset(ds, path) -> pathlib.Path:
@@ -514,18 +547,36 @@ def compute(studies: list, progress: bool = True, lanes: int | None = None, meth
       done.add(j)
 
 
-def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = True, lanes: int | None = None):
+def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = True, lanes: int | None = None,
+              partial: bool = False):
   """Runs (or resumes) one study per named setting into `out_dir/<name>/`, then writes
   `out_dir/sweep.nc`: the per-setting population summaries over a `setting` axis. Returns
-  (sweep dataset, {name: study dataset})."""
+  (sweep dataset, {name: study dataset}).
+
+  `partial`: computes nothing and writes nothing; reads what another run has finished so far: the
+  settings with at least one finished chunk, each on the leading chunks that all of them have
+  finished (the same subjects, so the comparisons stay paired; `partial_dataset`). A setting with
+  none is left out and named on stderr."""
   import xarray as xr
   from hipexo_jax import report
   out = pathlib.Path(out_dir)
   names = [n for n, _ in settings]
   if len(set(names)) != len(names) or any(not n or "/" in n for n in names):
     raise ValueError(f"settings={names!r} is not allowed: names must be unique, non-empty, without '/'")
-  compute([(out / name, sp) for name, sp in settings], progress, lanes)  # traced-only differences: lanes of one loop
-  studies = {name: xr.load_dataset(run_study(spec, out / name, progress=progress)) for name, spec in settings}
+  if partial:
+    have = {name: finished_chunks(spec, out / name) for name, spec in settings}
+    missing = [n for n, k in have.items() if k == 0]
+    settings = [(n, sp) for n, sp in settings if have[n]]
+    if not settings:
+      raise ValueError(f"out_dir={str(out)!r} is not allowed with partial: no setting has a finished chunk yet")
+    if missing:
+      print(f"hipexo: partial: no finished chunk yet for {', '.join(missing)}; left out", file=sys.stderr)
+    k = min(have[n] for n, _ in settings)
+    studies = {name: partial_dataset(spec, out / name, k) for name, spec in settings}
+  else:
+    compute([(out / name, sp) for name, sp in settings], progress, lanes)  # traced-only differences: lanes of one loop
+    studies = {name: xr.load_dataset(run_study(spec, out / name, progress=progress)) for name, spec in settings}
+  names = list(studies)
   keys = ("success_rate", "median_action_updates", "median_assisted_time_s", "median_effort_reduction")
   rows = [report.summarize(ds) for ds in studies.values()]
   data = {k: (("setting",), np.array([np.nan if r[k] is None else r[k] for r in rows], float)) for k in keys}
@@ -533,5 +584,8 @@ def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = T
   sweep = xr.Dataset(data, coords={"setting": np.array(names)})
   sweep.attrs.update({"title": "hipexo_jax sweep", "settings": json.dumps({n: s.manifest() for n, s in settings}),
                       "version": hipexo_jax.__version__, "git_commit": git_commit()})
-  _atomic_write_bytes(out / "sweep.nc", lambda p: sweep.to_netcdf(p, engine="scipy"))
+  if partial:
+    sweep.attrs["partial"] = next(iter(studies.values())).attrs["partial"]
+  else:
+    _atomic_write_bytes(out / "sweep.nc", lambda p: sweep.to_netcdf(p, engine="scipy"))
   return sweep, studies

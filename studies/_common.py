@@ -16,7 +16,8 @@ except ValueError as e:
 from hipexo_jax import config, study  # noqa: E402  (imports JAX)
 
 
-def parser(doc: str, subjects: int, out: str) -> argparse.ArgumentParser:
+def parser(doc: str, subjects: int, out: str, partial: bool = False) -> argparse.ArgumentParser:
+  """The study scripts' common arguments; `partial`: the script can report an unfinished run (--partial)."""
   ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
   ap.add_argument("--subjects", type=int, default=subjects, help=f"subjects per setting (default {subjects})")
   ap.add_argument("--seed", type=int, default=0)
@@ -27,7 +28,19 @@ def parser(doc: str, subjects: int, out: str) -> argparse.ArgumentParser:
   ap.add_argument("--quiet", action="store_true", help="no progress bars")
   ap.add_argument("--lanes", type=int, default=None,
                   help="stream subjects (settings x subjects) through this many lanes (default: chunk after chunk)")
+  if partial:
+    ap.add_argument("--partial", action="store_true",
+                    help="compute nothing: report what a run into --out has finished so far (the leading chunks every "
+                         "setting has finished, the same subjects for all) into OUT/partial/")
   return ap
+
+
+def report_dir(args) -> pathlib.Path:
+  """Where a script writes its summary and figures: --out, or OUT/partial/ for a --partial report
+  (so that it is never taken for the finished study's)."""
+  out = pathlib.Path(args.out) / ("partial" if getattr(args, "partial", False) else "")
+  out.mkdir(parents=True, exist_ok=True)
+  return out
 
 
 def base_spec(args) -> study.StudySpec:

@@ -21,6 +21,10 @@ its last subject finishes, so a run cut off loses at most the chunks in flight (
 the same --chunk-size):
 
   python studies/at_scale.py --subjects 256 --train-subjects 256 --chunk-size 32 --lanes 256 --out out/scale_cpu
+
+With --partial it computes nothing and reports what a run into OUT has finished so far, both
+studies on the leading chunks that all their settings have finished (heldout.py and
+sensitivity.py --partial, into OUT/heldout/partial/ and OUT/sensitivity/partial/).
 """
 
 import dataclasses
@@ -33,11 +37,36 @@ import jax
 import _common
 import heldout
 import sensitivity
-from hipexo_jax import study
+from hipexo_jax import storage, study
+
+
+def share(same: dict, h: pathlib.Path, s: pathlib.Path):
+  """The tuning study's settings whose spec equals a held-out method's (`same`: name -> method) get
+  that method's finished chunk files and manifest: the same files (same spec, same fingerprint),
+  each copied atomically, so a copy is never half there."""
+  for a, b in same.items():
+    src, dst = h / "test" / b, s / a
+    if not (src / "manifest.json").exists():
+      continue
+    (dst / "chunks").mkdir(parents=True, exist_ok=True)
+    for f in [src / "manifest.json", *sorted((src / "chunks").glob("chunk_*.npz"))]:
+      t = dst / f.relative_to(src)
+      if not t.exists():
+        storage.atomic_write(t, lambda p, f=f: shutil.copyfile(f, p))
+
+
+def report_partial(args, h: pathlib.Path, s: pathlib.Path) -> int:
+  common = ["--subjects", str(args.subjects), "--seed", str(args.seed), "--preset", args.preset,
+            "--chunk-size", str(args.chunk_size), "--partial"] + (["--config", args.config] if args.config else []) + (
+            ["--quiet"] if args.quiet else [])
+  changes = [] if args.no_changes else ["--changes", "--change-after", str(args.change_after)]
+  heldout.main(common + ["--train-seed", str(args.train_seed), "--train-subjects", str(args.train_subjects),
+                         "--out", str(h)] + changes)
+  return sensitivity.main(common + ["--out", str(s)])
 
 
 def main(argv=None):
-  ap = _common.parser(__doc__, subjects=256, out="out/scale")
+  ap = _common.parser(__doc__, subjects=256, out="out/scale", partial=True)
   ap.add_argument("--train-seed", type=int, default=1)
   ap.add_argument("--train-subjects", type=int, default=256)
   ap.add_argument("--no-changes", action="store_true", help="skip the speed- and load-change runs")
@@ -51,12 +80,17 @@ def main(argv=None):
   out = pathlib.Path(args.out)
   h, s = out / "heldout", out / "sensitivity"
   h.mkdir(parents=True, exist_ok=True)
+  if args.partial and not (h / "prior.json").exists():
+    raise ValueError(f"out={args.out!r} is not allowed with --partial: no heldout/prior.json there yet (the run fits it first)")
   sens = dict(sensitivity.settings(base))
   prior = heldout.train_prior(args, h)  # the training population's landscapes, then the prior
   named = dict(heldout.settings(base, dict(heldout.DEFAULT_LEVELS), prior))
   # The tuning study's default and oracle are the held-out study's lspi and oracle where their specs
   # are equal (with the package's default protocol they are): computed once, the files copied.
   same = {a: b for a, b in (("default", "lspi"), ("oracle", "oracle")) if sens[a] == named[b]}
+  if args.partial:
+    share(same, h, s)
+    return report_partial(args, h, s)
   lspi = [n for n in named if n.startswith("lspi")]
   if args.part in ("all", "lspi"):
     study.compute([(h / "test" / n, named[n]) for n in lspi] +
@@ -70,10 +104,7 @@ def main(argv=None):
         runs.append((h / "changes" / kind / m, dataclasses.replace(spec, protocol=spec.protocol.replace(stop_count=10 ** 6))))
   if args.part in ("all", "methods"):
     study.compute(runs, progress=not args.quiet, lanes=args.lanes, methods=jax.default_backend() != "cpu")
-  for a, b in same.items():  # the chunks (and manifest) are the same files
-    dst = s / a
-    if (h / "test" / b).is_dir() and not (dst / "study.nc").exists():
-      shutil.copytree(h / "test" / b, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.lock", "study.nc"))
+  share(same, h, s)
   return 0
 
 

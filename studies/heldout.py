@@ -140,8 +140,11 @@ def changes(base: study.StudySpec, methods: list, named: dict, args, out: pathli
     for m in methods:
       spec = dataclasses.replace(named[m], event_time_s=t_event, **ev)
       runs.append((m, dataclasses.replace(spec, protocol=spec.protocol.replace(stop_count=10 ** 6))))
-    _, studies = study.run_sweep(runs, out / kind, progress=not args.quiet)
-    res[kind] = {}
+    if args.partial and not any(study.finished_chunks(sp, out / kind / m) for m, sp in runs):
+      print(f"hipexo: partial: no {kind}-change run has a finished chunk yet; left out", file=sys.stderr)
+      continue
+    _, studies = study.run_sweep(runs, out / kind, progress=not args.quiet, partial=args.partial)
+    res[kind] = {}  # each row's "subjects" says how many a partial report has
     for m, ds in studies.items():
       after = report.hold_time(ds["time_s"].values, ds["eta"].values, p.eta_target, p.stop_tol, count,
                                after_s=t_event) - t_event
@@ -152,7 +155,7 @@ def changes(base: study.StudySpec, methods: list, named: dict, args, out: pathli
 
 
 def main(argv=None):
-  ap = _common.parser(__doc__, subjects=16, out="out/studies/heldout")
+  ap = _common.parser(__doc__, subjects=16, out="out/studies/heldout", partial=True)
   ap.add_argument("--train-seed", type=int, default=1, help="the tuning population's seed (default 1; --seed is the held-out one)")
   ap.add_argument("--train-subjects", type=int, default=32)
   ap.add_argument("--tune", action="store_true", help="choose the LSPI variants' levels on the training population")
@@ -164,6 +167,8 @@ def main(argv=None):
   ap.add_argument("--load-kg", type=float, default=10.0)
   args = ap.parse_args(argv)
   check_training(args)
+  if args.partial and args.tune:
+    raise ValueError("tune=True is not allowed with --partial (a partial report computes nothing)")
   for field, ms in (("change_methods", args.change_methods), ("only", args.only or [])):
     for m in ms:
       if m not in NAMES:
@@ -177,6 +182,8 @@ def main(argv=None):
     dataclasses.replace(base, event_time_s=t, event_load_kg=args.load_kg)
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
+  if args.partial and not (out / "prior.json").exists():
+    raise ValueError(f"out={args.out!r} is not allowed with --partial: no prior.json there yet (the run fits it first)")
   p = train_prior(args, out)
   levels = dict(DEFAULT_LEVELS, chosen="a priori")
   if args.tune:
@@ -185,17 +192,22 @@ def main(argv=None):
     levels = dict(tune(train, out / "train" / "tune", not args.quiet), chosen="tuned on the training population")
   named = dict(settings(base, levels, p))
   chosen = [(n, sp) for n, sp in named.items() if not args.only or n in args.only]
-  _, studies = study.run_sweep(chosen, out / "test", progress=not args.quiet, lanes=args.lanes)
+  _, studies = study.run_sweep(chosen, out / "test", progress=not args.quiet, lanes=args.lanes, partial=args.partial)
   ceiling = report.summarize(studies["oracle"])["success_rate"] if "oracle" in studies else None
-  res = {"held_out": {"preset": base.preset, "seed": base.seed, "subjects": base.subjects},
+  n = int(next(iter(studies.values())).sizes["subject"])
+  res = {"held_out": {"preset": base.preset, "seed": base.seed, "subjects": n},
          "tuned_on": {"preset": base.preset, "seed": args.train_seed, "subjects": args.train_subjects,
                       "prior": p.as_dict(), "levels": levels},
          "methods": paired_rows(studies, ceiling),
          "git_commit": next(iter(studies.values())).attrs["git_commit"]}
+  if args.partial:
+    res = {"partial": next(iter(studies.values())).attrs["partial"], **res}
+    print(f"partial: {res['partial']}")
   if args.changes:
     res["changes"] = changes(base, args.change_methods, named, args, out / "changes")
-  compare.plots(studies, out, base.protocol)
-  _common.write_json(out / "heldout.json", res)
+  rep = _common.report_dir(args)
+  compare.plots(studies, rep, base.protocol)
+  _common.write_json(rep / "heldout.json", res)
   for name, r in res["methods"].items():
     lo, hi = r["success_ci95"]
     t = r["median_time_to_converge_s"]

@@ -128,16 +128,22 @@ def plot(summary, path):
 
 
 def main(argv=None):
-  ap = _common.parser(__doc__, subjects=4, out="out/studies/sensitivity")
+  ap = _common.parser(__doc__, subjects=4, out="out/studies/sensitivity", partial=True)
   ap.add_argument("--only", nargs="*", choices=list(LEVELS), help="vary only these settings")
   ap.add_argument("--no-oracle", action="store_true", help="skip the ceiling (it measures every subject's landscape)")
   args = ap.parse_args(argv)
   sweep, studies = study.run_sweep(settings(_common.base_spec(args), args.only, not args.no_oracle), args.out,
-                                   progress=not args.quiet, lanes=args.lanes)
+                                   progress=not args.quiet, lanes=args.lanes, partial=args.partial)
+  if "default" not in studies:
+    raise ValueError(f"out={args.out!r} is not allowed with --partial: the default setting has no finished chunk yet")
   summary = summarize(sweep, studies)
-  _common.write_json(f"{args.out}/sensitivity.json", summary)
-  report.sweep_plot(sweep, f"{args.out}/sweep.png", "LSPI sensitivity (one at a time)")
-  plot(summary, f"{args.out}/sensitivity.png")
+  if args.partial:
+    summary = {"partial": sweep.attrs["partial"], **summary}
+    print(f"partial: {sweep.attrs['partial']}")
+  out = _common.report_dir(args)
+  _common.write_json(out / "sensitivity.json", summary)
+  report.sweep_plot(sweep, out / "sweep.png", "LSPI sensitivity (one at a time)")
+  plot(summary, out / "sensitivity.png")
   for name, r in summary["settings"].items():
     lo, hi = r["success_ci95"]
     t = "-" if r["median_time_s"] is None else f"{r['median_time_s']:.0f} s"

@@ -114,6 +114,20 @@ def test_heldout_study(tmp_path):
   # The prior's subjects start at their predicted timings.
   pri, plain = (xr.load_dataset(out / "test" / m / "study.nc") for m in ("lspi_prior", "lspi"))
   assert not np.array_equal(pri["initial_t_peak"].values, plain["initial_t_peak"].values)
+  # --partial on the same folder, one method's chunk gone as if still running: computes nothing,
+  # leaves that method out (named), the others' rows as the finished study's, into OUT/partial/.
+  (out / "test" / "bayesopt_fit" / "chunks" / "chunk_00000.npz").unlink()
+  stamp = (out / "heldout.json").stat().st_mtime_ns
+  r = script("heldout.py", tmp_path, "--train-subjects", "8", "--subjects", str(CHUNK), "--chunk-size", str(CHUNK),
+             "--changes", "--change-after", "4", "--partial")
+  assert r.returncode == 0 and "bayesopt_fit" in r.stderr, r.stderr
+  part = json.loads((out / "partial" / "heldout.json").read_text())
+  assert part["partial"] == f"the first 1 of 1 chunks: {CHUNK} of {CHUNK} subjects"
+  assert set(part["methods"]) == set(res["methods"]) - {"bayesopt_fit"} and part["changes"] == res["changes"]
+  for m, row in part["methods"].items():
+    for k in ("success_rate", "success_ci95", "median_time_to_converge_s", "failure_classes"):
+      assert row.get(k) == res["methods"][m].get(k), (m, k)
+  assert (out / "heldout.json").stat().st_mtime_ns == stamp  # the finished study's report untouched
 
 
 @pytest.mark.slow
@@ -152,7 +166,8 @@ def test_at_scale_methods_group_equals_each_study_alone(tmp_path):
                                         (["--change-methods", "nope"], "change_methods"),
                                         (["--only", "lspi", "nope"], "only"),
                                         (["--changes", "--speed-factor", "9"], "speed_factor"),
-                                        (["--changes", "--load-kg", "-500"], "load_kg")])
+                                        (["--changes", "--load-kg", "-500"], "load_kg"),
+                                        (["--partial", "--tune"], "tune"), (["--partial"], "prior.json")])
 def test_heldout_bad_input_is_one_line(tmp_path, args, field):
   r = script("heldout.py", tmp_path, *args)
   assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and field in r.stderr, r.stderr

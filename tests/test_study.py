@@ -141,6 +141,60 @@ def test_resume_after_sigkill(reference, tmp_path, lanes):
     np.testing.assert_array_equal(resumed[v].values, reference[v].values, err_msg=v)
 
 
+def _copy_chunks(finished, dst, chunks):
+  import shutil
+  (dst / "chunks").mkdir(parents=True)
+  shutil.copy(finished / "manifest.json", dst / "manifest.json")
+  for i in chunks:
+    shutil.copy(finished / "chunks" / f"chunk_{i:05d}.npz", dst / "chunks" / f"chunk_{i:05d}.npz")
+
+
+def test_partial_dataset_is_the_finished_prefix_read_only(finished, reference, tmp_path):
+  """An unfinished study (chunk 1 of 2 missing, then chunk 0 damaged) reads as its leading
+  finished chunks: the first 4 subjects of the finished dataset, bit for bit, labelled partial;
+  nothing in the folder is written, moved or recomputed."""
+  sp = spec(CHUNK)
+  _copy_chunks(finished, tmp_path, [0])
+  assert study.finished_chunks(sp, tmp_path) == 1
+  ds = study.partial_dataset(sp, tmp_path, 1)
+  assert ds.attrs["partial"] == "the first 1 of 2 chunks: 4 of 5 subjects" and ds.attrs["subjects"] == 4
+  first = reference.isel(subject=slice(0, CHUNK))
+  assert set(ds.data_vars) == set(reference.data_vars)
+  for v in reference.data_vars:
+    np.testing.assert_array_equal(ds[v].values, first[v].values, err_msg=v)
+  with pytest.raises(ValueError, match="chunk_00001.npz"):  # a chunk not finished is not read as one
+    study.partial_dataset(sp, tmp_path, 2)
+  with pytest.raises(ValueError, match="chunks=3"):
+    study.partial_dataset(sp, tmp_path, 3)
+  _flip_byte(tmp_path / "chunks" / "chunk_00000.npz")
+  before = sorted(p.name for p in tmp_path.rglob("*"))
+  assert study.finished_chunks(sp, tmp_path) == 0
+  assert sorted(p.name for p in tmp_path.rglob("*")) == before  # the damaged file stays where the run will find it
+  assert not (tmp_path / "study.nc").exists()
+  other = sp.__class__(**{**sp.__dict__, "seed": 5})
+  with pytest.raises(ValueError, match="different study"):
+    study.finished_chunks(other, tmp_path)
+
+
+def test_partial_sweep_pairs_the_settings_on_their_common_prefix(finished, reference, tmp_path, capsys):
+  """A partial sweep: a setting with both chunks and one with only the first are read on the first
+  (the same 4 subjects), a setting with none is left out and named; no sweep.nc is written. With
+  no finished chunk anywhere it is a clear error."""
+  sp = spec(CHUNK)
+  _copy_chunks(finished, tmp_path / "a", [0, 1])
+  _copy_chunks(finished, tmp_path / "b", [0])
+  settings = [("a", sp), ("b", sp), ("c", sp)]
+  sweep, studies = study.run_sweep(settings, tmp_path, progress=False, partial=True)
+  assert list(studies) == ["a", "b"] and list(sweep["setting"].values) == ["a", "b"]
+  assert "no finished chunk yet for c" in capsys.readouterr().err
+  for ds in studies.values():
+    np.testing.assert_array_equal(ds["converged"].values, reference["converged"].values[:CHUNK])
+  assert sweep.attrs["partial"].startswith("the first 1 of 2 chunks")
+  assert not (tmp_path / "sweep.nc").exists() and not (tmp_path / "c").exists()
+  with pytest.raises(ValueError, match="no setting has a finished chunk"):
+    study.run_sweep([("c", sp)], tmp_path, progress=False, partial=True)
+
+
 def test_other_study_in_same_folder_refused(reference, tmp_path):
   study.run_study(spec(CHUNK).__class__(**{**spec(CHUNK).__dict__, "subjects": 1}), tmp_path, progress=False)
   with pytest.raises(ValueError, match="different study"):
