@@ -95,13 +95,16 @@ def main(argv=None):
   if args.part in ("all", "lspi"):
     study.compute([(h / "test" / n, named[n]) for n in lspi] +
                   [(s / n, sp) for n, sp in sens.items() if n not in same], progress=not args.quiet, lanes=args.lanes)
-  runs = [(h / "test" / n, named[n]) for n in ("oracle", "bayesopt", "cmaes", "cmaes_prior", "bayesopt_fit")]
+  # On a CPU these run one after another: the cheapest first, BO with its hyperparameter fit (~2.5 h
+  # of CPU per 32 subjects) last, so that a run cut off has finished the most methods.
+  runs = [(h / "test" / n, named[n]) for n in ("oracle", "cmaes", "cmaes_prior", "bayesopt")]
   if not args.no_changes:
     t = base.protocol.zero_torque_s + args.change_after
     for kind, ev in (("speed", {"event_speed_factor": 1.2}), ("load", {"event_load_kg": 10.0})):
       for m in ("lspi", "lspi_all", "bayesopt", "cmaes"):
         spec = dataclasses.replace(named[m], event_time_s=t, **ev)
         runs.append((h / "changes" / kind / m, dataclasses.replace(spec, protocol=spec.protocol.replace(stop_count=10 ** 6))))
+  runs.append((h / "test" / "bayesopt_fit", named["bayesopt_fit"]))
   if args.part in ("all", "methods"):
     study.compute(runs, progress=not args.quiet, lanes=args.lanes, methods=jax.default_backend() != "cpu")
   share(same, h, s)
