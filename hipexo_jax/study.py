@@ -194,15 +194,25 @@ def _verified(out: pathlib.Path, spec: StudySpec, index: int) -> bool:
   return False
 
 
-def _check_manifest(out: pathlib.Path, spec: StudySpec):
+def _n_chunks(spec: StudySpec) -> int:
+  return -(-spec.subjects // spec.chunk_size)
+
+
+def _refuse_other_manifest(out: pathlib.Path, spec: StudySpec) -> bool:
+  """Whether `out` has a manifest.json (raising if it is another study's)."""
   path = out / "manifest.json"
-  want = json.loads(json.dumps(spec.manifest()))
-  if path.exists():
-    have = json.loads(path.read_text())
-    if have != want:
-      raise ValueError(f"out={str(out)!r} is not allowed: it holds a different study (manifest.json differs); "
-                       "use another folder")
+  if not path.exists():
+    return False
+  if json.loads(path.read_text()) != json.loads(json.dumps(spec.manifest())):
+    raise ValueError(f"out={str(out)!r} is not allowed: it holds a different study (manifest.json differs); "
+                     "use another folder")
+  return True
+
+
+def _check_manifest(out: pathlib.Path, spec: StudySpec):
+  if _refuse_other_manifest(out, spec):
     return
+  path, want = out / "manifest.json", json.loads(json.dumps(spec.manifest()))
   # No manifest: the chunks there must be this study's, else they would be relabelled.
   for c in sorted((out / "chunks").glob("chunk_*.npz")):
     data, problem = read_chunk(c)
@@ -340,7 +350,7 @@ def run_study(spec: StudySpec, out_dir, progress: bool = True, lanes: int | None
 def _run_study(spec: StudySpec, out: pathlib.Path, progress: bool, lanes: int | None = None) -> pathlib.Path:
   (out / "chunks").mkdir(parents=True, exist_ok=True)
   _check_manifest(out, spec)
-  n_chunks = -(-spec.subjects // spec.chunk_size)
+  n_chunks = _n_chunks(spec)
   todo = [i for i in range(n_chunks) if not _verified(out, spec, i)]
   if lanes is not None:
     if todo:
@@ -359,19 +369,16 @@ def _run_study(spec: StudySpec, out: pathlib.Path, progress: bool, lanes: int | 
 
 def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
   """Joins the chunk files into one xarray dataset, written atomically as study.nc."""
-  return write_dataset(_dataset(spec, out, -(-spec.subjects // spec.chunk_size)), out / "study.nc")
+  return write_dataset(_dataset(spec, out, _n_chunks(spec)), out / "study.nc")
 
 
 def finished_chunks(spec: StudySpec, out) -> int:
   """How many leading chunks of the study in `out` are finished, intact and this study's (a run
   may be writing the others). Read only: nothing is moved, written or recomputed."""
   out = pathlib.Path(out)
-  path = out / "manifest.json"
-  if path.exists() and json.loads(path.read_text()) != json.loads(json.dumps(spec.manifest())):
-    raise ValueError(f"out={str(out)!r} is not allowed: it holds a different study (manifest.json differs); "
-                     "use another folder")
+  _refuse_other_manifest(out, spec)
   k = 0
-  for i in range(-(-spec.subjects // spec.chunk_size)):
+  for i in range(_n_chunks(spec)):
     c = out / "chunks" / f"chunk_{i:05d}.npz"
     data, _ = read_chunk(c) if c.exists() else (None, None)
     if data is None or str(data["_fingerprint"]) != fingerprint(spec, i):
@@ -384,7 +391,7 @@ def partial_dataset(spec: StudySpec, out, chunks: int):
   """The dataset of the first `chunks` chunks of an unfinished study (in memory, never written as
   study.nc): its subjects are the first ones the finished study will have, bit for bit, and its
   attrs say how many (`partial`). `finished_chunks` says how many there are."""
-  n = -(-spec.subjects // spec.chunk_size)
+  n = _n_chunks(spec)
   Integer(1, n)("chunks", chunks)
   ds = _dataset(spec, pathlib.Path(out), chunks)
   ds.attrs.update({"subjects": int(ds.sizes["subject"]),
@@ -491,7 +498,7 @@ def _run_lanes_locked(group, progress: bool, lanes: int | None = None):
   for folder, spec in group:
     (folder / "chunks").mkdir(parents=True, exist_ok=True)
     _check_manifest(folder, spec)
-  n_chunks = -(-base.subjects // base.chunk_size)
+  n_chunks = _n_chunks(base)
   path = lambda folder, i: folder / "chunks" / f"chunk_{i:05d}.npz"
   todo = [i for i in range(n_chunks) if not all([_verified(folder, sp, i) for folder, sp in group])]
   if lanes is not None:  # settings × subjects streamed through `lanes` lanes

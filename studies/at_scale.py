@@ -22,7 +22,8 @@ the same --chunk-size):
 
   python studies/at_scale.py --subjects 256 --train-subjects 256 --chunk-size 32 --lanes 256 --out out/scale_cpu
 
-With --partial it computes nothing and reports what a run into OUT has finished so far, both
+With --partial it computes nothing (it only copies the finished chunks of the two settings the
+studies share, `share`) and reports what a run into OUT has finished so far, both
 studies on the leading chunks that all their settings have finished (heldout.py and
 sensitivity.py --partial, into OUT/heldout/partial/ and OUT/sensitivity/partial/).
 """
