@@ -27,6 +27,7 @@ import json
 import math
 import os
 import pathlib
+import shutil
 import sys
 import time
 import zipfile
@@ -186,12 +187,16 @@ def _verified(out: pathlib.Path, spec: StudySpec, index: int) -> bool:
     problem = "from another study or version (fingerprint differs)"
   if problem is None:
     return True
-  aside = out / "chunks" / "damaged"
-  aside.mkdir(exist_ok=True)
+  _move_aside(path, out / "chunks" / "damaged", problem)
+  return False
+
+
+def _move_aside(path: pathlib.Path, aside: pathlib.Path, problem: str):
+  """Moves an untrusted file into `aside` (named on stderr, with why); it will be recomputed."""
+  aside.mkdir(parents=True, exist_ok=True)
   dest = aside / f"{path.name}.{time.strftime('%Y%m%dT%H%M%S')}.{os.getpid()}"
   os.replace(path, dest)
   print(f"hipexo: {path}: {problem}; moved to {dest}, recomputing", file=sys.stderr)
-  return False
 
 
 def _n_chunks(spec: StudySpec) -> int:
@@ -243,21 +248,69 @@ def run_chunk(spec: StudySpec, index: int, bar=None) -> dict:
   return _payload(trials.run(subs, spec.protocol, seed=spec.seed, subject_ids=ids, progress=bar), subs, meta, n)
 
 
-def stream_chunks(studies, todo, lanes: int, progress: bool = False) -> trials.StreamStats:
-  """Chunks `todo` of `studies` ((folder, spec) pairs of one population and compiled loop: the
-  same spec but for traced fields) streamed through `lanes` lanes: jobs are settings × subjects
-  in chunk order, and each setting's chunk file is written (atomically) once its last subject
-  finishes, the file its chunked run writes. Returns the run's `trials.StreamStats`."""
-  base = studies[0][1]
+def _finish_chunk(folder: pathlib.Path, data: dict, spec: StudySpec, index: int):
+  """Writes chunk `index`'s file; the rows a streamed run kept for it are then dropped."""
+  _write_chunk(folder / "chunks" / f"chunk_{index:05d}.npz", data, spec, index)
+  shutil.rmtree(_pending_dir(folder, index), ignore_errors=True)
+
+
+def _pending_dir(folder: pathlib.Path, index: int) -> pathlib.Path:
+  return folder / "chunks" / "pending" / f"chunk_{index:05d}"
+
+
+def _pending_rows(folder: pathlib.Path, spec: StudySpec, index: int, n: int) -> list:
+  """The finished subjects' rows of chunk `index` kept in `_pending_dir` by a streamed run that
+  stopped before the chunk's last subject finished (None where a row is missing); a damaged row,
+  or another study's, is moved aside and recomputed."""
+  rows = [None] * n
+  d = _pending_dir(folder, index)
+  for path in sorted(d.glob("row_*.npz")) if d.exists() else ():
+    data, problem = read_chunk(path)
+    j = int(path.stem.split("_")[1])
+    if data is not None and (str(data["_fingerprint"]) != fingerprint(spec, index) or j >= n):
+      problem = "from another study or version (fingerprint differs)"
+    if problem is not None:
+      _move_aside(path, folder / "chunks" / "damaged", problem)
+      continue
+    rows[j] = {k: v for k, v in data.items() if not k.startswith("_")}
+  return rows
+
+
+def stream_chunks(studies, todo, lanes: int, progress: bool = False) -> trials.StreamStats | None:
+  """The chunks `todo` ((study index, chunk index) pairs) of `studies` ((folder, spec) pairs of one
+  population and compiled loop: the same spec but for traced fields) streamed through `lanes` lanes:
+  jobs are settings × subjects in chunk order, and each setting's chunk file is written
+  (atomically) once its last subject finishes, the file its chunked run writes. Until then each
+  finished subject's row is kept in `chunks/pending/chunk_<i>/row_<j>.npz` (atomically, with the
+  chunk's fingerprint and a checksum), so a rerun after an interruption streams only the subjects
+  not yet finished. Returns the run's `trials.StreamStats` (None when nothing was left to run)."""
+  base, todo = studies[0][1], set(todo)
   cfg, wrap, outputs = _lanes_protocol([sp for _, sp in studies])
   jobs, where, chunks = [], [], {}
-  for i in todo:
-    for s_i, ((_, sp), (subs, ids, meta, n)) in enumerate(zip(studies, _lane_subjects([sp for _, sp in studies], i))):
+
+  def write_if_complete(s_i, i):
+    c = chunks[(s_i, i)]
+    if any(x is None for x in c["rows"]):
+      return
+    folder, sp = studies[s_i]
+    data = {k: np.stack([x[k] for x in c["rows"]]) for k in c["rows"][0]}
+    _finish_chunk(folder, _payload(data, c["subs"], c["meta"], c["n"]), sp, i)
+    del chunks[(s_i, i)]
+
+  for i in sorted({i for _, i in todo}):
+    for s_i, ((folder, sp), (subs, ids, meta, n)) in enumerate(zip(studies, _lane_subjects([sp for _, sp in studies], i))):
+      if (s_i, i) not in todo:
+        continue
       own = _own_params(sp, subs[:n], ids[:n])
-      chunks[(s_i, i)] = {"subs": subs, "meta": meta, "n": n, "rows": [None] * n}
+      rows = _pending_rows(folder, sp, i, n)
+      chunks[(s_i, i)] = {"subs": subs, "meta": meta, "n": n, "rows": rows}
       for j in range(n):
-        jobs.append((subs[j], int(ids[j]), wrap(s_i, own[j])))
-        where.append((s_i, i, j))
+        if rows[j] is None:
+          jobs.append((subs[j], int(ids[j]), wrap(s_i, own[j])))
+          where.append((s_i, i, j))
+      write_if_complete(s_i, i)
+  if not jobs:
+    return None
   bar = progress_lib.stream_bar(progress, len(jobs), desc=f"{len(jobs)} subject runs through {min(lanes, len(jobs))} lanes")
 
   def on_done(idx, r):
@@ -265,11 +318,11 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False) -> trials.S
       s_i, i, j = where[job]
       c = chunks[(s_i, i)]
       c["rows"][j] = outputs(s_i, {k: v[row] for k, v in r.items()})
-      if all(x is not None for x in c["rows"]):
-        folder, sp = studies[s_i]
-        data = {k: np.stack([x[k] for x in c["rows"]]) for k in c["rows"][0]}
-        _write_chunk(folder / "chunks" / f"chunk_{i:05d}.npz", _payload(data, c["subs"], c["meta"], c["n"]), sp, i)
-        del chunks[(s_i, i)]
+      folder, sp = studies[s_i]
+      pending = _pending_dir(folder, i)
+      pending.mkdir(parents=True, exist_ok=True)
+      _write_chunk(pending / f"row_{j:05d}.npz", c["rows"][j], sp, i)
+      write_if_complete(s_i, i)
   try:
     return trials.stream(jobs, cfg, lanes, seed=base.seed, on_done=on_done, progress=bar)
   finally:
@@ -354,12 +407,12 @@ def _run_study(spec: StudySpec, out: pathlib.Path, progress: bool, lanes: int | 
   todo = [i for i in range(n_chunks) if not _verified(out, spec, i)]
   if lanes is not None:
     if todo:
-      stream_chunks([(out, spec)], todo, lanes, progress)
+      stream_chunks([(out, spec)], [(0, i) for i in todo], lanes, progress)
     return assemble(spec, out)
   bar = progress_lib.study_bar(progress and bool(todo), n_chunks, n_chunks - len(todo))
   for i in todo:
     data = run_chunk(spec, i, bar)
-    _write_chunk(out / "chunks" / f"chunk_{i:05d}.npz", data, spec, i)
+    _finish_chunk(out, data, spec, i)
     if bar is not None:
       bar.chunk_done()
   if bar is not None:
@@ -499,12 +552,12 @@ def _run_lanes_locked(group, progress: bool, lanes: int | None = None):
     (folder / "chunks").mkdir(parents=True, exist_ok=True)
     _check_manifest(folder, spec)
   n_chunks = _n_chunks(base)
-  path = lambda folder, i: folder / "chunks" / f"chunk_{i:05d}.npz"
-  todo = [i for i in range(n_chunks) if not all([_verified(folder, sp, i) for folder, sp in group])]
-  if lanes is not None:  # settings × subjects streamed through `lanes` lanes
-    if todo:
-      stream_chunks(group, todo, lanes, progress)
+  missing = [(s_i, i) for i in range(n_chunks) for s_i, (folder, sp) in enumerate(group) if not _verified(folder, sp, i)]
+  if lanes is not None:  # settings × subjects streamed through `lanes` lanes: only the missing ones
+    if missing:
+      stream_chunks(group, set(missing), lanes, progress)
     return
+  todo = sorted({i for _, i in missing})
   bar = progress_lib.study_bar(progress and bool(todo), n_chunks, n_chunks - len(todo),
                                desc=f"{len(specs)} settings as lanes")
   cfg, wrap, outputs = _lanes_protocol(specs)
@@ -518,7 +571,7 @@ def _run_lanes_locked(group, progress: bool, lanes: int | None = None):
                    subject_ids=np.concatenate([ids for _, ids, _, _ in per]), protocol_params=pp, progress=bar)
     for j, ((folder, spec), (subs, _, meta, n)) in enumerate(zip(group, per)):
       data = _payload(outputs(j, {key: v[j * k:(j + 1) * k] for key, v in r.items()}), subs, meta, n)
-      _write_chunk(path(folder, i), data, spec, i)
+      _finish_chunk(folder, data, spec, i)
     if bar is not None:
       bar.chunk_done()
   if bar is not None:

@@ -141,6 +141,44 @@ def test_resume_after_sigkill(reference, tmp_path, lanes):
     np.testing.assert_array_equal(resumed[v].values, reference[v].values, err_msg=v)
 
 
+def test_streamed_rerun_keeps_the_finished_subjects_of_an_unfinished_chunk(reference, tmp_path, monkeypatch, capsys):
+  """A streamed run stopped after 2 of chunk 0's 4 subjects leaves their rows in chunks/pending/
+  and no chunk file; with one row then damaged, the rerun streams only the 3 other subjects (and
+  the damaged one's again, named on stderr, kept in chunks/damaged/), writes the uninterrupted
+  dataset bit for bit, and drops the rows once chunk 0 is written."""
+  import xarray as xr
+  from hipexo_jax import trials
+  real, runs = trials.stream, []
+
+  def stop_after(n):
+    def stream(jobs, cfg, lanes, seed=0, on_done=None, progress=None, refill=None):
+      runs.append(len(jobs))
+      seen = []
+
+      def done(idx, r):
+        on_done(idx, r)
+        seen.extend(idx)
+        if len(seen) >= n:
+          raise KeyboardInterrupt
+      return real(jobs, cfg, lanes, seed=seed, on_done=done, progress=progress, refill=refill)
+    return stream
+  monkeypatch.setattr(trials, "stream", stop_after(2))
+  with pytest.raises(KeyboardInterrupt):
+    study.run_study(spec(CHUNK), tmp_path, progress=False, lanes=1)
+  pending = tmp_path / "chunks" / "pending" / "chunk_00000"
+  rows = sorted(p.name for p in pending.glob("row_*.npz"))
+  assert rows == ["row_00000.npz", "row_00001.npz"] and not list((tmp_path / "chunks").glob("chunk_*.npz"))
+  _flip_byte(pending / "row_00001.npz")
+  monkeypatch.setattr(trials, "stream", stop_after(10 ** 6))
+  resumed = xr.load_dataset(study.run_study(spec(CHUNK), tmp_path, progress=False, lanes=2))
+  assert runs == [5, 5 - 1]  # the first run's 5 subjects; then all but the intact row's
+  err = capsys.readouterr().err
+  assert "row_00001.npz: damaged" in err and len(list((tmp_path / "chunks" / "damaged").iterdir())) == 1
+  assert not pending.exists()
+  for v in reference.data_vars:
+    np.testing.assert_array_equal(resumed[v].values, reference[v].values, err_msg=v)
+
+
 def _copy_chunks(finished, dst, chunks):
   import shutil
   (dst / "chunks").mkdir(parents=True)
@@ -237,7 +275,7 @@ def test_cli_run_bad_config(toml, field, tmp_path, capsys):
   assert len(err) == 1 and field in err[0], err
 
 
-def test_settings_as_lanes_equal_separate_studies(tmp_path):
+def test_settings_as_lanes_equal_separate_studies(tmp_path, monkeypatch):
   """A sweep over traced fields runs its settings as lanes of one loop (2 settings × 2 subjects:
   the suite's 4-lane shape); each setting's dataset equals its own study's (chunks of 2). The
   varied setting changes every kind of traced field: a float (γ), the window length, the update
@@ -262,6 +300,20 @@ def test_settings_as_lanes_equal_separate_studies(tmp_path):
   # The varied window length reaches the loop: fewer windows fit the same 12 s (2 vs 4 for the
   # subject that does not stop; the other stops after 3 windows either way).
   assert lanes["varied"]["action_updates"].values.sum() < lanes["default"]["action_updates"].values.sum()
+  # Streamed, a group reruns only the settings' chunks that are missing: here varied's, 2 subjects.
+  from hipexo_jax import trials
+  real, runs = trials.stream, []
+  monkeypatch.setattr(trials, "stream", lambda jobs, *a, **k: runs.append(len(jobs)) or real(jobs, *a, **k))
+  chunk = tmp_path / "sweep" / "varied" / "chunks" / "chunk_00000.npz"
+  before = dict(np.load(chunk))
+  chunk.unlink()
+  study.compute([(tmp_path / "sweep" / n, sp) for n, sp in settings], progress=False, lanes=4)
+  assert runs == [2]
+  after = dict(np.load(chunk))
+  assert set(after) == set(before)
+  for k in before:
+    if k not in ("_git_commit", "_sha256"):
+      np.testing.assert_array_equal(after[k], before[k], err_msg=k)
 
 
 def _methods_settings(oracle: bool):
