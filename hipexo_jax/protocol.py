@@ -13,7 +13,9 @@ Timeline, per subject and asynchronous across subjects (each follows its own det
    sets the next timing; LSPI is the paper's;
 3. stop when |η̄ − η_t| <= `stop_tol` for `stop_count` consecutive action updates (converged), or
    after `max_assist_s` of assisted walking (not converged); then zero-torque mode, and the
-   subject's simulation ends.
+   subject's simulation ends. `stop_after_s` (default 0: the paper's rule) counts only updates at
+   or after that trial time: a speed- or load-change run sets the change's time, so it walks on
+   through a hold before the change and stops once it re-holds after it.
 
 The learner runs between blocks of `sim.BLOCK_STEPS` 1 kHz steps, on the window that a detected
 cycle start closed in that block (at most one per block: strides are ≫ 50 ms), so the LSTD-Q solve
@@ -60,6 +62,7 @@ class ProtocolConfig:
   window_cycles: int = field(5, Integer(1))  # cycles averaged per state / action update
   stop_tol: float = field(0.01, Range(0.0, 1.0, lo_open=True))  # |η̄ − η_t| tolerance of the stopping rule
   stop_count: int = field(10, Integer(1))  # consecutive action updates inside the tolerance to stop
+  stop_after_s: float = field(0.0, Range(0.0, 10800.0))  # the stopping rule counts updates from this trial time (s) on
   max_assist_s: float = field(900.0, Range(0.0, 7200.0, lo_open=True))  # 15 min cap on assisted walking
   zero_torque_s: float = field(120.0, Range(0.0, 3600.0))  # zero-torque walking before assistance (2 min)
   ramp_cycles: int = field(15, Integer(0))  # assist ramp, detected gait cycles
@@ -120,6 +123,7 @@ class ProtocolConfig:
         alpha=f(self.alpha), eta_target=f(self.eta_target),
         window_cycles=np.asarray(self.window_cycles, np.int32), stop_tol=f(self.stop_tol),
         stop_count=np.asarray(self.stop_count, np.int32),
+        stop_after_s=f(self.stop_after_s),
         max_assist_s=f(self.max_assist_s), zero_torque_s=f(self.zero_torque_s),
         bounds=f([self.peak_bounds_pct, self.offset_bounds_pct]), min_gap_pct=f(self.min_gap_pct),
         personalizer=self.personalizer.traced())
@@ -127,11 +131,15 @@ class ProtocolConfig:
   def as_dict(self) -> dict:
     """Plain nested tables (TOML, manifests): the personalizer as {"method": name, ...}."""
     d = {f: getattr(self, f) for f in FIELDS if f != "personalizer"}
+    # A field added after studies were written appears only when set, so that their manifests and
+    # chunk fingerprints (which hold this table) stay valid.
+    d = {k: v for k, v in d.items() if not (k in _LATER_FIELDS and v == _LATER_FIELDS[k])}
     return {**d, "personalizer": personalizers.as_dict(self.personalizer)}
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(ProtocolConfig))
-TRACED_FIELDS = ("alpha", "eta_target", "window_cycles", "stop_tol", "stop_count", "max_assist_s", "zero_torque_s",
+_LATER_FIELDS = {"stop_after_s": 0.0}  # field: its default (see `as_dict`)
+TRACED_FIELDS = ("alpha", "eta_target", "window_cycles", "stop_tol", "stop_count", "stop_after_s", "max_assist_s", "zero_torque_s",
                  "peak_bounds_pct", "offset_bounds_pct", "min_gap_pct")
 
 
@@ -143,6 +151,7 @@ class ProtocolParams:
   window_cycles: jax.Array  # int: cycles averaged per window
   stop_tol: jax.Array
   stop_count: jax.Array  # int: consecutive windows in tolerance to stop
+  stop_after_s: jax.Array  # s of trial time from which those windows count
   max_assist_s: jax.Array
   zero_torque_s: jax.Array
   bounds: jax.Array  # (2, 2): [[peak lo, hi], [offset lo, hi]], %
@@ -212,7 +221,9 @@ def on_window(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, eta_bar,
   do = jnp.asarray(do, bool)
   x = p.alpha * (eta_bar - p.eta_target)  # eq. 3
   window_in_tol = jnp.abs(eta_bar - p.eta_target) <= p.stop_tol
-  in_tol = jnp.where(window_in_tol, s.in_tol + 1, 0)
+  # The stopping rule's count: only updates at or after `stop_after_s` (0: all, the paper's rule; a
+  # change run sets the event's time, so it stops once it re-holds: `report.hold_time`'s test).
+  in_tol = jnp.where(window_in_tol & (time_s >= p.stop_after_s), s.in_tol + 1, 0)
   stop = in_tol >= p.stop_count
   window = Window(do=do, eta_bar=eta_bar, x=x, cost=((eta_bar - p.eta_target) / p.stop_tol) ** 2,
                   in_tol=window_in_tol, timing=s.timing)

@@ -28,7 +28,6 @@ studies on the leading chunks that all their settings have finished (heldout.py 
 sensitivity.py --partial, into OUT/heldout/partial/ and OUT/sensitivity/partial/).
 """
 
-import dataclasses
 import pathlib
 import shutil
 import sys
@@ -103,8 +102,7 @@ def main(argv=None):
     t = base.protocol.zero_torque_s + args.change_after
     for kind, ev in (("speed", {"event_speed_factor": 1.2}), ("load", {"event_load_kg": 10.0})):
       for m in ("lspi", "lspi_all", "bayesopt", "cmaes"):
-        spec = dataclasses.replace(named[m], event_time_s=t, **ev)
-        runs.append((h / "changes" / kind / m, dataclasses.replace(spec, protocol=spec.protocol.replace(stop_count=10 ** 6))))
+        runs.append((h / "changes" / kind / m, heldout.change_spec(named[m], t, **ev)))
   runs.append((h / "test" / "bayesopt_fit", named["bayesopt_fit"]))
   if args.part in ("all", "methods"):
     study.compute(runs, progress=not args.quiet, lanes=args.lanes, methods=jax.default_backend() != "cpu")

@@ -9,7 +9,7 @@
    with and without the marginal-likelihood fit of its hyperparameters, CMA-ES with and without the
    prior's start, and the oracle (the ceiling).
 3. With `--changes`, the speed (× `--speed-factor`) and load (+ `--load-kg`) changes after
-   `--change-after` s of assisted walking, stopping rule off, for the methods named in
+   `--change-after` s of assisted walking (the stopping rule counting from the change), for the methods named in
    `--change-methods`: the fraction that re-held |η̄ − η_t| <= tol for stop_count windows after the
    change and the median time to do so (OUT/changes/).
 
@@ -130,16 +130,21 @@ def paired_rows(studies: dict, ceiling) -> dict:
   return rows
 
 
+def change_spec(spec: study.StudySpec, t_event: float, **event) -> study.StudySpec:
+  """`spec` with a change (`event`: a StudySpec event field) at trial time `t_event` (s), its
+  stopping rule counting only the updates from the change on (`stop_after_s`): a run walks on
+  through a hold before the change and stops once it re-holds after it (`report.hold_time`'s test)."""
+  spec = dataclasses.replace(spec, event_time_s=t_event, **event)
+  return dataclasses.replace(spec, protocol=spec.protocol.replace(stop_after_s=t_event))
+
+
 def changes(base: study.StudySpec, methods: list, named: dict, args, out: pathlib.Path) -> dict:
-  """Re-hold after a speed and a load change (the stopping rule off so that every method goes on)."""
+  """Re-hold after a speed and a load change (each run stops once it re-holds after the change)."""
   count, p = base.protocol.stop_count, base.protocol
   t_event = p.zero_torque_s + args.change_after
   res = {}
   for kind, ev in (("speed", {"event_speed_factor": args.speed_factor}), ("load", {"event_load_kg": args.load_kg})):
-    runs = []
-    for m in methods:
-      spec = dataclasses.replace(named[m], event_time_s=t_event, **ev)
-      runs.append((m, dataclasses.replace(spec, protocol=spec.protocol.replace(stop_count=10 ** 6))))
+    runs = [(m, change_spec(named[m], t_event, **ev)) for m in methods]
     if args.partial and not any(study.finished_chunks(sp, out / kind / m) for m, sp in runs):
       print(f"hipexo: partial: no {kind}-change run has a finished chunk yet; left out", file=sys.stderr)
       continue

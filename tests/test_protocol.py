@@ -38,6 +38,33 @@ def test_stops_after_ten_consecutive_in_tolerance():
   assert int(states[12].in_tol) == 9
 
 
+def test_stop_after_counts_only_the_updates_from_that_time():
+  """`stop_after_s` = 5 (a change at t = 5 s; here update i is at t = i s), every window in
+  tolerance and exploring: the run stops at the update at t = 14, the 10th from t = 5, which is
+  `report.hold_time(after_s=5)` of the run with the rule off; up to it the two runs' timings are
+  the same, after it the timing holds. The default counts from the start (stops at t = 9)."""
+  from hipexo_jax import report
+  etas = [0.161] * 20
+  on = scripted(CFG.replace(stop_after_s=5.0), etas, explore=(2.0, 2.0))
+  off = scripted(CFG.replace(stop_count=10 ** 6), etas, explore=(2.0, 2.0))
+  assert [bool(s.converged) for s in on].index(True) == 14 and not any(bool(s.converged) for s in off)
+  hold = report.hold_time(np.asarray(off[-1].records.time_s)[None], np.asarray(off[-1].records.eta)[None],
+                          CFG.eta_target, CFG.stop_tol, CFG.stop_count, after_s=5.0)
+  assert float(hold[0]) == float(on[-1].t_stop) == 14.0
+  np.testing.assert_array_equal(np.asarray(on[14].timing), np.asarray(on[13].timing))  # held at the stop
+  for i in range(14):
+    np.testing.assert_array_equal(np.asarray(on[i].timing), np.asarray(off[i].timing))
+  assert float(np.abs(np.asarray(off[13].timing) - np.asarray(off[0].timing)).max()) > 0  # it did explore
+  assert [bool(s.converged) for s in scripted(CFG, etas)].index(True) == 9
+
+
+def test_stop_after_is_in_a_manifest_only_when_set():
+  """A field added after studies were written leaves their manifests (and so their chunks'
+  fingerprints) as they were: absent at its default, present when set."""
+  assert "stop_after_s" not in CFG.as_dict()
+  assert CFG.replace(stop_after_s=360.0).as_dict()["stop_after_s"] == 360.0
+
+
 def test_tolerance_edge():
   # |η − η_t| <= 0.01 counts (0.0099 either side), 0.0102 does not (float32 blurs the exact edge).
   assert int(scripted(CFG, [0.1699])[0].in_tol) == 1
@@ -92,6 +119,7 @@ def test_policy_updates_every_fifteen_samples():
     (dict(eta_target=0.0), "eta_target"), (dict(peak_bounds_pct=(40.0, 15.0)), "peak_bounds_pct"),
     (dict(peak_bounds_pct=(50.0, 60.0), offset_bounds_pct=(30.0, 52.0)), "offset_bounds_pct"),
     (dict(out_of_bounds="wrap"), "out_of_bounds"), (dict(samples="some"), "samples"),
+    (dict(stop_after_s=-1.0), "stop_after_s"),
 ])
 def test_bad_config_rejected(kw, field):
   """Protocol fields and the personalizer's (LSPI's) alike, by name, with the allowed range."""

@@ -137,7 +137,6 @@ def test_at_scale_methods_group_equals_each_study_alone(tmp_path):
   the oracle, BO, CMA-ES with and without the prior, LSPI with the prior, and three speed-change
   runs with the stopping rule off (a traced `stop_count`) in one loop; every study equals its own
   run. BO with the fit is left out: two BO members in one loop are refused on a CPU."""
-  import dataclasses
   import xarray as xr
   sys.path.insert(0, str(ROOT / "studies"))
   import _common
@@ -150,8 +149,7 @@ def test_at_scale_methods_group_equals_each_study_alone(tmp_path):
   named = dict(heldout.settings(base, dict(heldout.DEFAULT_LEVELS), prior_lib.load(str(ROOT / "results" / "landscapes256_seed1" / "prior.json"))))
   runs = [(n, named[n]) for n in ("oracle", "bayesopt", "cmaes", "cmaes_prior", "lspi_prior")]
   for m in ("lspi", "lspi_all", "cmaes"):
-    sp = dataclasses.replace(named[m], event_time_s=base.protocol.zero_torque_s + 4.0, event_speed_factor=1.2)
-    runs.append((f"speed_{m}", dataclasses.replace(sp, protocol=sp.protocol.replace(stop_count=10 ** 6))))
+    runs.append((f"speed_{m}", heldout.change_spec(named[m], base.protocol.zero_torque_s + 4.0, event_speed_factor=1.2)))
   assert [len(g) for g in study.lane_groups(runs, methods=True)] == [len(runs)]
   study.compute([(tmp_path / "lanes" / n, sp) for n, sp in runs], progress=False, methods=True)
   for n, sp in runs:
