@@ -135,7 +135,7 @@ def test_at_scale_methods_group_equals_each_study_alone(tmp_path):
   """The held-out study's non-LSPI methods and change runs as at_scale.py groups them on a GPU
   (`compute(methods=True)`; on 2 held-out subjects, the short protocol, about 5 min on 2 cores):
   the oracle, BO, CMA-ES with and without the prior, LSPI with the prior, and three speed-change
-  runs with the stopping rule off (a traced `stop_count`) in one loop; every study equals its own
+  runs (`heldout.change_spec`: the rule counting from the change, a traced `stop_after_s`) in one loop; every study equals its own
   run. BO with the fit is left out: two BO members in one loop are refused on a CPU."""
   import xarray as xr
   sys.path.insert(0, str(ROOT / "studies"))

@@ -90,3 +90,27 @@ def test_segments_do_not_change_results_and_report_progress(bodies, pair, monkey
   np.testing.assert_allclose(seen[-1].sim_time_s, r["sim_time_s"])
   assert seen[-1].running.sum() == 0 or np.max(seen[-1].sim_time_s) >= seen[-1].max_time_s - 0.1
   assert all(p.subjects == len(BATCH) and p.compile_s >= 0 for p in seen)
+
+
+def test_a_change_run_that_stops_at_the_re_hold_is_the_rule_off_run_until_then():
+  """A speed change at t = 6 s on 4 adults, every window in tolerance (tol 0.5): with the stopping
+  rule counting from the change (`heldout.change_spec`'s `stop_after_s`) each run stops at the
+  update that `report.hold_time(after_s=6)` finds in the run with the rule off, and its records
+  up to there are that run's, bit for bit (the physics and the learner unchanged; at the stop the
+  timing holds)."""
+  from hipexo_jax import population, report
+  subs, _ = population.sample("adults", CHUNK, seed=4, event={"event_time_s": 6.0, "event_speed_factor": 1.2})
+  cfg = SHORT.replace(stop_tol=0.5)
+  off = trials.run(subs, cfg.replace(stop_count=10 ** 6), seed=7)
+  on = trials.run(subs, cfg.replace(stop_after_s=6.0), seed=7)
+  hold = report.hold_time(off["rec_time_s"], off["rec_eta"], cfg.eta_target, cfg.stop_tol, cfg.stop_count, after_s=6.0)
+  assert np.isfinite(hold).all() and on["converged"].all() and not off["converged"].any()
+  n = on["action_updates"]
+  assert (n < off["action_updates"]).all()  # it stopped before the cap
+  for i in range(CHUNK):
+    assert on["rec_time_s"][i, n[i] - 1] == hold[i]
+    for k in ("rec_time_s", "rec_eta"):  # every window, the stopping one included
+      np.testing.assert_array_equal(on[k][i, :n[i]], off[k][i, :n[i]], err_msg=k)
+    for k in ("rec_t_peak", "rec_t_offset", "rec_u"):  # the actions before it (at the stop the timing holds)
+      np.testing.assert_array_equal(on[k][i, :n[i] - 1], off[k][i, :n[i] - 1], err_msg=k)
+    assert (on["rec_u"][i, n[i] - 1] == 0).all() and on["rec_t_peak"][i, n[i] - 1] == on["rec_t_peak"][i, n[i] - 2]
