@@ -29,8 +29,9 @@ def test_streamed_subjects_equal_their_runs_alone_at_the_corners():
       got[int(i)] = {k: x[j] for k, x in r.items()}
   compiled = trials.advance_batch.cache_size(), trials._put_lanes.cache_size()
   st = trials.stream([(s, i, None) for i, s in enumerate(subs)], SHORT, lanes=2, seed=5, on_done=on_done, refill=1)
-  # one loop signature for the first batch and every refilled one (a refill is not a recompile)
-  assert trials.advance_batch.cache_size() - compiled[0] <= 1 and trials._put_lanes.cache_size() - compiled[1] == 1
+  # one loop signature for the first batch and every refilled one (a refill is not a recompile; 0
+  # new where an earlier test in this worker streamed the same shapes)
+  assert trials.advance_batch.cache_size() - compiled[0] <= 1 and trials._put_lanes.cache_size() - compiled[1] <= 1
   # and a chunked run of as many lanes reuses it (its batch is committed as the stream's is)
   alone = trials.run(subs[:2], SHORT, seed=5)
   assert trials.advance_batch.cache_size() - compiled[0] <= 1

@@ -168,7 +168,7 @@ def test_streamed_rerun_keeps_the_finished_subjects_of_an_unfinished_chunk(refer
   pending = tmp_path / "chunks" / "pending" / "chunk_00000"
   rows = sorted(p.name for p in pending.glob("row_*.npz"))
   assert rows == ["row_00000.npz", "row_00001.npz"] and not list((tmp_path / "chunks").glob("chunk_*.npz"))
-  _flip_byte(pending / "row_00001.npz")
+  _truncate(pending / "row_00001.npz")
   monkeypatch.setattr(trials, "stream", stop_after(10 ** 6))
   resumed = xr.load_dataset(study.run_study(spec(CHUNK), tmp_path, progress=False, lanes=2))
   assert runs == [5, 5 - 1]  # the first run's 5 subjects; then all but the intact row's
