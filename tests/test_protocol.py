@@ -56,6 +56,7 @@ def test_stop_after_counts_only_the_updates_from_that_time():
     np.testing.assert_array_equal(np.asarray(on[i].timing), np.asarray(off[i].timing))
   assert float(np.abs(np.asarray(off[13].timing) - np.asarray(off[0].timing)).max()) > 0  # it did explore
   assert [bool(s.converged) for s in scripted(CFG, etas)].index(True) == 9
+  assert not any(bool(s.converged) for s in scripted(CFG.replace(stop_after_s=10800.0), etas))  # the top of the range
 
 
 def test_stop_after_is_in_a_manifest_only_when_set():
