@@ -1,0 +1,46 @@
+"""Whether a change left the default protocol's results as they were: runs LSPI and CMA-ES on the
+corners of the accepted bodies and speeds (30 kg / 1.2 m at the fastest speed, 200 kg / 2.2 m at the
+slowest, 200 kg / 1.2 m at the fastest with an error-effort human), the nominal subject and 4
+sampled adults, on a protocol cut to 20 s + 90 s, and writes every output array to OUT.npz. Run it
+on the code before the change and after it, then compare the two files:
+
+  git worktree add /tmp/old REV
+  (cd /tmp/old && PYTHONPATH=/tmp/old python /path/to/sims/identity_probe.py /tmp/old.npz)
+  python sims/identity_probe.py /tmp/new.npz --against /tmp/old.npz   # exit 1 if any array differs
+"""
+
+import argparse
+import sys
+
+import numpy as np
+
+from hipexo_jax import lspi, population, protocol, trials
+from hipexo_jax.subjects import RANGES, Subject
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("out", help="the .npz to write")
+  ap.add_argument("--against", help="an earlier run's .npz: compare every array (NaNs equal)")
+  args = ap.parse_args(argv)
+  m, h, v = RANGES["body_mass_kg"], RANGES["height_m"], RANGES["speed_mps"]
+  subs = [Subject(body_mass_kg=m[0], height_m=h[0], speed_mps=v[1]), Subject(body_mass_kg=m[1], height_m=h[1], speed_mps=v[0]),
+          Subject(body_mass_kg=m[1], height_m=h[0], speed_mps=v[1], adaptation="error_effort"), Subject()]
+  subs += population.sample("adults", 4, seed=0)[0]
+  cfg = protocol.ProtocolConfig(zero_torque_s=20.0, ramp_cycles=5, max_assist_s=90.0, capacity=64, metrics_cycles=10,
+                                stop_count=3, personalizer=lspi.LSPIConfig(update_period=3))
+  out = {}
+  for name, c in (("lspi", cfg), ("cmaes", cfg.replace(personalizer="cmaes"))):
+    out.update({f"{name}/{k}": np.asarray(x) for k, x in trials.run(subs, c, seed=3).items()})
+  np.savez(args.out, **out)
+  print(f"{len(out)} arrays, {len(subs)} subjects -> {args.out}")
+  if args.against:
+    old = np.load(args.against)
+    differ = sorted(set(old.files) ^ set(out)) + [k for k in old.files if k in out and not np.array_equal(old[k], out[k], equal_nan=True)]
+    print(f"against {args.against}: {len(differ)} of {len(out)} arrays differ" + (f": {', '.join(differ)}" if differ else ""))
+    return 1 if differ else 0
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
