@@ -199,9 +199,12 @@ class BOConfig(StaticConfig):
       def init_fn(params, problem: Problem, timing0, key):
         return init(m), timing0
 
+      def update(a):
+        s, problem, w, key = a
+        return tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, w.cost, w.in_tol, key, n0, ls, noise)
+
       def tell_ask_fn(params, problem: Problem, s: BOState, w: Window, key):
-        return only_if(w.do, lambda: tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, w.cost,
-                                               w.in_tol, key, n0, ls, noise), (s, w.timing))
+        return only_if(w.do, update, (s, problem, w, key), (s, w.timing))
 
       return Personalizer(self.name, init_fn, tell_ask_fn, lambda s: {"observations": s.n})
 
@@ -211,15 +214,16 @@ class BOConfig(StaticConfig):
     def init_fit(params, problem: Problem, timing0, key):
       return (init(m), h0), timing0
 
+    def update_fit(a):
+      (s, h), problem, w, key = a
+      s = observe(s, problem.bounds, w.timing, w.cost)
+      h = fit(s, h, steps, lr)
+      s, nxt = tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, w.cost, w.in_tol, key, n0,
+                        jnp.exp(h.log_length_scale), jnp.exp(h.log_noise), observed=True)
+      return (s, h), nxt
+
     def tell_ask_fit(params, problem: Problem, state, w: Window, key):
-      def update():
-        s, h = state
-        s = observe(s, problem.bounds, w.timing, w.cost)
-        h = fit(s, h, steps, lr)
-        s, nxt = tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, w.cost, w.in_tol, key, n0,
-                          jnp.exp(h.log_length_scale), jnp.exp(h.log_noise), observed=True)
-        return (s, h), nxt
-      return only_if(w.do, update, (state, w.timing))
+      return only_if(w.do, update_fit, (state, problem, w, key), (state, w.timing))
 
     def report_fit(state):
       s, h = state

@@ -149,9 +149,12 @@ class CMAESConfig(StaticConfig):
       t0 = start_timing(params.init_timing, timing0)
       return init(problem.bounds, problem.min_gap_pct, t0, sigma0, jax.random.fold_in(key, 1)), t0
 
+    def update(a):
+      s, problem, w, key = a
+      return tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, w.cost, w.in_tol, key)
+
     def tell_ask_fn(params, problem: Problem, s: CMAState, w: Window, key):
-      return only_if(w.do, lambda: tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, w.cost,
-                                             w.in_tol, key), (s, w.timing))
+      return only_if(w.do, update, (s, problem, w, key), (s, w.timing))
 
     return Personalizer(self.name, init_fn, tell_ask_fn,
                         lambda s: {"generations": s.generation, "final_sigma": s.sigma})

@@ -14,14 +14,15 @@ must stay in; `window` is what every method sees at the end of a measurement win
 η̄ at the timing just walked. The protocol (`protocol.py`) owns the stopping rule, the records
 and the timing, and knows no method by name.
 
-A method that is expensive per window runs its update under `only_if(window.do, ...)`, so that a
-batch in which no subject closed a window skips it.
+A method that is expensive per window runs its update under `only_if(window.do, ...)`, so that
+under vmap only the subjects that closed a window compute it.
 """
 
 from typing import Callable, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
 
 from hipexo_jax.pytrees import pytree
 from hipexo_jax.validation import check_fields
@@ -93,14 +94,63 @@ def apply_action(problem: Problem, timing, u, clip):
   return new, new - timing
 
 
-def only_if(do, f, otherwise):
-  """f() where `do`, else `otherwise`, computing f only when some subject of the batch needs it.
+def only_if(do, f, args, otherwise):
+  """f(args) where `do`, else `otherwise`, computing f only for the subjects that need it.
 
-  A `lax.cond` under vmap computes both branches for every subject; a while loop of at most one
-  iteration runs, under vmap, while any subject's predicate holds, so a batch in which no
-  window closes skips f. Bayesian optimization's GP (a 48-point factorization and 489 posterior
-  points) would otherwise run every 50-step block for every subject, ~100 times per window.
+  `f` may close over static values only; everything traced that it reads comes in `args` (a
+  pytree). For one subject it is a while loop of at most one iteration. Under vmap, on one
+  device, the batch is compacted (`_compacted`): the subjects whose `do` holds are gathered, at
+  most `gather_width(n)` at a time, f runs on those rows only and the results are scattered
+  back, so a block of a 256-lane batch in which 2 subjects close a window pays 4 of f, not 256.
+  Bayesian optimization's GP (a 48-point factorization and 489 posterior points, and with the
+  fit 20 Adam steps through it) was otherwise the whole batch's work at ~90 % of the 50-step
+  blocks. Each subject's result is f of its own row, so it is the same whatever the batch
+  (`tests/test_personalizers.py::test_only_if_under_vmap`). On several devices the gather would
+  cross them, so there every subject computes f while any needs it (the masked while loop).
   """
+  return _gate(f)(jnp.asarray(do, bool), args, otherwise)
+
+
+def gather_width(n: int) -> int:
+  """Subjects gathered per pass of `only_if` in a batch of n: n/64 (a GPU pays per pass, not per
+  row) but at least 4 (on a CPU about 2 of 256 subjects close a window in a block)."""
+  return min(n, max(4, -(-n // 64)))
+
+
+def _gate(f):
+  def masked(do, args, otherwise):
+    body = lambda c: (jnp.zeros((), bool), f(args))
+    return jax.lax.while_loop(lambda c: c[0], body, (do, otherwise))[1]
+
+  gated = custom_vmap(masked)
+
+  @gated.def_vmap
+  def rule(n, in_batched, do, args, otherwise):
+    full = lambda x, b: x if b else jnp.broadcast_to(x, (n,) + jnp.shape(x))
+    do = full(do, in_batched[0])
+    args = jax.tree.map(full, args, in_batched[1])
+    otherwise = jax.tree.map(full, otherwise, in_batched[2])
+    if jax.device_count() > 1:
+      out = jax.vmap(masked)(do, args, otherwise)  # the masked while loop: no gather across devices
+    else:
+      out = _compacted(f, do, args, otherwise, gather_width(n))
+    return out, jax.tree.map(lambda _: True, out)
+
+  return gated
+
+
+def _compacted(f, do, args, otherwise, k: int):
+  """The batched `only_if` on one device: while a row still needs f, gather the first k such rows
+  (padded with an out-of-range index, whose gathered row is a clipped copy and whose result is
+  dropped), run vmap(f) on them and scatter the results back."""
+  n = do.shape[0]
+
   def body(c):
-    return jnp.zeros((), bool), f()
-  return jax.lax.while_loop(lambda c: c[0], body, (jnp.asarray(do, bool), otherwise))[1]
+    left, out = c
+    idx = jnp.nonzero(left, size=k, fill_value=n)[0]
+    rows = jax.tree.map(lambda x: x[jnp.minimum(idx, n - 1)], args)
+    res = jax.vmap(f)(rows)
+    out = jax.tree.map(lambda o, r: o.at[idx].set(r, mode="drop"), out, res)
+    return left.at[idx].set(False, mode="drop"), out
+
+  return jax.lax.while_loop(lambda c: jnp.any(c[0]), body, (do, otherwise))[1]

@@ -1,4 +1,5 @@
-"""Whether a change left the default protocol's results as they were: runs LSPI and CMA-ES on the
+"""Whether a change left the default protocol's results as they were: runs LSPI, CMA-ES and BO (with and
+without the hyperparameter fit) on the
 corners of the accepted bodies and speeds (30 kg / 1.2 m at the fastest speed, 200 kg / 2.2 m at the
 slowest, 200 kg / 1.2 m at the fastest with an error-effort human), the nominal subject and 4
 sampled adults, on a protocol cut to 20 s + 90 s, and writes every output array to OUT.npz. Run it
@@ -14,7 +15,7 @@ import sys
 
 import numpy as np
 
-from hipexo_jax import lspi, population, protocol, trials
+from hipexo_jax import bayesopt, lspi, population, protocol, trials
 from hipexo_jax.subjects import RANGES, Subject
 
 
@@ -30,7 +31,8 @@ def main(argv=None):
   cfg = protocol.ProtocolConfig(zero_torque_s=20.0, ramp_cycles=5, max_assist_s=90.0, capacity=64, metrics_cycles=10,
                                 stop_count=3, personalizer=lspi.LSPIConfig(update_period=3))
   out = {}
-  for name, c in (("lspi", cfg), ("cmaes", cfg.replace(personalizer="cmaes"))):
+  for name, c in (("lspi", cfg), ("cmaes", cfg.replace(personalizer="cmaes")), ("bayesopt", cfg.replace(personalizer="bayesopt")),
+                  ("bayesopt_fit", cfg.replace(personalizer=bayesopt.BOConfig(fit_hypers=True)))):
     out.update({f"{name}/{k}": np.asarray(x) for k, x in trials.run(subs, c, seed=3).items()})
   np.savez(args.out, **out)
   print(f"{len(out)} arrays, {len(subs)} subjects -> {args.out}")

@@ -236,18 +236,55 @@ def test_a_new_personalizer_plugs_in_without_changing_the_protocol():
 
 
 def test_only_if_under_vmap():
-  """The batch-gated update: f's value where `do`, the old value elsewhere, and f is skipped
-  (its iteration count is zero) when no subject of the batch needs it."""
+  """The batch-gated update: f's value where `do`, the old value elsewhere; f is skipped when no
+  subject of the batch needs it and otherwise computed on the gathered rows only (passes of
+  `gather_width` rows). A row's value does not depend on which other rows are gathered with it
+  nor on the batch's size (bit for bit); against f compiled alone it may differ in the last bit
+  (XLA fuses the gather into f: this f's Cholesky input differs by one rounding in 46 of 256
+  rows), so that is checked to 1e-6. That the protocol's results are unchanged by the gather is
+  measured on BO and CMA-ES runs by `sims/identity_probe.py` (0 of 94 arrays differ)."""
   calls = []
-  def f(x):
-    jax.debug.callback(lambda: calls.append(1))
-    return x * 2.0 + 1.0
-  g = jax.jit(jax.vmap(lambda do, x: personalizer.only_if(do, lambda: f(x), x)))
-  x = jnp.arange(4.0)
-  np.testing.assert_array_equal(g(jnp.array([True, False, True, False]), x), [1.0, 1.0, 5.0, 3.0])
+
+  def f(a):
+    x, key = a
+    jax.debug.callback(lambda v: calls.append(np.shape(v)[0] if np.ndim(v) == 2 else 1), x)  # rows computed
+    m = jnp.outer(x, x) + jnp.eye(3) * (1.0 + jax.random.uniform(key))
+    return jnp.linalg.cholesky(m).sum(0)
+
+  gate = lambda do, x, k, o: personalizer.only_if(do, f, (x, k), o)
+  n = 256
+  x = jax.random.normal(jax.random.key(0), (n, 3))
+  keys = jax.random.split(jax.random.key(1), n)
+  old = jnp.full((n, 3), -7.0)
+  g = jax.jit(jax.vmap(gate))
+  k = personalizer.gather_width(n)
+  assert (k, personalizer.gather_width(3), personalizer.gather_width(6400)) == (4, 3, 100)
+  do = np.zeros(n, bool)
+  do[[3, 17, 18, 100, 200, 255]] = True  # 6 rows: 2 passes of 4
+  got = np.asarray(g(jnp.asarray(do), x, keys, old))
   jax.effects_barrier()
-  assert calls, "f must run when some subject needs it"
+  assert sum(calls) == 2 * k, f"f computed {sum(calls)} rows for 6 subjects; expected 2 passes of {k}"
+  alone = jax.jit(f)
+  for i in range(n):
+    if do[i]:
+      np.testing.assert_allclose(got[i], np.asarray(alone((x[i], keys[i]))), rtol=1e-6)
+    else:
+      np.testing.assert_array_equal(got[i], -7.0)
   calls.clear()
-  np.testing.assert_array_equal(g(jnp.zeros(4, bool), x), x)
+  np.testing.assert_array_equal(g(jnp.zeros(n, bool), x, keys, old), old)
   jax.effects_barrier()
   assert not calls, "f ran although no subject needed it"
+  # Whatever else is gathered, whatever the batch's size, nested vmaps: the same bits per row.
+  every = np.asarray(g(jnp.ones(n, bool), x, keys, old))
+  np.testing.assert_array_equal(every[do], got[do])
+  rng = np.random.default_rng(0)
+  for _ in range(5):
+    some = rng.random(n) < rng.uniform(0.02, 0.5)
+    np.testing.assert_array_equal(np.asarray(g(jnp.asarray(some), x, keys, old))[some], every[some])
+  np.testing.assert_array_equal(g(jnp.ones(3, bool), x[:3], keys[:3], old[:3]), every[:3])
+  gg = jax.jit(jax.vmap(jax.vmap(gate)))
+  np.testing.assert_array_equal(gg(jnp.asarray(do).reshape(16, 16), x.reshape(16, 16, 3), keys.reshape(16, 16),
+                                   old.reshape(16, 16, 3)).reshape(n, 3), got)
+  # One subject, unbatched: the while loop of at most one iteration.
+  np.testing.assert_allclose(personalizer.only_if(True, f, (x[3], keys[3]), old[3]), got[3], rtol=1e-6)
+  np.testing.assert_array_equal(personalizer.only_if(False, f, (x[3], keys[3]), old[3]), old[3])
