@@ -1,4 +1,6 @@
-"""Sharding the subject axis over 4 forced host devices gives the single-device results."""
+"""Sharding the subject axis over 4 forced host devices gives the single-device results (LSPI, and
+CMA-ES, whose gated update gathers rows on one device and keeps the masked loop on several:
+`personalizer.only_if`)."""
 
 import json
 import os
@@ -17,6 +19,7 @@ bodies = [subjects.Subject(body_mass_kg=m, height_m=h) for m, h in ((80, 1.72), 
 sys.path.insert(0, %r)
 from short import SHORT
 r = trials.run(bodies, SHORT, seed=3)
+r.update({"cmaes/" + k: v for k, v in trials.run(bodies, SHORT.replace(personalizer="cmaes"), seed=3).items()})
 got = {}
 def on_done(idx, res):
   for j, i in enumerate(idx):
@@ -50,6 +53,7 @@ def test_four_devices_equal_one():
     for k, v in one[group].items():
       np.testing.assert_array_equal(np.asarray(four[group][k]), np.asarray(v), err_msg=f"{group}.{k}")
   # Streamed through 2 lanes (refilled mid-run), on 4 devices: each subject's one-device results.
+  assert any(k.startswith("cmaes/") for k in one["trials"])
   for i, row in enumerate(four["streamed"]):
     for k, v in row.items():
       np.testing.assert_array_equal(np.asarray(v), np.asarray(one["trials"][k][i]), err_msg=f"streamed.{k}[{i}]")
