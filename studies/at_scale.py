@@ -1,8 +1,8 @@
 """The held-out study (`heldout.py`) and the tuning study (`sensitivity.py`) at population scale, in
 the fewest compiled loops: a GPU lease pays ~1 min of compile and ~150 s of per-step latency per
 loop whatever its lane count, so every LSPI setting of both studies (25 × the subjects) runs as
-lanes of one loop; then the oracle, BO, BO with the hyperparameter fit, CMA-ES (with and without
-the prior) and the eight speed- and load-change runs (`heldout.py --changes`) as lanes of one more
+lanes of one loop; then the oracle, CMA-ES (with and without the prior), BO, BO with the
+hyperparameter fit and the eight speed- and load-change runs (`heldout.py --changes`) as lanes of one more
 (`study.compute(methods=True)`: each lane runs every method and walks its own, bit-identical to
 each method's own run). On a CPU, where a loop's time is its arithmetic and two BO members in
 one loop hang XLA:CPU (`personalizers.Lanes.gpu_only`), those run one loop each instead.
@@ -95,15 +95,16 @@ def main(argv=None):
   if args.part in ("all", "lspi"):
     study.compute([(h / "test" / n, named[n]) for n in lspi] +
                   [(s / n, sp) for n, sp in sens.items() if n not in same], progress=not args.quiet, lanes=args.lanes)
-  # On a CPU these run one after another: the cheapest first, BO with its hyperparameter fit (~2.5 h
-  # of CPU per 32 subjects) last, so that a run cut off has finished the most methods.
-  runs = [(h / "test" / n, named[n]) for n in ("oracle", "cmaes", "cmaes_prior", "bayesopt")]
+  # On a CPU these run one after another: the held-out methods first (each 256-subject run about
+  # an hour of 2-core CPU beside the LSPI job since a080015 gathers BO's update), then the eight
+  # change runs (each walks at least to the change and its re-hold), so that a run cut off has
+  # finished the most methods.
+  runs = [(h / "test" / n, named[n]) for n in ("oracle", "cmaes", "cmaes_prior", "bayesopt", "bayesopt_fit")]
   if not args.no_changes:
     t = base.protocol.zero_torque_s + args.change_after
     for kind, ev in (("speed", {"event_speed_factor": 1.2}), ("load", {"event_load_kg": 10.0})):
       for m in ("lspi", "lspi_all", "bayesopt", "cmaes"):
         runs.append((h / "changes" / kind / m, heldout.change_spec(named[m], t, **ev)))
-  runs.append((h / "test" / "bayesopt_fit", named["bayesopt_fit"]))
   if args.part in ("all", "methods"):
     study.compute(runs, progress=not args.quiet, lanes=args.lanes, methods=jax.default_backend() != "cpu")
   share(same, h, s)
