@@ -103,8 +103,8 @@ def only_if(do, f, args, otherwise):
   most `gather_width(n)` at a time, f runs on those rows only and the results are scattered
   back, so a block of a 256-lane batch in which 2 subjects close a window pays 4 of f, not 256.
   Bayesian optimization's GP (a 48-point factorization and 489 posterior points, and with the
-  fit 20 Adam steps through it) was otherwise the whole batch's work at ~90 % of the 50-step
-  blocks. Each subject's result is f of its own row: bit for bit the same whatever else is
+  fit 20 Adam steps through it) was otherwise the whole batch's work in most 50-step blocks (an
+  estimate, not counted: ~90 % at 256 lanes, each closing a window every ~110 blocks). Each subject's result is f of its own row: bit for bit the same whatever else is
   gathered and whatever the batch's size (`tests/test_personalizers.py::test_only_if_under_vmap`;
   against f compiled alone it can differ in the last bit, as any change of the compiled graph
   can; the protocol's results did not: `sims/identity_probe.py`). On several devices the gather would

@@ -95,8 +95,8 @@ def main(argv=None):
   if args.part in ("all", "lspi"):
     study.compute([(h / "test" / n, named[n]) for n in lspi] +
                   [(s / n, sp) for n, sp in sens.items() if n not in same], progress=not args.quiet, lanes=args.lanes)
-  # On a CPU these run one after another: the held-out methods first (each 256-subject run about
-  # an hour of 2-core CPU beside the LSPI job since a080015 gathers BO's update), then the eight
+  # On a CPU these run one after another: the held-out methods first (BO's 256 took 62 min of
+  # 2-core CPU beside the LSPI job once a080015 gathered its update), then the eight
   # change runs (each walks at least to the change and its re-hold), so that a run cut off has
   # finished the most methods.
   runs = [(h / "test" / n, named[n]) for n in ("oracle", "cmaes", "cmaes_prior", "bayesopt", "bayesopt_fit")]

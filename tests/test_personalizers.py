@@ -240,8 +240,9 @@ def test_only_if_under_vmap():
   subject of the batch needs it and otherwise computed on the gathered rows only (passes of
   `gather_width` rows). A row's value does not depend on which other rows are gathered with it
   nor on the batch's size (bit for bit); against f compiled alone it may differ in the last bit
-  (XLA fuses the gather into f: this f's Cholesky input differs by one rounding in 46 of 256
-  rows), so that is checked to 1e-6. That the protocol's results are unchanged by the gather is
+  (XLA compiles the gathered f differently: 46 of 256 rows of this f differ from the ungathered
+  compile in the last bit; which operation rounds differently was not pinned down), so that is
+  checked to 1e-6. That the protocol's results are unchanged by the gather is
   measured on BO and CMA-ES runs by `sims/identity_probe.py` (0 of 94 arrays differ)."""
   calls = []
 
