@@ -148,7 +148,12 @@ EXIT_BAD_INPUT, EXIT_LOCKED, EXIT_OUTPUT, EXIT_INTERRUPTED = 2, 3, 4, 130
 
 
 def guarded(fn, prog: str) -> int:
-  """fn() with every expected failure as one line on stderr and its exit code (above)."""
+  """fn() with every expected failure as one line on stderr and its exit code (above). Ctrl-C is
+  taken by `Deferred`'s handler for the whole call: outside a segment loop it raises at once, and
+  if that KeyboardInterrupt is swallowed (it can land in a garbage-collector callback, whose
+  exceptions Python only prints) the Ctrl-C stays pending, so the next segment loop, or the end
+  of fn(), still exits 130 instead of running on; that KeyboardInterrupt is not printed (the
+  error stays one line). Other unraisable exceptions go to the previous hook."""
   import os
   import sys
   import traceback
@@ -159,8 +164,16 @@ def guarded(fn, prog: str) -> int:
       traceback.print_exc()
     print(f"{prog}: {line}", file=sys.stderr)
     return code
+
+  def unraisable(u, prev=sys.unraisablehook):
+    if not isinstance(u.exc_value, KeyboardInterrupt):  # a swallowed Ctrl-C is kept pending: not printed
+      prev(u)
+  hook, sys.unraisablehook = sys.unraisablehook, unraisable
   try:
-    return fn() or 0
+    with _Handler():
+      code = fn() or 0
+      _INTERRUPT.raise_pending()
+      return code
   except ValueError as e:
     return fail(f"error: {e}", EXIT_BAD_INPUT)
   except study.Locked as e:
@@ -170,43 +183,93 @@ def guarded(fn, prog: str) -> int:
   except OSError as e:
     return fail(f"error: {e.filename or ''}: {e.strerror or e}; finished results are kept", EXIT_OUTPUT)
   except KeyboardInterrupt:
+    _INTERRUPT.pending = False
     settle()
     return fail("interrupted; finished chunks are kept (rerun the same command to resume)", EXIT_INTERRUPTED)
+  finally:
+    sys.unraisablehook = hook
+
+
+class _Interrupt:
+  """The process's one Ctrl-C state: `pending` until a KeyboardInterrupt is raised for it;
+  `held` counts the open `Deferred` blocks (inside one the first Ctrl-C waits for a check)."""
+
+  def __init__(self):
+    self.pending = False
+    self.held = 0
+
+  def on_sigint(self, signum, frame):
+    now = self.pending or not self.held  # a second Ctrl-C, or none held: raise at once
+    self.pending = True  # until a KeyboardInterrupt for it leaves a Deferred block or guarded takes it
+    if now:
+      raise KeyboardInterrupt
+
+  def raise_pending(self):
+    if self.pending:
+      self.pending = False
+      raise KeyboardInterrupt
+
+
+_INTERRUPT = _Interrupt()
+
+
+class _Handler:
+  """Installs `_INTERRUPT.on_sigint` as SIGINT's handler (main thread only: signals reach only the
+  main thread) unless it is already installed, and restores the previous one on exit."""
+
+  def __enter__(self):
+    import signal
+    import threading
+    self._prev = None
+    if threading.current_thread() is threading.main_thread():
+      prev = signal.getsignal(signal.SIGINT)
+      if prev != _INTERRUPT.on_sigint:
+        self._prev = prev
+        signal.signal(signal.SIGINT, _INTERRUPT.on_sigint)
+    return self
+
+  def __exit__(self, kind, value, tb):
+    import signal
+    if self._prev is not None:
+      signal.signal(signal.SIGINT, self._prev)
+    return False
 
 
 class Deferred:
   """Within `with Deferred() as intr:` a first Ctrl-C (SIGINT) is held until `intr.check()`, which
   raises KeyboardInterrupt; the segment loops call it after each segment's results are on the
   host, so the interrupt never lands inside JAX (whose dispatch has bare `except:` clauses that
-  can swallow it) nor while a computation is in flight. A second Ctrl-C raises at once. Off the
-  main thread it holds nothing (signals reach only the main thread)."""
-
-  def __init__(self):
-    self.hit = False
-    self._prev = None
+  can swallow it) nor while a computation is in flight. A second Ctrl-C raises at once. A Ctrl-C
+  still pending from outside the block (see `guarded`) is raised on entry. Off the main thread it
+  holds nothing (signals reach only the main thread)."""
 
   def __enter__(self):
-    import signal
-    import threading
-    if threading.current_thread() is threading.main_thread():
-      self._prev = signal.getsignal(signal.SIGINT)
-      signal.signal(signal.SIGINT, self._handler)
+    self._handler = _Handler().__enter__()
+    _INTERRUPT.held += 1
+    try:
+      _INTERRUPT.raise_pending()
+    except KeyboardInterrupt:
+      self._leave()
+      raise
     return self
 
-  def _handler(self, signum, frame):
-    if self.hit:
-      raise KeyboardInterrupt
-    self.hit = True
+  def _leave(self):
+    _INTERRUPT.held -= 1
+    self._handler.__exit__(None, None, None)
 
-  def check(self):
-    if self.hit:
-      self.hit = False  # delivered
-      raise KeyboardInterrupt
+  @property
+  def hit(self) -> bool:
+    """A Ctrl-C is held, not yet raised."""
+    return _INTERRUPT.pending
+
+  @staticmethod
+  def check():
+    _INTERRUPT.raise_pending()
 
   def __exit__(self, kind, value, tb):
-    import signal
-    if self._prev is not None:
-      signal.signal(signal.SIGINT, self._prev)
+    self._leave()
+    if kind is not None and issubclass(kind, KeyboardInterrupt):
+      _INTERRUPT.pending = False  # delivered: it leaves the block
     if kind is None:
       self.check()  # a Ctrl-C during the last segment: raised now, outside
     return False

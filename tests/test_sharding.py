@@ -114,3 +114,48 @@ def test_a_first_ctrl_c_waits_for_the_segment_a_second_is_at_once():
     with runtime.Deferred():
       os.kill(os.getpid(), signal.SIGINT)
   assert signal.getsignal(signal.SIGINT) is before  # restored
+
+
+def test_a_swallowed_ctrl_c_still_ends_the_run_with_130(capsys, monkeypatch):
+  """The CI failure of 22c034a: a SIGINT outside the segment loops raised its KeyboardInterrupt
+  inside a garbage-collector callback, which Python prints and ignores, and the run went on to
+  exit 0. Here it lands in a `__del__` (ignored the same way): the run must still stop at the next
+  segment loop, before its body, and exit 130 with one line (the ignored KeyboardInterrupt's
+  traceback not printed); and one swallowed after the last
+  segment must still give 130, not 0. The handler is restored afterwards. (Python's own
+  unraisable hook, which prints and ignores, instead of pytest's, which reports; guarded
+  replaces it for the call and restores it.)"""
+  import signal
+  import sys
+  monkeypatch.setattr(sys, "unraisablehook", sys.__unraisablehook__)
+  from hipexo_jax import runtime
+  before = signal.getsignal(signal.SIGINT)
+
+  class Swallowed:
+    def __del__(self):
+      os.kill(os.getpid(), signal.SIGINT)
+      for _ in range(10 ** 4):  # the handler runs here, inside __del__
+        pass
+
+  ran = []
+
+  def run(segment_after):
+    def fn():
+      if not segment_after:
+        with runtime.Deferred():
+          ran.append("segment")
+      Swallowed()
+      ran.append("after")
+      if segment_after:
+        with runtime.Deferred():
+          ran.append("segment")
+    return runtime.guarded(fn, "prog")
+
+  assert run(segment_after=True) == runtime.EXIT_INTERRUPTED and ran == ["after"]
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and err[0].startswith("prog: interrupted"), err  # the ignored one not printed
+  ran.clear()
+  assert run(segment_after=False) == runtime.EXIT_INTERRUPTED and ran == ["segment", "after"]
+  assert signal.getsignal(signal.SIGINT) is before
+  assert runtime.guarded(lambda: None, "prog") == 0  # nothing left pending
+  assert sys.unraisablehook is sys.__unraisablehook__
