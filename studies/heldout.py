@@ -118,15 +118,26 @@ def row(ds, ceiling=None) -> dict:
   return out
 
 
+def leader(rows: dict):
+  """The learner (not the oracle) with the highest success rate, then the shortest median time."""
+  learners = [n for n in rows if n != "oracle"]
+  return max(learners, key=lambda n: (rows[n]["success_rate"], -(rows[n]["median_time_to_converge_s"] or np.inf)),
+             default=None)
+
+
 def paired_rows(studies: dict, ceiling) -> dict:
-  """`row` per method, with each method against the paper's LSPI and against the oracle on the
-  same subjects (`report.paired_studies`; success and time p-values Holm-adjusted over the methods)."""
+  """`row` per method, with each method against the paper's LSPI, against the oracle and against
+  the leader (`leader`: whether any other learner differs from the best one) on the same subjects
+  (`report.paired_studies`; success and time p-values Holm-adjusted over the methods of each)."""
   rows = {name: row(ds, ceiling) for name, ds in studies.items()}
-  for ref in [r for r in ("lspi", "oracle") if r in studies]:
+  for ref in dict.fromkeys([r for r in ("lspi", "oracle", leader(rows)) if r in studies]):
     others = [n for n in studies if n != ref]
     for n in others:
       rows[n][f"vs_{ref}"] = report.paired_studies(studies[ref], studies[n])
     report.adjust_family([rows[n][f"vs_{ref}"] for n in others])
+    if ref not in ("lspi", "oracle"):
+      for n in others:
+        rows[n]["vs_leader"] = dict(rows[n].pop(f"vs_{ref}"), leader=ref)
   return rows
 
 
@@ -204,7 +215,9 @@ def main(argv=None):
          "tuned_on": {"preset": base.preset, "seed": args.train_seed, "subjects": args.train_subjects,
                       "prior": p.as_dict(), "levels": levels},
          "methods": paired_rows(studies, ceiling),
+         "leader": None,
          "git_commit": next(iter(studies.values())).attrs["git_commit"]}
+  res["leader"] = leader(res["methods"])
   if args.partial:
     res = {"partial": next(iter(studies.values())).attrs["partial"], **res}
     print(f"partial: {res['partial']}")
@@ -217,9 +230,11 @@ def main(argv=None):
     lo, hi = r["success_ci95"]
     t = r["median_time_to_converge_s"]
     share = "-" if r["share_of_ceiling"] is None else f"{r['share_of_ceiling']:.2f}"
-    v = r.get("vs_lspi")
-    vs = "" if v is None else (f"  vs lspi +{v['gained']}/-{v['lost']} (Holm p {v['p_holm']:.2g}), paired time "
-                               f"{v['median_time_difference_s'] or 0:+.0f} s (Holm p {v['p_holm_time']:.2g})")
+    vs = ""
+    for key, ref in (("vs_lspi", "lspi"), ("vs_leader", res["leader"])):
+      v = r.get(key)
+      vs += "" if v is None else (f"  vs {ref} +{v['gained']}/-{v['lost']} (Holm p {v['p_holm']:.2g}), paired time "
+                                  f"{v['median_time_difference_s'] or 0:+.0f} s (Holm p {v['p_holm_time']:.2g})")
     print(f"  {name:14s} success {r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]  median "
           f"{'-' if t is None else f'{t:.0f} s'}  share of ceiling {share}{vs}")
   return 0

@@ -111,6 +111,17 @@ def test_heldout_study(tmp_path):
     lo, hi = row["success_ci95"]
     assert lo <= row["success_rate"] <= hi and row["share_of_ceiling"] is not None
   assert set(res["changes"]) == {"speed", "load"} and (out / "compare.png").exists()
+  # The leader: the learner of the highest success (then the shortest median); every other method
+  # against it on the same subjects, counted from the studies' own outcomes.
+  lead, rows = res["leader"], res["methods"]
+  assert lead != "oracle" and rows[lead]["success_rate"] == max(r["success_rate"] for m, r in rows.items() if m != "oracle")
+  conv = {m: xr.load_dataset(out / "test" / m / "study.nc")["converged"].values.astype(bool) for m in rows}
+  assert "vs_leader" not in rows[lead]
+  for m, row in rows.items():
+    if m != lead:
+      v = row["vs_leader"]
+      assert v["leader"] == lead and 0 <= v["p_mcnemar"] <= v["p_holm"] <= 1
+      assert (v["gained"], v["lost"]) == (int((conv[m] & ~conv[lead]).sum()), int((conv[lead] & ~conv[m]).sum()))
   # The prior's subjects start at their predicted timings.
   pri, plain = (xr.load_dataset(out / "test" / m / "study.nc") for m in ("lspi_prior", "lspi"))
   assert not np.array_equal(pri["initial_t_peak"].values, plain["initial_t_peak"].values)
