@@ -257,11 +257,12 @@ def cmd_bench(args):
   print(f"  peak memory     {r['peak_memory_per_subject_bytes'] / 1024:.1f} KiB per subject ({r['peak_memory_kind']})")
 
 
-def _study_spec(args, **defaults):
-  """The StudySpec of --config and the command-line overrides."""
+def _study_spec(args, personalizer=None, **defaults):
+  """The StudySpec of --config and the command-line overrides (`personalizer`: the method where
+  the config names none)."""
   from hipexo_jax import config
   return config.study_spec(args.config, defaults,
-                           {k: getattr(args, k, None) for k in ("subjects", "seed", "chunk_size")})
+                           {k: getattr(args, k, None) for k in ("subjects", "seed", "chunk_size")}, personalizer)
 
 
 def _fmt(v, spec: str) -> str:
@@ -307,7 +308,7 @@ def cmd_compare(args):
 def cmd_run(args):
   import xarray as xr
   from hipexo_jax import report, study
-  spec = _study_spec(args)
+  spec = _study_spec(args, limits.RUN_PERSONALIZER)
   path = study.run_study(spec, args.out, progress=not (args.json or args.quiet), lanes=args.lanes)
   ds = xr.load_dataset(path)
   summary = report.summarize(ds)
@@ -405,7 +406,8 @@ def parser():
   _add_quiet_arg(p)
   p.set_defaults(fn=cmd_paper)
   p = add("run", f"a population study (resumable) into --out: the protocol for every subject, with the "
-          f"config's personalizer (default the paper's LSPI); defaults {_ST['subjects']} {_ST['preset']}, seed {_ST['seed']}")
+          f"config's personalizer (default {limits.RUN_PERSONALIZER}, the held-out population's winner; "
+          f"the paper's LSPI: [protocol] personalizer = \"lspi\"); defaults {_ST['subjects']} {_ST['preset']}, seed {_ST['seed']}")
   _add_study_args(p, "out/run", _ST["chunk_size"])
   _add_lanes_arg(p)
   p.set_defaults(fn=cmd_run)

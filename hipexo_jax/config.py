@@ -115,7 +115,9 @@ def _unknown_method(name, value):
   raise ValueError(f"{name}={value!r} is not allowed: must be one of {', '.join(personalizers.NAMES)}")
 
 
-def protocol_config(data: dict) -> ProtocolConfig:
+def protocol_config(data: dict, personalizer=None) -> ProtocolConfig:
+  """The [protocol] table's ProtocolConfig; `personalizer` (a method name) where the table names
+  none (None: ProtocolConfig's default, the paper's LSPI)."""
   table = dict(data.get("protocol", {}))
   if not isinstance(table, dict):
     raise ValueError("[protocol] is not allowed: must be a table")
@@ -126,7 +128,8 @@ def protocol_config(data: dict) -> ProtocolConfig:
       raise ValueError(f"protocol.{k} is not allowed here: it is a setting of the {owners[k]!r} "
                        "personalizer; put it in a [protocol.personalizer] table with method = "
                        f"{owners[k]!r}")
-  pz = personalizer_config(table.pop("personalizer")) if "personalizer" in table else None
+  pz = table.pop("personalizer", personalizer)
+  pz = None if pz is None else personalizer_config(pz)
   cfg = build_dataclass(ProtocolConfig, table, "protocol")
   if pz is None:
     return cfg
@@ -145,10 +148,12 @@ def check_sections(data: dict, allowed: tuple[str, ...]):
       raise ValueError(f"[{k}] is not allowed: unknown table (allowed: {', '.join(allowed)})")
 
 
-def study_spec(path, defaults: dict | None = None, overrides: dict | None = None):
+def study_spec(path, defaults: dict | None = None, overrides: dict | None = None, personalizer=None):
   """The StudySpec of a config file (`[study]` and `[protocol]` tables; `path` may be None):
-  `defaults` < the file's `[study]` < `overrides` (entries that are None are skipped). Validated
-  with one-line errors naming `study.field` / `protocol.field`, before anything is built."""
+  `defaults` < the file's `[study]` < `overrides` (entries that are None are skipped); the
+  personalizer the file's `[protocol]` names, else `personalizer` (a method name; None: the
+  paper's LSPI). Validated with one-line errors naming `study.field` / `protocol.field`, before
+  anything is built."""
   from hipexo_jax import study
   with naming(path):
     data = read_toml(path) if path else {}
@@ -163,4 +168,4 @@ def study_spec(path, defaults: dict | None = None, overrides: dict | None = None
     if "protocol" in table:
       raise ValueError("study.protocol is not allowed: use a [protocol] table")
     spec = build_dataclass(study.StudySpec, table, "study")
-    return dataclasses.replace(spec, protocol=protocol_config(data))
+    return dataclasses.replace(spec, protocol=protocol_config(data, personalizer))

@@ -24,3 +24,7 @@ PRESETS = ("paper-nominal", "adults")  # populations
 PERSONALIZERS = ("lspi", "bayesopt", "cmaes", "fixed", "oracle")  # `personalizers.METHODS`' names
 # A population study's defaults (`study.StudySpec`).
 STUDY = {"preset": "adults", "subjects": 48, "seed": 0, "chunk_size": 24}
+# `hipexo run`'s personalizer where its config names none: the winner on the held-out population
+# (256 adults of seed 0, tuned on 256 of seed 1; docs/heldout.md). ProtocolConfig's own default,
+# which every study and the paper's experiment vary from, stays the paper's LSPI.
+RUN_PERSONALIZER = "bayesopt"

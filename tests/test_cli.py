@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from hipexo_jax import cli
+from hipexo_jax import cli, limits
 
 
 def hipexo(*args):
@@ -178,3 +178,30 @@ def test_chunk_never_larger_than_population_unless_asked(tmp_path, defaults, ove
     path = tmp_path / "c.toml"
     path.write_text(study_table)
   assert config.study_spec(path, defaults, overrides).chunk_size == chunk
+
+
+@pytest.mark.parametrize("toml,method,gamma", [
+    ("", limits.RUN_PERSONALIZER, None),  # no config: the held-out population's winner
+    ("[protocol]\nwindow_cycles = 4\n", limits.RUN_PERSONALIZER, None),  # a [protocol] naming none
+    ("[protocol]\npersonalizer = 'lspi'\n", "lspi", None),  # the paper's LSPI, by name
+    ("[protocol.personalizer]\nmethod = 'lspi'\ngamma = 0.8\n", "lspi", 0.8),
+    ("[protocol]\npersonalizer = 'cmaes'\n", "cmaes", None)])
+def test_run_uses_its_default_personalizer_only_where_the_config_names_none(tmp_path, monkeypatch, toml, method, gamma):
+  """`hipexo run` walks `limits.RUN_PERSONALIZER` (with that method's defaults) unless the config
+  names a personalizer; the library's own default (ProtocolConfig, every study's base) stays the
+  paper's LSPI."""
+  import dataclasses
+  from hipexo_jax import config, personalizers, study
+  seen = {}
+  def no_run(spec, *a, **k):
+    seen["spec"] = spec
+    raise ValueError("stop here")
+  monkeypatch.setattr(study, "run_study", no_run)
+  cfg = tmp_path / "c.toml"
+  cfg.write_text(toml)
+  assert cli.main(["run", "--config", str(cfg), "--out", str(tmp_path / "o")]) == 2
+  want = personalizers.config(method)
+  want = want if gamma is None else dataclasses.replace(want, gamma=gamma)
+  assert seen["spec"].protocol.personalizer == want
+  assert seen["spec"].protocol.window_cycles == (4 if "window_cycles" in toml else config.ProtocolConfig().window_cycles)
+  assert config.study_spec(None).protocol.personalizer == personalizers.config("lspi")
