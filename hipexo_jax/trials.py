@@ -248,7 +248,8 @@ def check_devices(cfg: ProtocolConfig) -> None:
   if getattr(p, "one_cpu_device", False) and jax.default_backend() == "cpu" and jax.device_count() > 1:
     raise ValueError(f"protocol.personalizer: {p.name} runs on one CPU device only, not {jax.device_count()} "
                      f"(jaxlib's batched LAPACK solves deadlock XLA:CPU's thread pool); "
-                     f"set {runtime.HOST_DEVICES_ENV}=1 or use a GPU")
+                     f"set {runtime.HOST_DEVICES_ENV}=1, use a GPU or another personalizer "
+                     f"(e.g. [protocol] personalizer = \"lspi\"; {p.name} is hipexo run's default)")
 
 
 def prepare(subjects, cfg: ProtocolConfig, seed: int = 0, exo=None, ctrl=None,

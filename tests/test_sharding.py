@@ -86,6 +86,12 @@ def test_cli_host_devices_and_what_a_bad_count_is(tmp_path):
   lines = r.stderr.strip().splitlines()
   assert r.returncode == 2 and len(lines) == 1 and "protocol.personalizer: bayesopt" in lines[0], r.stderr
   assert "HIPEXO_HOST_DEVICES=1" in lines[0] and not (tmp_path / "bo").exists()
+  # hipexo run's default (no config) is BO: refused the same way, the line naming the way out.
+  r = subprocess.run([sys.executable, "-m", "hipexo_jax.cli", "run", "--out", str(tmp_path / "default")],
+                     capture_output=True, text=True, env={**env, "HIPEXO_HOST_DEVICES": "2", "JAX_PLATFORMS": "cpu"}, timeout=300)
+  lines = r.stderr.strip().splitlines()
+  assert r.returncode == 2 and len(lines) == 1 and 'personalizer = "lspi"' in lines[0], r.stderr
+  assert not (tmp_path / "default").exists()
 
 
 def test_a_first_ctrl_c_waits_for_the_segment_a_second_is_at_once():
