@@ -149,7 +149,7 @@ EXIT_BAD_INPUT, EXIT_LOCKED, EXIT_OUTPUT, EXIT_INTERRUPTED = 2, 3, 4, 130
 
 def guarded(fn, prog: str) -> int:
   """fn() with every expected failure as one line on stderr and its exit code (above). Ctrl-C is
-  taken by `Deferred`'s handler for the whole call: outside a segment loop it raises at once, and
+  taken by the process's one handler (`_Interrupt`, also `Deferred`'s) for the whole call: outside a segment loop it raises at once, and
   if that KeyboardInterrupt is swallowed (it can land in a garbage-collector callback, whose
   exceptions Python only prints) the Ctrl-C stays pending, so the next segment loop, or the end
   of fn(), still exits 130 instead of running on; that KeyboardInterrupt is not printed (the
