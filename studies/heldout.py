@@ -159,7 +159,7 @@ def changes(base: study.StudySpec, methods: list, named: dict, args, out: pathli
     if args.partial and not any(study.finished_chunks(sp, out / kind / m) for m, sp in runs):
       print(f"hipexo: partial: no {kind}-change run has a finished chunk yet; left out", file=sys.stderr)
       continue
-    _, studies = study.run_sweep(runs, out / kind, progress=not args.quiet, partial=args.partial)
+    _, studies = study.run_sweep(runs, out / kind, progress=not args.quiet, lanes=args.lanes, partial=args.partial)
     res[kind] = {}  # each row's "subjects" says how many a partial report has
     for m, ds in studies.items():
       after = report.hold_time(ds["time_s"].values, ds["eta"].values, p.eta_target, p.stop_tol, count,
