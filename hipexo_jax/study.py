@@ -145,6 +145,27 @@ def _checksum(data: dict) -> str:
   return h.hexdigest()
 
 
+def digest(ds) -> str:
+  """SHA-256 of a study dataset's content, as it reads back from its NetCDF file: every variable
+  and coordinate (name, dims, shape, values; numbers as float64 with one NaN, text as UTF-8, so the
+  file's narrower dtypes and its string encoding give the same digest) and every attribute but
+  `data_sha256` itself. Stored as that attribute by `assemble`; checked by `stored`."""
+  h = hashlib.sha256()
+  for kind, names in (("var", sorted(ds.data_vars)), ("coord", sorted(ds.coords))):
+    for k in names:
+      a = np.asarray(ds[k].values)
+      h.update(f"{kind}|{k}|{ds[k].dims}|{a.shape}|".encode())
+      if a.dtype.kind in "OUS":
+        h.update("\x00".join(x.decode() if isinstance(x, bytes) else str(x) for x in a.ravel()).encode())
+      else:
+        f = np.ascontiguousarray(a, dtype=np.float64)
+        h.update(np.where(np.isnan(f), np.nan, f).tobytes())
+  for k in sorted(ds.attrs):
+    if k != "data_sha256":
+      h.update(f"attr|{k}|{ds.attrs[k]}|".encode())
+  return h.hexdigest()
+
+
 LEGACY = "legacy"  # the fingerprint given to a chunk from before fingerprints
 
 
@@ -421,8 +442,11 @@ def _run_study(spec: StudySpec, out: pathlib.Path, progress: bool, lanes: int | 
 
 
 def assemble(spec: StudySpec, out: pathlib.Path) -> pathlib.Path:
-  """Joins the chunk files into one xarray dataset, written atomically as study.nc."""
-  return write_dataset(_dataset(spec, out, _n_chunks(spec)), out / "study.nc")
+  """Joins the chunk files into one xarray dataset, written atomically as study.nc, its content's
+  `digest` as the attribute `data_sha256` (so that `stored` can trust the file without its chunks)."""
+  ds = _dataset(spec, out, _n_chunks(spec))
+  ds.attrs["data_sha256"] = digest(ds)
+  return write_dataset(ds, out / "study.nc")
 
 
 def finished_chunks(spec: StudySpec, out) -> int:
@@ -513,6 +537,32 @@ def load(path):
   if not p.is_file():
     raise ValueError(f"path={str(path)!r} is not allowed: no study.nc there (run the study first)")
   return xr.load_dataset(p)
+
+
+def stored(spec: StudySpec, out_dir):
+  """The finished study in `out_dir` read from its `study.nc` alone, for a folder whose chunk files
+  are gone (a committed result keeps only `study.nc` and `manifest.json`): nothing is computed or
+  written. Refused in one line unless the file reads as NetCDF, its content matches the digest it
+  was written with (`data_sha256`) and its `config` attribute is this spec's manifest (so a damaged
+  file, or another study's, is never taken for it)."""
+  import xarray as xr
+  path = pathlib.Path(out_dir) / "study.nc"
+  if not path.is_file():
+    raise ValueError(f"out_dir={str(out_dir)!r} is not allowed: no study.nc there (run the study first)")
+  try:
+    ds = xr.load_dataset(path)
+  except Exception as e:  # a truncated or overwritten file: netCDF4/scipy raise several kinds
+    raise ValueError(f"out_dir={str(out_dir)!r} is not allowed: study.nc is damaged ({type(e).__name__}); "
+                     "run the study again") from None
+  if "data_sha256" not in ds.attrs:
+    raise ValueError(f"out_dir={str(out_dir)!r} is not allowed: its study.nc has no data_sha256 (assembled "
+                     "before digests; run the study again)")
+  if ds.attrs["data_sha256"] != digest(ds):
+    raise ValueError(f"out_dir={str(out_dir)!r} is not allowed: study.nc is damaged (its content does not "
+                     "match its data_sha256); run the study again")
+  if json.loads(ds.attrs.get("config", "null")) != json.loads(json.dumps(spec.manifest())):
+    raise ValueError(f"out_dir={str(out_dir)!r} is not allowed: its study.nc is a different study (config differs)")
+  return ds
 
 
 def lane_groups(settings, methods: bool = False) -> list:

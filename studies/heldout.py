@@ -22,6 +22,10 @@ OUT/compare.png: the time-to-converge distributions.
 
   python studies/heldout.py --train-subjects 256 --subjects 256 --chunk-size 256 --tune --changes   # one GPU
   python studies/heldout.py --train-subjects 32 --subjects 16 --chunk-size 16 --out out/studies/heldout  # the CPU
+
+With `--stored` it computes nothing and reports from each method's OUT/test/<method>/study.nc, each
+checked to be that method's study (`study.stored`): the committed results/heldout256/ keeps only
+those files, so methods run in different sessions are reported together from them.
 """
 
 import dataclasses
@@ -177,6 +181,9 @@ def main(argv=None):
   ap.add_argument("--tune", action="store_true", help="choose the LSPI variants' levels on the training population")
   ap.add_argument("--only", nargs="*", help=f"run and report only these methods (default: all of {', '.join(NAMES)})")
   ap.add_argument("--changes", action="store_true", help="also the speed- and load-change comparison")
+  ap.add_argument("--stored", action="store_true",
+                  help="compute nothing: report from each method's stored OUT/test/<method>/study.nc (a committed result, "
+                       "its chunk files gone), each checked to be that method's study")
   ap.add_argument("--change-methods", nargs="*", default=["lspi", "lspi_all", "bayesopt", "cmaes"])
   ap.add_argument("--change-after", type=float, default=240.0, help="s of assisted walking before the change")
   ap.add_argument("--speed-factor", type=float, default=1.2)
@@ -185,6 +192,9 @@ def main(argv=None):
   check_training(args)
   if args.partial and args.tune:
     raise ValueError("tune=True is not allowed with --partial (a partial report computes nothing)")
+  for flag in ("partial", "tune", "changes"):
+    if args.stored and getattr(args, flag):
+      raise ValueError(f"{flag}=True is not allowed with --stored (a stored report reads the methods' study.nc only)")
   for field, ms in (("change_methods", args.change_methods), ("only", args.only or [])):
     for m in ms:
       if m not in NAMES:
@@ -198,8 +208,9 @@ def main(argv=None):
     dataclasses.replace(base, event_time_s=t, event_load_kg=args.load_kg)
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
-  if args.partial and not (out / "prior.json").exists():
-    raise ValueError(f"out={args.out!r} is not allowed with --partial: no prior.json there yet (the run fits it first)")
+  for flag in ("partial", "stored"):
+    if getattr(args, flag) and not (out / "prior.json").exists():
+      raise ValueError(f"out={args.out!r} is not allowed with --{flag}: no prior.json there yet (the run fits it first)")
   p = train_prior(args, out)
   levels = dict(DEFAULT_LEVELS, chosen="a priori")
   if args.tune:
@@ -208,7 +219,10 @@ def main(argv=None):
     levels = dict(tune(train, out / "train" / "tune", not args.quiet), chosen="tuned on the training population")
   named = dict(settings(base, levels, p))
   chosen = [(n, sp) for n, sp in named.items() if not args.only or n in args.only]
-  _, studies = study.run_sweep(chosen, out / "test", progress=not args.quiet, lanes=args.lanes, partial=args.partial)
+  if args.stored:
+    studies = {n: study.stored(sp, out / "test" / n) for n, sp in chosen}
+  else:
+    _, studies = study.run_sweep(chosen, out / "test", progress=not args.quiet, lanes=args.lanes, partial=args.partial)
   ceiling = report.summarize(studies["oracle"])["success_rate"] if "oracle" in studies else None
   n = int(next(iter(studies.values())).sizes["subject"])
   res = {"held_out": {"preset": base.preset, "seed": base.seed, "subjects": n},
@@ -216,7 +230,8 @@ def main(argv=None):
                       "prior": p.as_dict(), "levels": levels},
          "methods": paired_rows(studies, ceiling),
          "leader": None,
-         "git_commit": next(iter(studies.values())).attrs["git_commit"]}
+         # every commit that computed a chunk of any method (methods may come from several runs)
+         "git_commit": ",".join(sorted({c for ds in studies.values() for c in ds.attrs["git_commit"].split(",")}))}
   res["leader"] = leader(res["methods"])
   if args.partial:
     res = {"partial": next(iter(studies.values())).attrs["partial"], **res}

@@ -139,6 +139,19 @@ def test_heldout_study(tmp_path):
     for k in ("success_rate", "success_ci95", "median_time_to_converge_s", "failure_classes"):
       assert row.get(k) == res["methods"][m].get(k), (m, k)
   assert (out / "heldout.json").stat().st_mtime_ns == stamp  # the finished study's report untouched
+  # --stored: every method's chunks gone (as in results/), the report from their study.nc alone
+  # gives the finished study's rows; a method whose study.nc is damaged is refused in one line.
+  import shutil
+  for m in res["methods"]:
+    shutil.rmtree(out / "test" / m / "chunks")
+  r = script("heldout.py", tmp_path, "--train-subjects", "8", "--subjects", str(CHUNK), "--chunk-size", str(CHUNK), "--stored")
+  assert r.returncode == 0, r.stderr
+  again = json.loads((out / "heldout.json").read_text())
+  assert again["methods"] == res["methods"] and again["leader"] == res["leader"]
+  nc = out / "test" / "cmaes" / "study.nc"
+  nc.write_bytes(nc.read_bytes()[:-64])
+  r = script("heldout.py", tmp_path, "--train-subjects", "8", "--subjects", str(CHUNK), "--chunk-size", str(CHUNK), "--stored")
+  assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "damaged" in r.stderr, r.stderr
 
 
 @pytest.mark.slow
@@ -176,7 +189,8 @@ def test_at_scale_methods_group_equals_each_study_alone(tmp_path):
                                         (["--only", "lspi", "nope"], "only"),
                                         (["--changes", "--speed-factor", "9"], "speed_factor"),
                                         (["--changes", "--load-kg", "-500"], "load_kg"),
-                                        (["--partial", "--tune"], "tune"), (["--partial"], "prior.json")])
+                                        (["--partial", "--tune"], "tune"), (["--partial"], "prior.json"),
+                                        (["--stored"], "prior.json"), (["--stored", "--changes"], "changes")])
 def test_heldout_bad_input_is_one_line(tmp_path, args, field):
   r = script("heldout.py", tmp_path, *args)
   assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and field in r.stderr, r.stderr

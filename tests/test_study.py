@@ -493,3 +493,47 @@ def test_lock_waits_when_asked(tmp_path, monkeypatch):
   with pytest.raises(ValueError, match="HIPEXO_LOCK_WAIT"):
     with study.locked(out):
       pass
+
+
+def _flip_data_byte(path, value):
+  """One bit of a variable's values, wherever the file puts them: the float64 `value` (netCDF3
+  stores big-endian) becomes another number, its last bit flipped."""
+  b = bytearray(path.read_bytes())
+  i = b.find(np.array([value], ">f8").tobytes())
+  assert i > 0
+  b[i + 7] ^= 0x01
+  path.write_bytes(bytes(b))
+
+
+def test_stored_study_is_trusted_only_if_intact_and_the_same(finished, reference, tmp_path):
+  """`stored` reads a finished study from study.nc alone (its chunks gone, as in results/): the
+  same dataset; a truncated or bit-flipped file, another study's, or one without a digest is
+  refused in one line."""
+  import shutil
+  out = tmp_path / "s"
+  shutil.copytree(finished, out)
+  shutil.rmtree(out / "chunks")
+  ds = study.stored(spec(CHUNK), out)
+  assert ds.attrs["data_sha256"] == study.digest(reference) == study.digest(ds)
+  for v in reference.data_vars:
+    np.testing.assert_array_equal(ds[v].values, reference[v].values, err_msg=v)
+  sp = spec(CHUNK)
+  with pytest.raises(ValueError, match="different study") as e:
+    study.stored(sp.__class__(**{**sp.__dict__, "seed": 9}), out)
+  assert "\n" not in str(e.value)
+  mass = float(reference["body_mass_kg"].values[1])
+  for name, damage in (("truncated", _truncate), ("flipped", lambda p: _flip_data_byte(p, mass))):
+    bad = tmp_path / name
+    shutil.copytree(out, bad)
+    damage(bad / "study.nc")
+    with pytest.raises(ValueError, match="damaged") as e:
+      study.stored(sp, bad)
+    assert "\n" not in str(e.value)
+  old = reference.copy()
+  del old.attrs["data_sha256"]
+  study.write_dataset(old, out / "study.nc")
+  with pytest.raises(ValueError, match="no data_sha256"):
+    study.stored(sp, out)
+  shutil.rmtree(out)
+  with pytest.raises(ValueError, match="no study.nc"):
+    study.stored(sp, out)
