@@ -529,14 +529,19 @@ def write_dataset(ds, path) -> pathlib.Path:
   return path
 
 
-def load(path):
-  """The dataset of a finished study: `path` is its `study.nc` or the study's folder."""
-  import xarray as xr
+def _study_file(path) -> pathlib.Path:
+  """`path` (a study's `study.nc` or its folder) as the file, refused in one line if it is not there."""
   p = pathlib.Path(path)
   p = p / "study.nc" if p.is_dir() else p
   if not p.is_file():
     raise ValueError(f"path={str(path)!r} is not allowed: no study.nc there (run the study first)")
-  return xr.load_dataset(p)
+  return p
+
+
+def load(path):
+  """The dataset of a finished study: `path` is its `study.nc` or the study's folder."""
+  import xarray as xr
+  return xr.load_dataset(_study_file(path))
 
 
 def stored(spec: StudySpec, out_dir):
@@ -546,9 +551,7 @@ def stored(spec: StudySpec, out_dir):
   was written with (`data_sha256`) and its `config` attribute is this spec's manifest (so a damaged
   file, or another study's, is never taken for it)."""
   import xarray as xr
-  path = pathlib.Path(out_dir) / "study.nc"
-  if not path.is_file():
-    raise ValueError(f"out_dir={str(out_dir)!r} is not allowed: no study.nc there (run the study first)")
+  path = _study_file(out_dir)
   try:
     ds = xr.load_dataset(path)
   except Exception as e:  # a truncated or overwritten file: netCDF4/scipy raise several kinds
