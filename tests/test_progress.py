@@ -85,3 +85,37 @@ def test_the_prior_is_found_for_the_protocol_it_was_measured_on_only():
   entry = [e for e in json.loads(eta_prior.ASSET.read_text())["entries"] if e["quantiles_s"] == list(q)][0]
   assert "subjects 48-" in entry["source"]
   assert eta_prior.for_protocol(SHORT) is None
+
+
+def _progress(subjects, t, running, wall_s, bound_s=100.0):
+  return progress.Progress(subjects, 0.0, wall_s, np.full(subjects, float(t)), np.full(subjects, running), bound_s)
+
+
+def test_waiting_chunks_go_to_the_worker_that_frees_first():
+  """A cluster bar (no screen) of 2 workers and 4 chunks of 4: every subject seen so far ended at
+  50 s of its loop; chunks 0 and 1 run at 1 wall s per loop s, chunk 0 at 10 s, chunk 1 at 30 s
+  (owing 40 and 20 s). Chunk 2 goes to chunk 1's worker (free at 20 s: done at 70 s), chunk 3 to
+  chunk 0's (free at 40 s: done at 90 s); a warm worker's start-up (0 here) and the assembly's 3 s
+  (at the table's speed, no table) after: 93 s."""
+  bar = progress.ClusterBar([4, 4, 4, 4], "test", 2, finish_s=3.0)
+  bar.bar.disable = True
+  clock = [0.0]
+  bar.clock = lambda: clock[0]
+  for j in (0, 1):
+    bar.task_started(j, 4)
+  bar.ends = progress.EndTimes(bound_s=100.0)
+  bar.ends.events.extend([50.0] * 8)
+  for j, t in ((0, 10.0), (1, 30.0)):
+    bar.task_progress(j, _progress(4, t, True, t))
+  assert bar.eta_s() == pytest.approx(93.0)
+  bar.task_done(1)  # chunk 1 finished: 2 waiting chunks, one free worker
+  assert bar.eta_s() == pytest.approx(max(40.0 + 50.0, 50.0 + 0.0) + 3.0)
+
+
+def test_the_assembly_allowance_scales_with_the_machines_speed():
+  """A fixed allowance measured where the cost table was measured runs as much slower here as the
+  loop does, within [0.5, 4]."""
+  sched = progress.Schedule(reference_rate=lambda w: 0.001 * w)
+  assert sched.finish_scale(0.096, 48) == pytest.approx(2.0)
+  assert sched.finish_scale(10.0, 48) == 4.0 and sched.finish_scale(0.001, 48) == 0.5
+  assert progress.Schedule().finish_scale(0.5, 48) == 1.0

@@ -17,7 +17,7 @@ from hipexo_jax.people.subjects import Subject
 from hipexo_jax.physics import metrics, model
 from hipexo_jax.report import effort, plots, stats
 from hipexo_jax.report import summary as summaries
-from hipexo_jax.study import compare, config, dataset, runner
+from hipexo_jax.study import cluster, cluster_bench, compare, config, dataset, runner
 
 
 def _mean(x):
@@ -238,8 +238,11 @@ def cmd_paper(args):
 
 
 def cmd_bench(args):
-  if args.population is None and (args.lanes is not None or args.config or args.out):
-    raise ValueError("lanes, config and out are not allowed without --population")
+  if args.population is None and (args.lanes is not None or args.config or args.out or args.workers is not None):
+    raise ValueError("lanes, workers, config and out are not allowed without --population")
+  if args.population is not None and args.workers is not None:
+    _bench_workers(args)
+    return
   if args.population is not None:
     cfg = None
     if args.config:
@@ -249,9 +252,7 @@ def cmd_bench(args):
         cfg = config.protocol_config(data)
     lanes = args.lanes or min(args.population, limits.STUDY["chunk_size"])
     r = bench.population_throughput(args.population, lanes, tuple(args.modes), cfg=cfg)
-    r["provenance"] = {"git_commit": runtime.git_commit(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-                       "command": "hipexo " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["bench"] else "hipexo bench",
-                       "machine": f"{os.cpu_count()} cores, {r['device']}"}
+    r["provenance"] = _provenance(r, r["device"])
     if args.out:
       storage.write_json(pathlib.Path(args.out), r)
     if args.json:
@@ -309,6 +310,47 @@ def cmd_bench(args):
   print(f"  peak memory     {r['peak_memory_per_subject_bytes'] / 1024:.1f} KiB per subject ({r['peak_memory_kind']})")
 
 
+def _provenance(r: dict, device: str) -> dict:
+  return {"git_commit": runtime.git_commit(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+          "command": "hipexo " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["bench"] else "hipexo bench",
+          "machine": f"{os.cpu_count()} cores, {device}"}
+
+
+def _bench_workers(args):
+  Integer(1)("population", args.population)
+  if args.lanes is not None:
+    raise ValueError("lanes is not allowed with --workers: each run uses its own chunks (cluster_bench)")
+  cfg = None
+  if args.config:
+    with config.naming(args.config):
+      data = config.read_toml(args.config)
+      config.check_sections(data, ("protocol",))
+      cfg = config.protocol_config(data)
+  r = cluster_bench.workers_throughput(args.population, args.workers, cfg)
+  import jax
+  r["provenance"] = _provenance(r, str(jax.devices()[0].device_kind))
+  if args.out:
+    storage.write_json(pathlib.Path(args.out), r)
+  if args.json:
+    print(json.dumps(r))
+    return
+  a, b = r["in_process"], r["cluster"]
+  print(f"hipexo run's study of {r['population']} adults ({r['personalizer']}) on {r['cores']} cores")
+  print(f"  in this process      chunks of {a['chunk_size']:3d}  wall {a['wall_s']:7.1f} s  cores busy {a['cores_busy']:.2f}")
+  print(f"  {r['workers']} worker processes  chunks of {b['chunk_size']:3d}  wall {b['wall_s']:7.1f} s  cores busy "
+        f"{b['cores_busy']:.2f}  (cluster start-up {b['start_up_s']:.1f} s; peak memory per worker "
+        f"{', '.join(f'{x:.0f}' for x in b['worker_peak_mb'])} MB)")
+  print(f"  speed-up {r['speedup']:.2f}x; same summary.json: {r['same_summary']}; same per-subject arrays: "
+        f"{r['same_per_subject_arrays']}")
+
+
+def _where(args) -> dict:
+  """Where a study's chunks run: --workers (default every core) or --scheduler."""
+  if args.scheduler is not None and args.workers is not None:
+    raise ValueError("workers is not allowed with scheduler: the cluster's own workers run the chunks")
+  return {"workers": cluster.check_workers(args.workers), "scheduler": args.scheduler}
+
+
 def _study_spec(args, personalizer=None, **defaults):
   """The StudySpec of --config and the command-line overrides (`personalizer`: the method where
   the config names none)."""
@@ -345,7 +387,8 @@ def _pct(v):
 def cmd_compare(args):
   spec = _study_spec(args, chunk_size=64)
   methods = list(dict.fromkeys(args.methods + ([] if args.no_oracle else ["oracle"])))
-  res = compare.run(spec, args.out, methods, progress=not (args.json or args.quiet), lanes=args.lanes)
+  res = compare.run(spec, args.out, methods, progress=not (args.json or args.quiet), lanes=args.lanes,
+                    **_where(args))
   if _write_result(args, "compare.json", res):
     return
   print(f"{spec.subjects} subjects ({spec.preset}, seed {spec.seed}, adaptation {spec.adaptation}), each method on all of them")
@@ -364,7 +407,7 @@ def cmd_compare(args):
 
 def cmd_run(args):
   spec = _study_spec(args, limits.RUN_PERSONALIZER)
-  path = runner.run_study(spec, args.out, progress=not (args.json or args.quiet), lanes=args.lanes)
+  path = runner.run_study(spec, args.out, progress=not (args.json or args.quiet), lanes=args.lanes, **_where(args))
   ds = dataset.load(path)
   summary = summaries.summarize(ds)
   figures = plots.study(ds, args.out)

@@ -6,8 +6,8 @@ import sys
 import traceback
 
 from hipexo_jax.core import interrupt
-from hipexo_jax.core.errors import (EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_LOCKED, EXIT_OUTPUT, Locked,
-                                    OutputError)
+from hipexo_jax.core.errors import (EXIT_BAD_INPUT, EXIT_CLUSTER, EXIT_INTERRUPTED, EXIT_LOCKED, EXIT_OUTPUT,
+                                    ClusterError, Locked, OutputError)
 
 
 def guarded(fn, prog: str) -> int:
@@ -40,6 +40,8 @@ def guarded(fn, prog: str) -> int:
     return fail(f"error: {e}", EXIT_LOCKED)
   except OutputError as e:
     return fail(f"error: {e}", EXIT_OUTPUT)
+  except ClusterError as e:
+    return fail(f"error: {e}; finished chunks are kept", EXIT_CLUSTER)
   except OSError as e:
     return fail(f"error: {e.filename or ''}: {e.strerror or e}; finished results are kept", EXIT_OUTPUT)
   except KeyboardInterrupt:

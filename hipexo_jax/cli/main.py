@@ -63,6 +63,16 @@ def _add_lanes_arg(p):
                       "lane taking the next (same results; default: chunk after chunk)")
 
 
+def _add_cluster_args(p):
+  p.add_argument("--workers", type=int, default=None,
+                 help="worker processes of a local Dask cluster, each with its share of the cores, running the "
+                      "chunks at once (integer >= 1; 1: this process alone; more than the chunks are not started; "
+                      "default: $HIPEXO_WORKERS, else one per 2 cores: 1 on a 2-core machine, whose one process already keeps both busy); the same dataset bit for bit")
+  p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                 help="run the chunks on an existing Dask cluster instead (tcp://host:8786, or tls:// with Dask's "
+                      "security settings; docs/cluster.md)")
+
+
 def _add_velocity_arg(p):
   p.add_argument("--velocity-cutoff-hz", dest="velocity_cutoff_hz", type=float, default=None,
                  help=f"cut-off of the encoder-velocity filter behind the power and eta, Hz "
@@ -112,6 +122,7 @@ def parser():
           f"the paper's LSPI: [protocol] personalizer = \"lspi\"); defaults {_ST['subjects']} {_ST['preset']}, seed {_ST['seed']}")
   _add_study_args(p, "out/run", _ST["chunk_size"])
   _add_lanes_arg(p)
+  _add_cluster_args(p)
   p.set_defaults(fn="run")
   p = add("compare", "the personalizers on the same subjects (one resumable study each): LSPI, Bayesian "
           "optimization, CMA-ES, a fixed timing and the oracle (the ceiling)")
@@ -120,6 +131,7 @@ def parser():
                  help="which personalizers; the oracle (the ceiling) is added unless --no-oracle")
   p.add_argument("--no-oracle", dest="no_oracle", action="store_true", help="leave out the oracle's ceiling")
   _add_lanes_arg(p)
+  _add_cluster_args(p)
   p.set_defaults(fn="compare")
   p = add("bench", "steps/s of the bare MJX step and of the full stack (heavy on a CPU: try --subjects 64 --seconds 0.5)")
   p.add_argument("--subjects", type=int, default=1024, help="subjects stepped at once")
@@ -143,6 +155,10 @@ def parser():
                  choices=("chunked", "compacted", "streamed", "streamed_compacted"),
                  help="with --population: which ways to run it, in this order (compacted: chunk after chunk, each "
                       "loop narrowing as its subjects stop, hipexo run's default)")
+  p.add_argument("--workers", type=int, default=None, metavar="W",
+                 help="with --population: instead of --modes, `hipexo run`'s study of N adults in this process and "
+                      "then on a local Dask cluster of W worker processes (W >= 2), side by side: wall, cores busy, "
+                      "the cluster's start-up, each worker's peak memory, the same results")
   p.add_argument("--config", help="with --population: TOML with a [protocol] table (default: the paper's)")
   p.add_argument("--out", help="with --population: also write the result to this JSON file")
   p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")

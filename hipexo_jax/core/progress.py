@@ -69,6 +69,19 @@ class _Rate:
     return wall / loop * (rc(width) / rc(w) if rc is not None else 1.0)
 
 
+def _count_segment(rate: "_Rate", last: dict, p: "Progress", width: int, loop_t: float):
+  """Adds the wall and simulated time since the last report (`last`: its wall, loop time and
+  compaction time, updated) to `rate` at the width the segment ran at: the host's work between
+  segments included (at a narrow width it is a tenth of the wall), a compaction's gathers and
+  compile not (the schedule counts those)."""
+  if p.segment_wall_s is not None:
+    wall = (p.wall_s - last["wall"]) - (p.compact_s - last["compact"])
+    rate.update(p.segment_width or width, max(wall, p.segment_wall_s), p.segment_loop_s)
+  else:  # a loop that keeps its width
+    rate.update(width, p.wall_s - last["wall"], loop_t - last["loop"])
+  last.update(wall=p.wall_s, loop=loop_t, compact=p.compact_s)
+
+
 class EndTimes:
   """The distribution of subjects' end times (simulated s from their start) seen so far: the
   Kaplan-Meier estimate from the subjects that stopped (events) and those still walking (censored
@@ -111,13 +124,10 @@ class EndTimes:
     above = np.broadcast_to(np.asarray(above, float), (n,))
     grid = np.concatenate([t, [self.bound_s]])
     cdf = 1.0 - np.concatenate([s, [0.0]])  # F at each event; all mass is placed by the bound
-    out = np.empty(n)
-    for i in range(n):
-      lo = np.searchsorted(grid, above[i], side="right")
-      f_lo = cdf[lo - 1] if lo > 0 else 0.0
-      u = f_lo + rng.uniform() * (1.0 - f_lo)
-      out[i] = max(grid[min(np.searchsorted(cdf, u, side="left"), len(grid) - 1)], above[i])
-    return out
+    lo = np.searchsorted(grid, above, side="right")  # F(above): draw from the part of the estimate past it
+    f_lo = np.where(lo > 0, cdf[np.maximum(lo - 1, 0)], 0.0)
+    u = f_lo + rng.uniform(size=n) * (1.0 - f_lo)
+    return np.maximum(grid[np.minimum(np.searchsorted(cdf, u, side="left"), len(grid) - 1)], above)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,6 +141,15 @@ class Schedule:
   relative_cost: object = None
   threshold: float | None = None
   compile_s: float = 0.0
+  reference_rate: object = None  # width -> wall s per simulated s where the cost table was measured (None: no table)
+
+  def finish_scale(self, rate: float, width: int) -> float:
+    """How much slower than the table's machine this one runs now (the measured `rate` at `width`
+    over the table's), within [0.5, 4]: what scales a fixed allowance measured there (the
+    assembly after the last chunk); 1 without a table."""
+    if self.reference_rate is None or not np.isfinite(rate):
+      return 1.0
+    return float(np.clip(rate / self.reference_rate(width), 0.5, 4.0))
 
 
 def _loop_wall(finish, width: int, rate: float, sched: Schedule, open_at: float, compiled: set) -> float:
@@ -142,9 +161,11 @@ def _loop_wall(finish, width: int, rate: float, sched: Schedule, open_at: float,
   if sched.width_of is None or sched.threshold is None:
     return rate * float(finish[-1])
   wall, now, w, k = 0.0, 0.0, width, len(finish)
-  cost = lambda x: rate * sched.relative_cost(x) / sched.relative_cost(width)
+  base, costs = sched.relative_cost(width), {}
   for f in finish:
-    wall += (f - now) * cost(w)
+    if w not in costs:
+      costs[w] = rate * sched.relative_cost(w) / base
+    wall += (f - now) * costs[w]
     now, k = f, k - 1
     if now >= open_at and 0 < k <= sched.threshold * w:
       nw = sched.width_of(k, w)
@@ -203,6 +224,38 @@ def _log_eta(eta_s: float):
       f.write(f"{time.time():.3f} {eta_s:.3f}\n")
 
 
+class _Trace:
+  """Every call a bar gets, with its clock, pickled to $HIPEXO_ETA_TRACE at `close` when that is
+  set: `sims/eta_check.py --replay` feeds them to a bar again (a fake clock), so that a change to
+  the estimate is measured against a recorded run without running it again."""
+
+  def __init__(self, bar, kind: str, init: dict):
+    self.bar, self.events = bar, [(kind, init)]
+    self.path = os.environ.get("HIPEXO_ETA_TRACE")
+
+  def __getattr__(self, name):
+    fn = getattr(self.bar, name)
+    if name not in ("chunk_started", "chunk_done", "close", "__call__", "task_started", "task_progress", "task_done"):
+      return fn
+
+    def traced(*args):
+      self.events.append((name, time.perf_counter(), time.time(), args))
+      out = fn(*args)
+      if name == "close" and self.path:
+        import pickle
+        with open(self.path, "wb") as f:
+          pickle.dump(self.events, f)
+      return out
+    return traced
+
+  def __call__(self, p):
+    return self.__getattr__("__call__")(p)
+
+
+def _traced(bar, kind: str, init: dict):
+  return _Trace(bar, kind, init) if os.environ.get("HIPEXO_ETA_TRACE") else bar
+
+
 def _fmt(s: float) -> str:
   s = max(0, int(round(s)))
   return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60:02d}:{s % 60:02d}"
@@ -224,6 +277,7 @@ class StudyBar:
   and the ETA (module docstring). Fed by `chunk_started`, one `Progress` per segment, `chunk_done`."""
 
   _compile_estimate = _compile_estimate
+  clock = staticmethod(time.perf_counter)  # a replay's fake clock replaces it
 
   def __init__(self, chunks: int, done: int = 0, desc: str = "study", subjects: int | None = None,
                chunk_size: int | None = None, sched: "Schedule | None" = None, prior=None, finish_s: float = 0.0):
@@ -242,10 +296,10 @@ class StudyBar:
     self.in_chunk = 0
 
   def chunk_started(self, lanes: int):
-    self.t_chunk = time.perf_counter()
+    self.t_chunk = self.clock()
     self.startup_s = None
     self.rate = _Rate(self.sched)
-    self.last_wall = self.last_loop = 0.0
+    self.last = {"wall": 0.0, "loop": 0.0, "compact": 0.0}
     self.bar.set_postfix_str(f"building and compiling {lanes} lanes", refresh=True)
 
   def _chunks_left(self, real_now: int) -> list:
@@ -259,7 +313,7 @@ class StudyBar:
 
   def __call__(self, p: Progress):
     """A `Progress` after one segment of the current chunk."""
-    now = time.perf_counter()
+    now = self.clock()
     self._compile_estimate(p.compile_s, p.compactions, p.compact_s)
     if self.startup_s is None:  # the chunk's first report: what came before its running
       self.startup_s = max(0.0, (now - (self.t_chunk or now)) - p.wall_s)
@@ -278,18 +332,15 @@ class StudyBar:
     loop_t = float(np.max(t)) if len(t) else 0.0
     width = p.width or p.subjects
     self.compiled.add(width)
-    if p.segment_wall_s is not None:
-      self.rate.update(p.segment_width or width, p.segment_wall_s, p.segment_loop_s)
-    else:  # a loop that keeps its width: since the last report
-      self.rate.update(width, p.wall_s - self.last_wall, loop_t - self.last_loop)
-    self.last_wall, self.last_loop = p.wall_s, loop_t
+    _count_segment(self.rate, self.last, p, width, loop_t)
     rate = self.rate.value(width)  # wall per simulated second of the loop at its width now
     eta = ""
     if np.isfinite(rate) and not p.finished:
       left = self._chunks_left(p.subjects)
       eta_s = expected_remaining_s(self.ends, t[running], 0, p.subjects, left, True, rate, width, self.sched,
-                                   self.compiled) + self.build_s * len(left) + self.finish_s
+                                   self.compiled) + self.build_s * len(left) + self.finish_s * self.sched.finish_scale(rate, width)
       _log_eta(eta_s)
+      self.last_eta_s = eta_s
       eta = f", ETA {_fmt(eta_s)}"
     compiled = f"; start-up {self.startup_s:.0f} s incl. compile" if self.startup_s >= 1.0 else ""
     self.bar.set_postfix_str(f"{int(running.sum())} walking, {self.in_chunk} of {p.subjects} stopped in this chunk, "
@@ -310,7 +361,11 @@ def study_bar(enabled: bool, chunks: int, done: int = 0, desc: str = "study", su
               chunk_size: int | None = None, sched: Schedule | None = None, prior=None, finish_s: float = 0.0):
   """A `StudyBar`, or None when progress is off (`prior`: `EndTimes`'; `finish_s`: the wall time
   of what follows the last chunk, added to every ETA)."""
-  return StudyBar(chunks, done, desc, subjects, chunk_size, sched, prior, finish_s) if enabled else None
+  if not enabled:
+    return None
+  init = dict(chunks=chunks, done=done, desc=desc, subjects=subjects, chunk_size=chunk_size,
+              threshold=(sched or Schedule()).threshold, prior=prior, finish_s=finish_s)
+  return _traced(StudyBar(chunks, done, desc, subjects, chunk_size, sched, prior, finish_s), "study", init)
 
 
 class StreamBar:
@@ -329,6 +384,7 @@ class StreamBar:
                     bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} subjects [{elapsed}{postfix}]")
     self.bar.set_postfix_str("building and compiling", refresh=True)
     self.ends: EndTimes | None = None
+    self.last = {"wall": 0.0, "loop": 0.0, "compact": 0.0}
 
   def __call__(self, p):
     """A `stream.StreamProgress` after one segment."""
@@ -340,12 +396,13 @@ class StreamBar:
     eta = ""
     width = p.width or p.lanes
     self.compiled.add(width)
-    self.rate.update(p.segment_width or width, p.segment_wall_s, p.segment_loop_s)
+    _count_segment(self.rate, self.last, p.as_progress(), width, p.loop_s)
     rate = self.rate.value(width)
     if np.isfinite(rate) and p.finished < p.jobs:
       eta_s = expected_remaining_s(self.ends, p.walking_s, p.queued, p.lanes, [], False, rate, width, self.sched,
                                    self.compiled)
       _log_eta(eta_s)
+      self.last_eta_s = eta_s
       eta = f", ETA {_fmt(eta_s)}"
     compiled = f"; start-up {p.compile_s:.0f} s incl. compile" if p.compile_s >= 1.0 else ""
     self.bar.set_postfix_str(f"{p.walking}/{p.lanes} lanes walking, {p.queued} queued, occupancy {p.occupancy:.2f}"
@@ -357,4 +414,123 @@ class StreamBar:
 
 def stream_bar(enabled: bool, jobs: int, desc: str = "stream", sched: Schedule | None = None, prior=None):
   """A `StreamBar`, or None when progress is off (`prior`: `EndTimes`')."""
-  return StreamBar(jobs, desc, sched, prior) if enabled else None
+  if not enabled:
+    return None
+  init = dict(jobs=jobs, desc=desc, threshold=(sched or Schedule()).threshold, prior=prior)
+  return _traced(StreamBar(jobs, desc, sched, prior), "stream", init)
+
+
+class ClusterBar:
+  """The bar of tasks running at once on `workers` workers (`study.cluster`): subjects finished of
+  all the tasks' (`sizes`), how many tasks run and wait, and the ETA: each running task's own
+  estimate (its subjects' end times from the run's `EndTimes`, its loop's rate at its width, its
+  compactions, as `StudyBar`'s for one chunk), and the waiting tasks given in turn to the worker
+  that frees first, each costing a whole chunk at the running tasks' rate plus a warm worker's
+  start-up; the last worker's end, plus `finish_s`, is the ETA. Fed by `task_started`,
+  `task_progress` (a `Progress` per segment), `task_done`."""
+
+  _compile_estimate = _compile_estimate
+  clock = staticmethod(time.perf_counter)
+
+  def __init__(self, sizes: list, desc: str, workers: int, sched: Schedule | None = None, prior=None,
+               finish_s: float = 0.0):
+    from tqdm import tqdm
+    self.sizes, self.workers = [int(x) for x in sizes], max(int(workers), 1)
+    self.sched, self.prior, self.finish_s = sched or Schedule(), prior, float(finish_s)
+    self.rate = _Rate(self.sched)  # `_compile_estimate`'s; each task has its own rate
+    self.tasks: dict = {}
+    self.done: set = set()
+    self.ends: EndTimes | None = None
+    self.startups: list = []
+    self.bar = tqdm(total=sum(self.sizes), unit="subject", desc=desc, disable=False if _forced() else None,
+                    mininterval=10.0 if _forced() else 0.1,
+                    bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} subjects [{elapsed}{postfix}]")
+    self.bar.set_postfix_str(f"starting {self.workers} workers", refresh=True)
+
+  def task_started(self, j: int, lanes: int):
+    self.tasks[j] = {"t0": self.clock(), "lanes": int(lanes), "rate": _Rate(self.sched), "p": None,
+                     "seen": None, "last": {"wall": 0.0, "loop": 0.0, "compact": 0.0}, "compiled": set()}
+
+  def task_progress(self, j: int, p: Progress):
+    now = self.clock()
+    task = self.tasks.get(j)
+    if task is None or j in self.done:
+      return
+    self._compile_estimate(p.compile_s, p.compactions, p.compact_s)
+    if self.ends is None:
+      self.ends = EndTimes(p.max_time_s, self.prior)
+    if task["p"] is None:
+      self.startups.append(max(0.0, now - task["t0"] - p.wall_s))
+      task["seen"] = np.zeros(p.subjects, bool)
+    t, running = np.asarray(p.sim_time_s, float), np.asarray(p.running, bool)
+    self.ends.events.extend(t[~running & ~task["seen"]].tolist())
+    task["seen"] |= ~running
+    width = p.width or p.subjects
+    task["compiled"].add(width)
+    loop_t = float(np.max(t)) if len(t) else 0.0
+    _count_segment(task["rate"], task["last"], p, width, loop_t)
+    task["p"] = p
+    self._show()
+
+  def task_done(self, j: int):
+    self.done.add(j)
+    self.tasks.pop(j, None)
+    self._show()
+
+  def eta_s(self) -> float | None:
+    """The ETA (s), None until a task has a measured rate."""
+    live = [(j, x) for j, x in self.tasks.items() if x["p"] is not None and np.isfinite(x["rate"].value(x["p"].width or x["lanes"]))]
+    if not live or self.ends is None:
+      return None
+    free, full_rates, scale = [], [], []
+    for j, x in live:
+      p = x["p"]
+      width = p.width or p.subjects
+      t, running = np.asarray(p.sim_time_s, float), np.asarray(p.running, bool)
+      free.append(expected_remaining_s(self.ends, t[running], 0, p.subjects, [], True, x["rate"].value(width), width,
+                                       self.sched, x["compiled"]))
+      full_rates.append(x["rate"].value(p.subjects))
+      scale.append(self.sched.finish_scale(x["rate"].value(width), width))
+    rate = float(np.median(full_rates))
+    warm = min(self.startups) if self.startups else 0.0
+    now = self.clock()
+    waiting = [j for j in range(len(self.sizes)) if j not in self.done and (j not in self.tasks or self.tasks[j]["p"] is None)]
+    for j in waiting:  # a task compiling now: its start-up is as long as the longest measured, less what has passed
+      if j in self.tasks:
+        free.append(max(max(self.startups) - (now - self.tasks[j]["t0"]), 0.0)
+                    + expected_remaining_s(self.ends, [], 0, self.sizes[j], [self.sizes[j]], True, rate, None,
+                                           self.sched, {self.sizes[j]}))
+    free = sorted(free + [0.0] * max(self.workers - len(free), 0))
+    for j in waiting:
+      if j not in self.tasks:
+        free[0] += warm + expected_remaining_s(self.ends, [], 0, self.sizes[j], [self.sizes[j]], True, rate, None,
+                                               self.sched, {self.sizes[j]})
+        free.sort()
+    return max(free) + self.finish_s * float(np.median(scale))
+
+  def _show(self):
+    stopped = sum(int(x["seen"].sum()) for x in self.tasks.values() if x["seen"] is not None)
+    self.bar.n = min(sum(self.sizes[j] for j in self.done) + stopped, self.bar.total)
+    eta_s = self.eta_s() if len(self.done) < len(self.sizes) else None
+    eta = ""
+    if eta_s is not None:
+      _log_eta(eta_s)
+      self.last_eta_s = eta_s
+      eta = f", ETA {_fmt(eta_s)}"
+    walking = sum(int(np.sum(x["p"].running)) for x in self.tasks.values() if x["p"] is not None)
+    waiting = len(self.sizes) - len(self.done) - len(self.tasks)
+    self.bar.set_postfix_str(f"{len(self.tasks)} chunks running on {self.workers} workers, {waiting} waiting, "
+                             f"{walking} subjects walking{eta}", refresh=True)
+
+  def close(self):
+    self.bar.close()
+
+
+def cluster_bar(enabled: bool, sizes: list, desc: str, workers: int, sched: Schedule | None = None, prior=None,
+                finish_s: float = 0.0):
+  """A `ClusterBar`, or None when progress is off."""
+  if not enabled:
+    return None
+  init = dict(sizes=list(sizes), desc=desc, workers=workers, threshold=(sched or Schedule()).threshold,
+              prior=prior, finish_s=finish_s)
+  return _traced(ClusterBar(list(sizes), desc, workers, sched, prior, finish_s), "cluster", init)

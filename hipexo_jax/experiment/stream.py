@@ -4,6 +4,7 @@ most lanes have stopped, the walking ones continue on a narrower loop (compactio
 that finished stop costing. Each subject's result is the one `trials.run` gives it alone."""
 
 import dataclasses
+import functools
 import os
 import time
 
@@ -72,12 +73,17 @@ def compact_default() -> float | None:
 
 # A full-stack step's wall time against the loop's lanes on this project's 2-core CPU (µs per
 # step of the whole loop; `hipexo bench --subjects N --seconds 1.0`, muscles included, the best of 3
-# repeats, measured 2026-12-20 at d5ae03b + this change; docs/measurements.md): the ETA's cost of a
-# loop-second at a width it has not run at yet, and why compaction pays here (a loop of 8 lanes
-# costs 28 % of one of 64, not 12.5 %: past 16 lanes XLA spreads a step over both cores).
-STEP_US = {"cpu": ((1, 40.0), (2, 55.8), (4, 82.1), (8, 148.5), (16, 270.1), (32, 389.5), (64, 535.0))}
+# repeats; 1-4, 8, 16, 32, 64 lanes measured 2026-12-21 at e9e6573+, 6, 12, 24, 48 the same day in an
+# earlier set; docs/throughput.md has 2026-12-20's table too, when the machine ran ~2× faster at
+# 1-4 lanes and the curve had another shape): the ETA's cost of a loop-second at a width it has not
+# run at yet, and why compaction pays here (a loop of 6 lanes costs a fifth of one of 48). The curve
+# is XLA's: past 16 lanes it spreads a step over both cores, at some widths better than others.
+STEP_US = {"cpu": ((1, 83.0), (2, 100.7), (4, 147.9), (6, 174.0), (8, 234.7), (12, 234.0), (16, 378.4), (24, 486.0),
+                   (32, 353.2), (48, 848.0), (64, 867.9))}
+STEPS_PER_S = round(1.0 / next(f.default for f in dataclasses.fields(sim.SimParams) if f.name == "dt"))  # 1 kHz
 
 
+@functools.lru_cache(maxsize=4096)
 def relative_cost(width: int) -> float:
   """A loop-second's wall time at `width` lanes relative to any other width's (log-log
   interpolation of `STEP_US` for the backend; proportional to the lanes past the table, and 1
@@ -96,8 +102,9 @@ def schedule(compile_s: float = 0.0, compact: float | None | str = "default") ->
   """The ETA's model of how `stream` compacts on this backend (`core.progress.Schedule`)."""
   compact = compact_default() if compact == "default" else compact
   n = jax.device_count()
+  reference = (lambda w: relative_cost(w) * STEPS_PER_S * 1e-6) if STEP_US.get(jax.default_backend()) else None
   return progress_lib.Schedule(width_of=lambda k, w: compacted_width(k, w, n), relative_cost=relative_cost,
-                               threshold=compact, compile_s=compile_s)
+                               threshold=compact, compile_s=compile_s, reference_rate=reference)
 
 
 def compacted_width(walking: int, width: int, n_devices: int = 1) -> int:

@@ -43,14 +43,16 @@ def method_summary(ds) -> dict:
   return out
 
 
-def run(base: StudySpec, out_dir, methods=METHODS, progress: bool = True, lanes: int | None = None) -> dict:
-  """Runs (or resumes) every method on `base`'s population; returns {method: summary}."""
+def run(base: StudySpec, out_dir, methods=METHODS, progress: bool = True, lanes: int | None = None,
+        **where) -> dict:
+  """Runs (or resumes) every method on `base`'s population; returns {method: summary} (`where`:
+  `runner.run_sweep`'s workers, scheduler, client, security)."""
   for m in methods:
     if m not in METHODS:
       raise ValueError(f"methods={m!r} is not allowed: must be among {', '.join(METHODS)}")
   own = base.protocol.personalizer
   settings = [(m, dataclasses.replace(base, protocol=base.protocol.replace(
       personalizer=own if own.name == m else registry.config(m)))) for m in methods]
-  _, studies = runner.run_sweep(settings, out_dir, progress=progress, lanes=lanes)
+  _, studies = runner.run_sweep(settings, out_dir, progress=progress, lanes=lanes, **where)
   plots.compare(studies, pathlib.Path(out_dir), base.protocol)
   return {m: method_summary(ds) for m, ds in studies.items()}

@@ -71,16 +71,17 @@ def lanes_protocol(specs):
           lambda j, r: lanes.member_outputs(r, which[j]))
 
 
-def lanes_of_settings(group, todo, progress: bool):
+def lanes_of_settings(group, todo, progress: bool, bar=None):
   """Chunks `todo` of every study in `group` ((ChunkStore, spec) pairs of one population and
   compiled loop), one call per chunk index: lanes = settings × the chunk's subjects, each lane with
   its setting's traced parameters and its subject's own stream, so each setting's chunk file is
-  the one its own study would write."""
+  the one its own study would write (`bar`: told of every segment instead of a bar of its own)."""
   specs = [s for _, s in group]
   base = specs[0]
-  bar = progress_lib.study_bar(progress and bool(todo), base.n_chunks, base.n_chunks - len(todo),
-                               desc=f"{len(specs)} settings as lanes", subjects=base.subjects * len(specs),
-                               chunk_size=base.chunk_size * len(specs))
+  if bar is None:
+    bar = progress_lib.study_bar(progress and bool(todo), base.n_chunks, base.n_chunks - len(todo),
+                                 desc=f"{len(specs)} settings as lanes", subjects=base.subjects * len(specs),
+                                 chunk_size=base.chunk_size * len(specs))
   cfg, wrap, outputs = lanes_protocol(specs)
   for i in todo:
     per = lane_subjects(specs, i)  # the same subjects, but for a per-spec event
@@ -99,14 +100,14 @@ def lanes_of_settings(group, todo, progress: bool):
     bar.close()
 
 
-def stream_chunks(studies, todo, lanes: int, progress: bool = False) -> stream.StreamStats | None:
+def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -> stream.StreamStats | None:
   """The chunks `todo` ((study index, chunk index) pairs) of `studies` ((ChunkStore, spec) pairs of
   one population and compiled loop: the same spec but for traced fields) streamed through `lanes`
   lanes: jobs are settings × subjects in chunk order, and each setting's chunk file is written
   (atomically) once its last subject finishes, the file its chunked run writes. Until then each
   finished subject's row is kept in the store's pending rows, so a rerun after an interruption
   streams only the subjects not yet finished. Returns the run's `stream.StreamStats` (None when
-  nothing was left to run)."""
+  nothing was left to run; `bar`: told of every segment instead of a bar of its own)."""
   base, todo = studies[0][1], set(todo)
   cfg, wrap, outputs = lanes_protocol([sp for _, sp in studies])
   jobs, where, chunks = [], [], {}
@@ -136,8 +137,9 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False) -> stream.S
     return None
   protocols = {json.dumps(sp.protocol.as_dict(), sort_keys=True, default=str) for _, sp in studies}
   prior = eta_prior.for_protocol(studies[0][1].protocol) if len(protocols) == 1 else None  # one setting: its prior
-  bar = progress_lib.stream_bar(progress, len(jobs), desc=f"{len(jobs)} subject runs through {min(lanes, len(jobs))} lanes",
-                                sched=stream.schedule(), prior=prior)
+  if bar is None:
+    bar = progress_lib.stream_bar(progress, len(jobs), desc=f"{len(jobs)} subject runs through {min(lanes, len(jobs))} lanes",
+                                  sched=stream.schedule(), prior=prior)
 
   def on_done(idx, r):
     for row, job in enumerate(idx):

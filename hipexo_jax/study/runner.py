@@ -28,7 +28,7 @@ from hipexo_jax.core.validation import Integer
 from hipexo_jax.experiment import batch, stream, trials
 from hipexo_jax.people import population
 from hipexo_jax.report import summary
-from hipexo_jax.study import dataset, eta_prior, execute
+from hipexo_jax.study import cluster, dataset, eta_prior, execute
 from hipexo_jax.study.spec import StudySpec
 from hipexo_jax.study.store import ChunkStore
 
@@ -42,27 +42,40 @@ def _todo(store: ChunkStore, spec: StudySpec) -> list:
 
 
 # The ETA's allowance for what follows a study's last chunk (assembling study.nc, the summary, the
-# figures): measured on this 2-core CPU, 2.9 s after the main job's last segment (sims/eta_check.py).
-ASSEMBLY_S = 3.0
+# figures, the process's exit): measured on this 2-core CPU on the day `stream.STEP_US` was, 5.3 s
+# after the main job's last segment (sims/eta_check.py's trace, 2026-12-21); a bar scales it by how
+# much slower than the table the loop runs (`Schedule.finish_scale`).
+ASSEMBLY_S = 5.3
 
 
 def run_study(spec: StudySpec, out_dir, progress: bool = True, lanes: int | None = None,
-              compute_chunk=execute.compute_chunk) -> pathlib.Path:
+              compute_chunk=execute.compute_chunk, workers: int | None = 1, scheduler: str | None = None,
+              client=None, security=None) -> pathlib.Path:
   """Runs (or resumes) a study into `out_dir`; returns the path of `study.nc`. One writer at a
   time (`storage.locked`). `lanes`: stream the subjects through this many lanes of one compiled
   loop (`stream.stream`) instead of running chunk after chunk; the chunk files, and so the
   dataset, are the same (each written when its last subject finishes). `compute_chunk(spec,
   index, bar) -> arrays`: how a chunk is computed when chunked (default: the protocol in MJX;
-  tests of the storage logic pass a cheap one)."""
+  tests of the storage logic pass a cheap one, always in this process). `workers`, `scheduler`,
+  `client`, `security`: where the chunks run (`cluster.connect`: 1, the default here, is this
+  process; None every core; the same dataset bit for bit either way)."""
   out = pathlib.Path(out_dir)
   if lanes is not None:
     Integer(1)("lanes", lanes)
   batch.check_size(lanes or spec.chunk_size, "lanes" if lanes else "chunk_size")  # before anything is built
   trials.check_devices(spec.protocol)
+  if compute_chunk is not execute.compute_chunk:
+    workers, scheduler, client = 1, None, None
+  cluster.check_workers(workers)
   with storage.locked(out):
     store = ChunkStore(out)
     store.open(spec.manifest(), spec.fingerprint)
     todo = _todo(store, spec)
+    with cluster.connect(workers, scheduler, client, security, n_tasks=len(todo)) as c:
+      if c is not None:
+        cluster.run_tasks(c, _tasks([(store, spec)], todo, lanes, c), progress, _describe(spec),
+                          stream.schedule(), eta_prior.for_protocol(spec.protocol), ASSEMBLY_S)
+        return assemble(spec, store)
     if lanes is not None:
       if todo:
         execute.stream_chunks([(store, spec)], [(0, i) for i in todo], lanes, progress)
@@ -78,6 +91,24 @@ def run_study(spec: StudySpec, out_dir, progress: bool = True, lanes: int | None
     if bar is not None:
       bar.close()
     return assemble(spec, store)
+
+
+def _tasks(group: list, todo: list, lanes: int | None, client, missing=None) -> list:
+  """The cluster tasks of `group` ((ChunkStore, spec) pairs: one study, or settings that run as
+  lanes of one loop) for its chunk indices `todo`: one per chunk (per chunk index of the group),
+  or, streamed (`lanes`), the chunks in one contiguous share per worker."""
+  specs, stores = [sp for _, sp in group], [st for st, _ in group]
+  size = lambda idx: sum(min(sp.chunk_size, sp.subjects - i * sp.chunk_size) for i in idx for sp in specs)
+  name = specs[0].protocol.personalizer.name if len(specs) == 1 else f"{len(specs)} settings"
+  if lanes is not None:
+    n = max(min(len(client.scheduler_info()["workers"]), len(todo)), 1)
+    shares = [todo[k * len(todo) // n:(k + 1) * len(todo) // n] for k in range(n)]
+    return [cluster.Task("stream", specs, stores, [(s_i, i) for i in share for s_i in range(len(specs))
+                                                   if missing is None or (s_i, i) in missing], size(share),
+                         f"{name}: chunks {share[0]}-{share[-1]} streamed", lanes) for share in shares if share]
+  kind = "chunk" if len(specs) == 1 else "lanes"
+  return [cluster.Task(kind, specs, stores, [i], size([i]), f"{name}: chunk {i} (subjects {i * specs[0].chunk_size}-"
+                       f"{min((i + 1) * specs[0].chunk_size, specs[0].subjects) - 1})") for i in todo]
 
 
 def assemble(spec: StudySpec, store: ChunkStore) -> pathlib.Path:
@@ -157,12 +188,15 @@ def _run_as_lanes(group, progress: bool, lanes: int | None = None):
     execute.lanes_of_settings(stores, sorted({i for _, i in missing}), progress)
 
 
-def compute(studies: list, progress: bool = True, lanes: int | None = None, methods: bool = False) -> None:
+def compute(studies: list, progress: bool = True, lanes: int | None = None, methods: bool = False,
+            workers: int | None = 1, scheduler: str | None = None, client=None, security=None) -> None:
   """Computes (or resumes) the chunks of many studies, given as (folder, StudySpec) pairs, in as few
   compiled loops as they allow: the studies that differ only in traced fields (`lane_groups`) run
   as lanes of one loop, in the order their groups first appear; the others one after another.
   `methods`: studies that differ in their personalizer or event too share a loop
   (`personalize.lanes.Lanes`: every lane pays every method's per-window work; for a GPU).
+  On a cluster (`workers`, `scheduler`, `client`: `run_study`'s) every study's and group's chunks
+  are tasks of one run, so a sweep's settings run at once.
   Each folder then holds what its own `run_study` would write there (which only assembles it)."""
   if lanes is not None:
     Integer(1)("lanes", lanes)
@@ -174,20 +208,58 @@ def compute(studies: list, progress: bool = True, lanes: int | None = None, meth
     raise ValueError("studies: two studies share a folder; each needs its own")
   groups = lane_groups([(j, sp) for j, (_, sp) in enumerate(pairs)], methods)
   group_of = {j: g for g in groups for j, _ in g}
-  done = set()
-  for j, (folder, spec) in enumerate(pairs):
-    if j in done:
-      continue
-    if j in group_of:
-      _run_as_lanes([pairs[i] for i, _ in group_of[j]], progress, lanes)
-      done.update(i for i, _ in group_of[j])
+  units, done = [], set()
+  for j in range(len(pairs)):
+    if j not in done:
+      members = [i for i, _ in group_of[j]] if j in group_of else [j]
+      units.append([pairs[i] for i in members])
+      done.update(members)
+  if cluster.check_workers(workers) != 1 or scheduler is not None or client is not None:
+    if _compute_on_cluster(units, progress, lanes, workers, scheduler, client, security):
+      return
+  for unit in units:
+    if len(unit) > 1:
+      _run_as_lanes(unit, progress, lanes)
     else:
-      run_study(spec, folder, progress=progress, lanes=lanes)
-      done.add(j)
+      run_study(unit[0][1], unit[0][0], progress=progress, lanes=lanes)
+
+
+def _compute_on_cluster(units: list, progress: bool, lanes, workers, scheduler, client, security) -> bool:
+  """`compute`'s units (lists of (folder, spec): a study, or a lane group) as tasks of one cluster
+  run; False (nothing done) where the cluster would be this process alone."""
+  for unit in units:
+    if len(unit) > 1:
+      batch.check_size(len(unit) * unit[0][1].chunk_size, f"settings × chunk_size ({len(unit)} × {unit[0][1].chunk_size})")
+    else:
+      batch.check_size(lanes or unit[0][1].chunk_size, "lanes" if lanes else "chunk_size")
+  with contextlib.ExitStack() as stack:
+    for folder, _ in (x for unit in units for x in unit):
+      stack.enter_context(storage.locked(folder))
+    plan = []
+    for unit in units:
+      group = []
+      for folder, spec in unit:
+        store = ChunkStore(folder)
+        store.open(spec.manifest(), spec.fingerprint)
+        group.append((store, spec))
+      missing = {(s_i, i) for i in range(unit[0][1].n_chunks) for s_i, (st, sp) in enumerate(group)
+                 if not st.verified(i, sp.fingerprint(i))}
+      plan.append((group, sorted({i for _, i in missing}), missing))
+    n_tasks = sum(len(todo) for _, todo, _ in plan)
+    with cluster.connect(workers, scheduler, client, security, n_tasks=n_tasks) as c:
+      if c is None:
+        return False
+      tasks = [t for group, todo, missing in plan if todo for t in _tasks(group, todo, lanes, c, missing)]
+      specs = [sp for group, _, _ in plan for _, sp in group]
+      one = len({json.dumps(sp.protocol.as_dict(), sort_keys=True, default=str) for sp in specs}) == 1
+      cluster.run_tasks(c, tasks, progress, f"{len(specs)} studies" if len(specs) > 1 else _describe(specs[0]),
+                        stream.schedule(), eta_prior.for_protocol(specs[0].protocol) if one else None)
+  return True
 
 
 def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = True, lanes: int | None = None,
-              partial: bool = False):
+              partial: bool = False, workers: int | None = 1, scheduler: str | None = None, client=None,
+              security=None):
   """Runs (or resumes) one study per named setting into `out_dir/<name>/`, then writes
   `out_dir/sweep.nc`: the per-setting population summaries over a `setting` axis. Returns
   (sweep dataset, {name: study dataset}).
@@ -212,7 +284,8 @@ def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = T
     k = min(have[n] for n, _ in settings)
     studies = {name: partial_dataset(spec, out / name, k) for name, spec in settings}
   else:
-    compute([(out / name, sp) for name, sp in settings], progress, lanes)  # traced-only differences: lanes of one loop
+    compute([(out / name, sp) for name, sp in settings], progress, lanes, workers=workers, scheduler=scheduler,
+            client=client, security=security)  # traced-only differences: lanes of one loop
     studies = {name: xr.load_dataset(run_study(spec, out / name, progress=progress)) for name, spec in settings}
   names = list(studies)
   keys = ("success_rate", "median_action_updates", "median_assisted_time_s", "median_effort_reduction")
