@@ -130,7 +130,8 @@ def test_compaction_narrows_by_halvings_to_the_least_width_that_holds_the_walker
 
 def test_relative_cost_follows_the_measured_table():
   """A loop-second's cost against width (`STEP_US`, measured): the table's ratios at its widths,
-  increasing in between, proportional to the lanes past its end."""
+  between its neighbours' in between (the measured curve need not rise: XLA spreads some widths
+  over both cores better than others), proportional to the lanes past its end."""
   import jax
   table = stream.STEP_US.get(jax.default_backend())
   if not table:
@@ -138,7 +139,8 @@ def test_relative_cost_follows_the_measured_table():
     return
   for (w0, u0), (w1, u1) in zip(table, table[1:]):
     assert stream.relative_cost(w1) / stream.relative_cost(w0) == pytest.approx(u1 / u0, rel=1e-9)
-    assert stream.relative_cost(w0) < stream.relative_cost((w0 + w1) / 2) < stream.relative_cost(w1)
+    lo, hi = sorted((stream.relative_cost(w0), stream.relative_cost(w1)))
+    assert lo <= stream.relative_cost((w0 + w1) / 2) <= hi
   w, u = table[-1]
   assert stream.relative_cost(4 * w) == pytest.approx(4 * u)
 

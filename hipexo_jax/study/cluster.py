@@ -136,8 +136,10 @@ def connect(workers=None, scheduler: str | None = None, client=None, security=No
   with dask.config.set({"distributed.nanny.pre-spawn-environ": worker_env(threads),
                         "distributed.worker.daemon": False,
                         "distributed.admin.system-monitor.gil.enabled": False}):
+    # no dashboard; the scheduler's own HTTP routes (health, metrics) on a free port of 127.0.0.1
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, silence_logs=logging.CRITICAL)
+                           dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                           silence_logs=logging.CRITICAL)
   try:
     with Client(cluster) as c:
       yield c
