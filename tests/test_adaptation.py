@@ -108,6 +108,7 @@ def test_physics_error_effort_hands_work_to_the_exo(assisted):
   assert eta(2) > eta(0) + 0.01
 
 
+@pytest.mark.slow  # 20-50 s; a change run through the protocol stays in the default run (test_trials)
 @pytest.mark.sim
 def test_speed_and_load_events():
   """A speed change and a 20 kg load at 2 s (in the warm-up of the suite's fixed-mode shape): every

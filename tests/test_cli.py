@@ -118,6 +118,7 @@ def test_compare_json_has_every_method(tmp_path, capsys):
   assert (tmp_path / "o" / "compare.json").exists() and (tmp_path / "o" / "compare.png").exists()
 
 
+@pytest.mark.slow  # a corner sweep; the cut-off's range and one-line errors stay in the default run
 @pytest.mark.sim
 def test_velocity_cutoff_corners_work():
   """The accepted cut-offs' ends (10 and 500 Hz) on the nominal body and two corners of the body

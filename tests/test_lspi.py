@@ -161,6 +161,7 @@ def freeze_run(p, key):
   return s, ok, loop
 
 
+@pytest.mark.slow  # 7 s; the guards' own tests (indefinite H_uu, unstable gain) stay in the default run
 def test_naive_learner_freezes_and_guarded_one_recovers():
   keys = jax.random.split(jax.random.key(7), FREEZE_SEEDS)
   run = jax.vmap(freeze_run, in_axes=(None, 0))

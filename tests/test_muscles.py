@@ -181,6 +181,7 @@ def test_a_heavier_body_has_stronger_muscles_by_the_stated_rule():
     assert np.all(np.isfinite(p.mass_kg)) and np.all(p.mass_kg > 0)
 
 
+@pytest.mark.slow  # 7 s of its own shape; the protocol's muscle outputs' batch independence is test_trials'
 def test_a_subjects_muscles_do_not_depend_on_the_batch():
   """A leg's static optimization at one step, alone and among 160 lanes of other bodies and states:
   bit-identical (nothing reduces across lanes)."""

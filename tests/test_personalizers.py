@@ -73,7 +73,8 @@ def test_fixed_never_moves():
   np.testing.assert_array_equal(np.asarray(path), np.tile([27.0, 44.0], (30, 1)))
 
 
-@pytest.mark.parametrize("name", registry.NAMES + ("lspi_shrink_forget", pytest.param("bayesopt_fit", marks=pytest.mark.slow)))
+@pytest.mark.parametrize("name", [n if n != "cmaes" else pytest.param(n, marks=pytest.mark.slow) for n in registry.NAMES]
+                         + [pytest.param("lspi_shrink_forget", marks=pytest.mark.slow), pytest.param("bayesopt_fit", marks=pytest.mark.slow)])
 def test_shared_interface(name):
   cfg = dataclasses.replace(CFG, personalizer=VARIANTS.get(name, name), stop_count=10 ** 6)  # never stop: all windows
   keys = jax.random.split(jax.random.key(3), 3)

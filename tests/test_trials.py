@@ -11,7 +11,7 @@ from short import CHUNK, SHORT  # noqa: E402  (the suite's shared short protocol
 
 pytestmark = pytest.mark.p1
 KEYS = ("rec_eta", "rec_t_peak", "rec_t_offset", "rec_u", "action_updates", "converged",
-        "assisted_time_s", "t_peak", "t_offset", "final_gain")
+        "assisted_time_s", "t_peak", "t_offset", "final_gain", "rec_metabolic_w", "assisted_metabolic_w")
 
 
 # CHUNK lanes throughout, the study tests' shape: one compiled loop. (Batch-size invariance of the
