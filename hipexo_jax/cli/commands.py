@@ -244,12 +244,7 @@ def cmd_bench(args):
     _bench_workers(args)
     return
   if args.population is not None:
-    cfg = None
-    if args.config:
-      with config.naming(args.config):
-        data = config.read_toml(args.config)
-        config.check_sections(data, ("protocol",))
-        cfg = config.protocol_config(data)
+    cfg = _bench_config(args)
     lanes = args.lanes or min(args.population, limits.STUDY["chunk_size"])
     r = bench.population_throughput(args.population, lanes, tuple(args.modes), cfg=cfg)
     r["provenance"] = _provenance(r, r["device"])
@@ -316,17 +311,21 @@ def _provenance(r: dict, device: str) -> dict:
           "machine": f"{os.cpu_count()} cores, {device}"}
 
 
+def _bench_config(args):
+  """--config's ProtocolConfig for the population benches (None: the bench's default)."""
+  if not args.config:
+    return None
+  with config.naming(args.config):
+    data = config.read_toml(args.config)
+    config.check_sections(data, ("protocol",))
+    return config.protocol_config(data)
+
+
 def _bench_workers(args):
   Integer(1)("population", args.population)
   if args.lanes is not None:
     raise ValueError("lanes is not allowed with --workers: each run uses its own chunks (cluster_bench)")
-  cfg = None
-  if args.config:
-    with config.naming(args.config):
-      data = config.read_toml(args.config)
-      config.check_sections(data, ("protocol",))
-      cfg = config.protocol_config(data)
-  r = cluster_bench.workers_throughput(args.population, args.workers, cfg)
+  r = cluster_bench.workers_throughput(args.population, args.workers, _bench_config(args))
   import jax
   r["provenance"] = _provenance(r, str(jax.devices()[0].device_kind))
   if args.out:

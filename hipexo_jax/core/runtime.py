@@ -38,15 +38,20 @@ HOST_DEVICES_ENV = "HIPEXO_HOST_DEVICES"
 
 def host_devices() -> int:
   """XLA host (CPU) devices to ask for: $HIPEXO_HOST_DEVICES if set, else 1."""
-  v = os.environ.get(HOST_DEVICES_ENV, "").strip()
+  return env_count(HOST_DEVICES_ENV, 1, " (1: one CPU device)")
+
+
+def env_count(name: str, default: int, note: str = "") -> int:
+  """$`name` as an integer >= 1 (`default` when unset or empty), else a one-line error."""
+  v = os.environ.get(name, "").strip()
   if not v:
-    return 1
+    return default
   try:
     n = int(v)
   except ValueError:
     n = 0
   if n < 1:
-    raise ValueError(f"{HOST_DEVICES_ENV}={v!r} is not allowed: must be an integer >= 1 (1: one CPU device)")
+    raise ValueError(f"{name}={v!r} is not allowed: must be an integer >= 1{note}")
   return n
 
 

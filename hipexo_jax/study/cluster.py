@@ -67,16 +67,7 @@ CORES_PER_WORKER = 2
 def default_workers() -> int:
   """`--workers`' default: $HIPEXO_WORKERS if set, else one worker per `CORES_PER_WORKER` cores
   (1, this process alone, on a machine of 2 or 3)."""
-  text = os.environ.get("HIPEXO_WORKERS")
-  if not text:
-    return max(cores() // CORES_PER_WORKER, 1)
-  try:
-    value = int(text)
-  except ValueError:
-    value = 0
-  if value < 1:
-    raise ValueError(f"HIPEXO_WORKERS={text!r} is not allowed: an integer >= 1")
-  return value
+  return runtime.env_count("HIPEXO_WORKERS", max(cores() // CORES_PER_WORKER, 1))
 
 
 def check_workers(workers) -> int:
