@@ -12,7 +12,11 @@ adds each remaining chunk's measured start-up. Where a loop compacts as its subj
 loop-second's cost at each width relative to the current one (the measured step-cost table), and
 one compile for each width not yet compiled; Monte Carlo over the end times gives the wall time
 of that schedule (the draws' 0.75 quantile). A width that has not yet run 10 simulated seconds
-takes the rate of the width measured longest, scaled by the table. Written to stderr through tqdm, which is silent when stderr is not a
+takes the rate of the width measured longest, scaled by the table; a width's rate counts the host's
+work between segments, not a compaction's. A fixed allowance for what follows the last chunk
+(`finish_s`) is scaled by how much slower than the table's machine the loop runs. Chunks running
+at once on a cluster's workers have one `ClusterBar`. `HIPEXO_ETA_TRACE` records a bar's calls for
+`sims/eta_check.py --replay`. Written to stderr through tqdm, which is silent when stderr is not a
 terminal; the command line turns it off with `--json` (and the study scripts with `--quiet`);
 `HIPEXO_PROGRESS=1` shows it on a non-terminal too (a log), every 10 s at most. Results never
 depend on it.
