@@ -94,10 +94,11 @@ def worker_env(threads: int) -> dict:
 @contextlib.contextmanager
 def connect(workers=None, scheduler: str | None = None, client=None, security=None, n_tasks: int | None = None):
   """The client a run submits to (None: one worker, the in-process path). `client`: the caller's;
-  `scheduler`: an address (tcp:// or tls://, with `security` a `distributed.Security` or True for
-  Dask's configured one); else a local cluster of `workers` processes (default: every core; more
-  than `n_tasks` are not started, as they would have nothing to do), each with its share of the
-  cores' threads. Closed at exit, the local cluster with it."""
+  `scheduler`: an address (tcp:// or tls://, with `security` a `distributed.Security`; None: Dask's
+  configured settings); else a local cluster of `workers` processes (default: `default_workers`;
+  more than `n_tasks` are not started, as they would have nothing to do), each with its share of
+  the cores' threads. Closed at exit, the local cluster with it (its workers are daemonic: they end
+  with this process)."""
   if client is not None:
     yield client
     return
@@ -125,7 +126,6 @@ def connect(workers=None, scheduler: str | None = None, client=None, security=No
   threads = max(cores() // n, 1)
   logging.getLogger("distributed").setLevel(logging.ERROR)  # the scheduler runs in this process: its INFO lines are noise
   with dask.config.set({"distributed.nanny.pre-spawn-environ": worker_env(threads),
-                        "distributed.worker.daemon": False,
                         "distributed.admin.system-monitor.gil.enabled": False}):
     # no dashboard; the scheduler's own HTTP routes (health, metrics) on a free port of 127.0.0.1
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
