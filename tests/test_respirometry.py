@@ -62,3 +62,19 @@ def test_without_noise_the_fit_is_exact():
 def test_bad_values_are_one_line_naming_the_field(field, value):
   with pytest.raises(ValueError, match=f"^{field}="):
     resp.RespirometryParams(**{field: value})
+
+
+@pytest.mark.parametrize("tau", [1.0, resp.TAU_S, 300.0])  # the accepted range's ends and the cited value
+def test_the_lag_and_the_fit_hold_over_the_accepted_time_constants(tau):
+  """At τ = 1 s, 42 s and 300 s: the update is the closed-form step response at every sample, and
+  the noise-free fit over 60 s of 3-s breaths returns the step's ends (for τ = 300 s the window is
+  a fifth of τ: the fit extrapolates, exactly, since the model is the data's)."""
+  dt = 0.5
+  y = np.asarray(resp.response(np.full(400, 120.0), dt, tau, 80.0))
+  t = (np.arange(400) + 1) * dt
+  # float32 recursion: the rounding of each step's e^{-Δt/τ} and update adds up over 400 steps
+  # (≤ 400 × 2⁻²⁴ ≈ 2.4e-5 of the level at worst)
+  np.testing.assert_allclose(y, 120.0 - 40.0 * np.exp(-t / tau), rtol=2.4e-5)
+  tb = np.arange(1, 21) * 3.0
+  x, y0 = resp.first_order_fit(tb, 120.0 - 40.0 * np.exp(-tb / tau), tau)
+  assert x == pytest.approx(120.0, rel=1e-8) and y0 == pytest.approx(80.0, rel=1e-8)

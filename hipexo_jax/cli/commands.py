@@ -247,7 +247,7 @@ def cmd_bench(args):
     cfg = _bench_config(args)
     lanes = args.lanes or min(args.population, limits.STUDY["chunk_size"])
     r = bench.population_throughput(args.population, lanes, tuple(args.modes), cfg=cfg)
-    r["provenance"] = _provenance(r, r["device"])
+    r["provenance"] = _provenance(r["device"])
     if args.out:
       storage.write_json(pathlib.Path(args.out), r)
     if args.json:
@@ -305,7 +305,7 @@ def cmd_bench(args):
   print(f"  peak memory     {r['peak_memory_per_subject_bytes'] / 1024:.1f} KiB per subject ({r['peak_memory_kind']})")
 
 
-def _provenance(r: dict, device: str) -> dict:
+def _provenance(device: str) -> dict:
   return {"git_commit": runtime.git_commit(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
           "command": "hipexo " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["bench"] else "hipexo bench",
           "machine": f"{os.cpu_count()} cores, {device}"}
@@ -326,8 +326,7 @@ def _bench_workers(args):
   if args.lanes is not None:
     raise ValueError("lanes is not allowed with --workers: each run uses its own chunks (cluster_bench)")
   r = cluster_bench.workers_throughput(args.population, args.workers, _bench_config(args))
-  import jax
-  r["provenance"] = _provenance(r, str(jax.devices()[0].device_kind))
+  r["provenance"] = _provenance(r["device"])
   if args.out:
     storage.write_json(pathlib.Path(args.out), r)
   if args.json:
@@ -344,7 +343,7 @@ def _bench_workers(args):
 
 
 def _where(args) -> dict:
-  """Where a study's chunks run: --workers (default every core) or --scheduler."""
+  """Where a study's chunks run: --workers (default `cluster.default_workers`) or --scheduler."""
   if args.scheduler is not None and args.workers is not None:
     raise ValueError("workers is not allowed with scheduler: the cluster's own workers run the chunks")
   return {"workers": cluster.check_workers(args.workers), "scheduler": args.scheduler}

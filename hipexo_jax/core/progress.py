@@ -446,6 +446,7 @@ class ClusterBar:
     self.done: set = set()
     self.ends: EndTimes | None = None
     self.startups: list = []
+    self.last_eta_s, self._eta_at = None, -np.inf
     self.bar = tqdm(total=sum(self.sizes), unit="subject", desc=desc, disable=False if _forced() else None,
                     mininterval=10.0 if _forced() else 0.1,
                     bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} subjects [{elapsed}{postfix}]")
@@ -498,29 +499,36 @@ class ClusterBar:
     rate = float(np.median(full_rates))
     warm = min(self.startups) if self.startups else 0.0
     now = self.clock()
+    whole = {}  # a whole chunk's wall time by its size: the same draws for every chunk of a size
+
+    def chunk_s(size):
+      if size not in whole:
+        whole[size] = expected_remaining_s(self.ends, [], 0, size, [size], True, rate, None, self.sched, {size})
+      return whole[size]
     waiting = [j for j in range(len(self.sizes)) if j not in self.done and (j not in self.tasks or self.tasks[j]["p"] is None)]
     for j in waiting:  # a task compiling now: its start-up is as long as the longest measured, less what has passed
       if j in self.tasks:
-        free.append(max(max(self.startups) - (now - self.tasks[j]["t0"]), 0.0)
-                    + expected_remaining_s(self.ends, [], 0, self.sizes[j], [self.sizes[j]], True, rate, None,
-                                           self.sched, {self.sizes[j]}))
+        free.append(max(max(self.startups) - (now - self.tasks[j]["t0"]), 0.0) + chunk_s(self.sizes[j]))
     free = sorted(free + [0.0] * max(self.workers - len(free), 0))
     for j in waiting:
       if j not in self.tasks:
-        free[0] += warm + expected_remaining_s(self.ends, [], 0, self.sizes[j], [self.sizes[j]], True, rate, None,
-                                               self.sched, {self.sizes[j]})
+        free[0] += warm + chunk_s(self.sizes[j])
         free.sort()
     return max(free) + self.finish_s * float(np.median(scale))
+
+  ETA_EVERY_S = 2.0  # an estimate at most this often: each costs a Monte Carlo per running chunk
 
   def _show(self):
     stopped = sum(int(x["seen"].sum()) for x in self.tasks.values() if x["seen"] is not None)
     self.bar.n = min(sum(self.sizes[j] for j in self.done) + stopped, self.bar.total)
-    eta_s = self.eta_s() if len(self.done) < len(self.sizes) else None
-    eta = ""
-    if eta_s is not None:
-      _log_eta(eta_s)
-      self.last_eta_s = eta_s
-      eta = f", ETA {_fmt(eta_s)}"
+    now = self.clock()
+    if len(self.done) < len(self.sizes) and now - self._eta_at >= self.ETA_EVERY_S:
+      eta_s = self.eta_s()
+      if eta_s is not None:
+        _log_eta(eta_s)
+        self.last_eta_s, self._eta_at = eta_s, now
+    left = len(self.done) < len(self.sizes) and self.last_eta_s is not None
+    eta = f", ETA {_fmt(self.last_eta_s - (now - self._eta_at))}" if left else ""
     walking = sum(int(np.sum(x["p"].running)) for x in self.tasks.values() if x["p"] is not None)
     waiting = len(self.sizes) - len(self.done) - len(self.tasks)
     self.bar.set_postfix_str(f"{len(self.tasks)} chunks running on {self.workers} workers, {waiting} waiting, "

@@ -56,11 +56,12 @@ def cores() -> int:
 
 
 # Cores per worker by default. Measured on this project's 2-core CPU (docs/cluster.md): one
-# process's loop of 24-48 lanes already keeps both cores busy through XLA's intra-op threads (the
-# main job: 1.74 cores busy), and a one-thread worker's 24-lane loop costs what the two-thread
-# 48-lane loop does per lane (0.90 against 0.86 wall s per simulated s for 24 against 48 lanes),
-# so a second worker on a 2-core machine only adds a second compile. Two cores each, on a machine
-# of many, keeps each loop's threads where they pay.
+# process's loop of 48 lanes already keeps 1.61 of the 2 cores busy through XLA's intra-op threads,
+# and a one-thread worker's 24-lane loop costs about what the two-thread 48-lane loop does per lane
+# and core (0.035 against 0.040 core-s per lane and simulated s), so 2 workers ran the main job
+# 1.06× faster (`hipexo bench --population 48 --workers 2`), not enough for a second compile to be
+# worth a default. Two cores each, on a machine of many, keeps each loop's threads where they paid
+# here (not measured on more than 2 cores).
 CORES_PER_WORKER = 2
 
 

@@ -13,6 +13,7 @@ import resource
 import tempfile
 import time
 
+import jax
 import numpy as np
 
 from hipexo_jax.core import limits, runtime
@@ -49,7 +50,8 @@ def workers_throughput(n: int, workers: int, cfg: protocol.ProtocolConfig | None
   cfg = cfg or protocol.ProtocolConfig(personalizer=registry.config(limits.RUN_PERSONALIZER))
   runtime.enable_compilation_cache()
   base = dict(preset="adults", subjects=n, seed=0, protocol=cfg)
-  out = {"population": n, "workers": workers, "personalizer": cfg.personalizer.name, "cores": cluster.cores()}
+  out = {"population": n, "workers": workers, "personalizer": cfg.personalizer.name, "cores": cluster.cores(),
+         "device": str(jax.devices()[0].device_kind)}
   data = {}
   with tempfile.TemporaryDirectory(prefix="hipexo-bench-") as tmp:
     spec = StudySpec(chunk_size=min(n, limits.STUDY["chunk_size"]), **base)

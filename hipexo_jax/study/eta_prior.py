@@ -30,3 +30,10 @@ def for_protocol(cfg) -> np.ndarray | None:
     if k == key:
       return np.asarray(q, float)
   return None
+
+
+def for_protocols(cfgs) -> np.ndarray | None:
+  """`for_protocol` of the one protocol that all of `cfgs` share; None where they differ (studies
+  of several settings in one run have no one prior)."""
+  keys = {json.dumps(c.as_dict(), sort_keys=True, default=str) for c in cfgs}
+  return for_protocol(cfgs[0]) if len(keys) == 1 else None

@@ -4,7 +4,6 @@ chunks as lanes of one loop (`lanes_of_settings`), or subjects streamed through 
 each study would write; which chunks to compute is the runner's decision (`runner`)."""
 
 import dataclasses
-import json
 
 import numpy as np
 
@@ -135,8 +134,7 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -
       write_if_complete(s_i, i)
   if not jobs:
     return None
-  protocols = {json.dumps(sp.protocol.as_dict(), sort_keys=True, default=str) for _, sp in studies}
-  prior = eta_prior.for_protocol(studies[0][1].protocol) if len(protocols) == 1 else None  # one setting: its prior
+  prior = eta_prior.for_protocols([sp.protocol for _, sp in studies])
   if bar is None:
     bar = progress_lib.stream_bar(progress, len(jobs), desc=f"{len(jobs)} subject runs through {min(lanes, len(jobs))} lanes",
                                   sched=stream.schedule(), prior=prior)

@@ -58,11 +58,11 @@ def run_study(spec: StudySpec, out_dir, progress: bool = True, lanes: int | None
   index, bar) -> arrays`: how a chunk is computed when chunked (default: the protocol in MJX;
   tests of the storage logic pass a cheap one, always in this process). `workers`, `scheduler`,
   `client`, `security`: where the chunks run (`cluster.connect`: 1, the default here, is this
-  process; None every core; the same dataset bit for bit either way)."""
+  process; None `cluster.default_workers`; the same dataset bit for bit either way)."""
   out = pathlib.Path(out_dir)
   if lanes is not None:
     Integer(1)("lanes", lanes)
-  batch.check_size(lanes or spec.chunk_size, "lanes" if lanes else "chunk_size")  # before anything is built
+  _check_unit_size([(out, spec)], lanes)  # before anything is built
   trials.check_devices(spec.protocol)
   if compute_chunk is not execute.compute_chunk:
     workers, scheduler, client = 1, None, None
@@ -98,17 +98,21 @@ def _tasks(group: list, todo: list, lanes: int | None, client, missing=None) -> 
   lanes of one loop) for its chunk indices `todo`: one per chunk (per chunk index of the group),
   or, streamed (`lanes`), the chunks in one contiguous share per worker."""
   specs, stores = [sp for _, sp in group], [st for st, _ in group]
-  size = lambda idx: sum(min(sp.chunk_size, sp.subjects - i * sp.chunk_size) for i in idx for sp in specs)
+  real = lambda s_i, i: min(specs[s_i].chunk_size, specs[s_i].subjects - i * specs[s_i].chunk_size)
   name = specs[0].protocol.personalizer.name if len(specs) == 1 else f"{len(specs)} settings"
   if lanes is not None:
     n = max(min(len(client.scheduler_info()["workers"]), len(todo)), 1)
     shares = [todo[k * len(todo) // n:(k + 1) * len(todo) // n] for k in range(n)]
-    return [cluster.Task("stream", specs, stores, [(s_i, i) for i in share for s_i in range(len(specs))
-                                                   if missing is None or (s_i, i) in missing], size(share),
-                         f"{name}: chunks {share[0]}-{share[-1]} streamed", lanes) for share in shares if share]
+    tasks = []
+    for share in filter(None, shares):
+      pairs = [(s_i, i) for i in share for s_i in range(len(specs)) if missing is None or (s_i, i) in missing]
+      tasks.append(cluster.Task("stream", specs, stores, pairs, sum(real(*x) for x in pairs),
+                                f"{name}: chunks {share[0]}-{share[-1]} streamed", lanes))
+    return tasks
   kind = "chunk" if len(specs) == 1 else "lanes"
-  return [cluster.Task(kind, specs, stores, [i], size([i]), f"{name}: chunk {i} (subjects {i * specs[0].chunk_size}-"
-                       f"{min((i + 1) * specs[0].chunk_size, specs[0].subjects) - 1})") for i in todo]
+  return [cluster.Task(kind, specs, stores, [i], sum(real(s_i, i) for s_i in range(len(specs))),
+                       f"{name}: chunk {i} (subjects {i * specs[0].chunk_size}-{i * specs[0].chunk_size + real(0, i) - 1})")
+          for i in todo]
 
 
 def assemble(spec: StudySpec, store: ChunkStore) -> pathlib.Path:
@@ -168,24 +172,38 @@ def lane_groups(settings, methods: bool = False) -> list:
 def _run_as_lanes(group, progress: bool, lanes: int | None = None):
   """Every setting's missing chunks, as lanes of one loop (chunk by chunk) or streamed. `group`:
   (folder, spec) pairs. Resumable per chunk index."""
-  k, c = len(group), group[0][1].chunk_size
-  batch.check_size(k * c, f"settings × chunk_size ({k} × {c})")  # before anything is built
+  _check_unit_size(group, lanes)
   with contextlib.ExitStack() as stack:
-    for folder, _ in group:
-      stack.enter_context(storage.locked(folder))
-    stores = []
-    for folder, spec in group:
-      store = ChunkStore(folder)
-      store.open(spec.manifest(), spec.fingerprint)
-      stores.append((store, spec))
-    n_chunks = group[0][1].n_chunks
-    missing = [(s_i, i) for i in range(n_chunks) for s_i, (store, sp) in enumerate(stores)
-               if not store.verified(i, sp.fingerprint(i))]
+    stores, missing = _open_unit(stack, group)
     if lanes is not None:  # settings × subjects streamed through `lanes` lanes: only the missing ones
       if missing:
         execute.stream_chunks(stores, set(missing), lanes, progress)
       return
     execute.lanes_of_settings(stores, sorted({i for _, i in missing}), progress)
+
+
+def _check_unit_size(unit: list, lanes: int | None):
+  """A study's, or a lane group's, loop width within `batch.check_size`, before anything is built."""
+  k, c = len(unit), unit[0][1].chunk_size
+  if k > 1:
+    batch.check_size(k * c, f"settings × chunk_size ({k} × {c})")
+  else:
+    batch.check_size(lanes or c, "lanes" if lanes else "chunk_size")
+
+
+def _open_unit(stack: contextlib.ExitStack, unit: list):
+  """Locks and opens each (folder, spec) of `unit` (in `stack`): ((ChunkStore, spec) pairs, the
+  (study, chunk) pairs not yet finished intact, in chunk order)."""
+  for folder, _ in unit:
+    stack.enter_context(storage.locked(folder))
+  stores = []
+  for folder, spec in unit:
+    store = ChunkStore(folder)
+    store.open(spec.manifest(), spec.fingerprint)
+    stores.append((store, spec))
+  missing = [(s_i, i) for i in range(unit[0][1].n_chunks) for s_i, (store, sp) in enumerate(stores)
+             if not store.verified(i, sp.fingerprint(i))]
+  return stores, missing
 
 
 def compute(studies: list, progress: bool = True, lanes: int | None = None, methods: bool = False,
@@ -228,32 +246,20 @@ def _compute_on_cluster(units: list, progress: bool, lanes, workers, scheduler, 
   """`compute`'s units (lists of (folder, spec): a study, or a lane group) as tasks of one cluster
   run; False (nothing done) where the cluster would be this process alone."""
   for unit in units:
-    if len(unit) > 1:
-      batch.check_size(len(unit) * unit[0][1].chunk_size, f"settings × chunk_size ({len(unit)} × {unit[0][1].chunk_size})")
-    else:
-      batch.check_size(lanes or unit[0][1].chunk_size, "lanes" if lanes else "chunk_size")
+    _check_unit_size(unit, lanes)
   with contextlib.ExitStack() as stack:
-    for folder, _ in (x for unit in units for x in unit):
-      stack.enter_context(storage.locked(folder))
     plan = []
     for unit in units:
-      group = []
-      for folder, spec in unit:
-        store = ChunkStore(folder)
-        store.open(spec.manifest(), spec.fingerprint)
-        group.append((store, spec))
-      missing = {(s_i, i) for i in range(unit[0][1].n_chunks) for s_i, (st, sp) in enumerate(group)
-                 if not st.verified(i, sp.fingerprint(i))}
-      plan.append((group, sorted({i for _, i in missing}), missing))
+      group, missing = _open_unit(stack, unit)
+      plan.append((group, sorted({i for _, i in missing}), set(missing)))
     n_tasks = sum(len(todo) for _, todo, _ in plan)
     with cluster.connect(workers, scheduler, client, security, n_tasks=n_tasks) as c:
       if c is None:
         return False
       tasks = [t for group, todo, missing in plan if todo for t in _tasks(group, todo, lanes, c, missing)]
       specs = [sp for group, _, _ in plan for _, sp in group]
-      one = len({json.dumps(sp.protocol.as_dict(), sort_keys=True, default=str) for sp in specs}) == 1
       cluster.run_tasks(c, tasks, progress, f"{len(specs)} studies" if len(specs) > 1 else _describe(specs[0]),
-                        stream.schedule(), eta_prior.for_protocol(specs[0].protocol) if one else None)
+                        stream.schedule(), eta_prior.for_protocols([sp.protocol for sp in specs]))
   return True
 
 
