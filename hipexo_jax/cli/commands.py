@@ -247,11 +247,7 @@ def cmd_bench(args):
     cfg = _bench_config(args)
     lanes = args.lanes or min(args.population, limits.STUDY["chunk_size"])
     r = bench.population_throughput(args.population, lanes, tuple(args.modes), cfg=cfg)
-    r["provenance"] = _provenance(r["device"])
-    if args.out:
-      storage.write_json(pathlib.Path(args.out), r)
-    if args.json:
-      print(json.dumps(r))
+    if _emit_bench(args, r):
       return
     print(f"the whole protocol for {r['population']} {r['preset']} ({r['personalizer']}) through {r['lanes']} lanes "
           f"on {r['device']}")
@@ -311,6 +307,17 @@ def _provenance(device: str) -> dict:
           "machine": f"{os.cpu_count()} cores, {device}"}
 
 
+def _emit_bench(args, r: dict) -> bool:
+  """A population bench's result with its provenance: to --out, and printed as JSON with --json
+  (then True: nothing else is printed)."""
+  r["provenance"] = _provenance(r["device"])
+  if args.out:
+    storage.write_json(pathlib.Path(args.out), r)
+  if args.json:
+    print(json.dumps(r))
+  return bool(args.json)
+
+
 def _bench_config(args):
   """--config's ProtocolConfig for the population benches (None: the bench's default)."""
   if not args.config:
@@ -326,11 +333,7 @@ def _bench_workers(args):
   if args.lanes is not None:
     raise ValueError("lanes is not allowed with --workers: each run uses its own chunks (cluster_bench)")
   r = cluster_bench.workers_throughput(args.population, args.workers, _bench_config(args))
-  r["provenance"] = _provenance(r["device"])
-  if args.out:
-    storage.write_json(pathlib.Path(args.out), r)
-  if args.json:
-    print(json.dumps(r))
+  if _emit_bench(args, r):
     return
   a, b = r["in_process"], r["cluster"]
   print(f"hipexo run's study of {r['population']} adults ({r['personalizer']}) on {r['cores']} cores")
