@@ -24,7 +24,7 @@ def speed_change(base, factor, after_s, out):
   spec = _common.vary(base, stop_count=10 ** 6)
   t_event = spec.protocol.zero_torque_s + after_s
   spec = dataclasses.replace(spec, event_time_s=t_event, event_speed_factor=factor)
-  settings = [(m, _common.vary(spec, personalizer=m)) for m in compare.METHODS]
+  settings = [(m, _common.vary(spec, personalizer=m)) for m in compare.DEFAULT_METHODS]
   _, studies = runner.run_sweep(settings, out, progress=False)
   p = spec.protocol
   res = {}

@@ -393,15 +393,24 @@ def cmd_compare(args):
   if _write_result(args, "compare.json", res):
     return
   print(f"{spec.subjects} subjects ({spec.preset}, seed {spec.seed}, adaptation {spec.adaptation}), each method on all of them")
-  print(f"  {'method':9s} {'converged':>9s} {'success [95 % CI]':>19s} {'median time (s)':>15s} {'effort red. (%)':>15s}")
+  metabolic = any(compare.measures_metabolic(m) for m in res)
+  w = max(9, *(len(m) for m in res))
+  print(f"  {'method':{w}s} {'converged':>9s} {'success [95 % CI]':>19s} {'median time (s)':>15s} {'effort red. (%)':>15s}"
+        + (f" {'time to stop (s)':>16s} {'metab. red. (%)':>15s}" if metabolic else ""))
   for m, r in res.items():
     n = r["subjects"]
     k = int(round(r["success_rate"] * n)) if r["success_rate"] is not None else 0
     lo, hi = stats.wilson(k, n)
-    print(f"  {m:9s} {f'{k}/{n}':>9s} "
+    print(f"  {m:{w}s} {f'{k}/{n}':>9s} "
           f"{_fmt(r['success_rate'], '5.2f')} [{lo:.2f}, {hi:.2f}] {_fmt(r['median_time_to_converge_s'], '15.0f')} "
-          f"{_fmt(_pct(r['effort_reduction']), '15.1f')}")
+          f"{_fmt(_pct(r['effort_reduction']), '15.1f')}"
+          + (f" {_fmt(r['median_time_to_stop_s'], '16.0f')} {_fmt(_pct(r['metabolic_reduction']), '15.1f')}" if metabolic else ""))
   print(f"  {_table_note(spec.protocol)}")
+  if metabolic:
+    print(f"  the metabolic methods: their own stopping rule, a {compare.METABOLIC_CAP_S:g} s cap; every method then "
+          f"walked its final timing {compare.HOLD_S:g} s; time to stop: every subject's assisted walking to its stop or "
+          "cap; metab. red.: the drop of the modelled muscles' metabolic power from zero-torque walking to the hold's "
+          "last cycles, % (median)")
   files = [f"{args.out}/compare.json", f"{args.out}/compare.png"] + [f"{args.out}/{m}/study.nc" for m in res]
   print(f"wrote {', '.join(files)}")
 

@@ -124,10 +124,11 @@ def parser():
   _add_lanes_arg(p)
   _add_cluster_args(p)
   p.set_defaults(fn="run")
-  p = add("compare", "the personalizers on the same subjects (one resumable study each): LSPI, Bayesian "
-          "optimization, CMA-ES, a fixed timing and the oracle (the ceiling)")
+  p = add("compare", "the personalizers on the same subjects (one resumable study each): by default LSPI, Bayesian "
+          "optimization, CMA-ES, a fixed timing and the oracle (the ceiling); metabolic_bo, metabolic_cmaes and "
+          "metabolic_refine optimize the measured metabolic cost (40-min cap; then every method walks its answer 2 min)")
   _add_study_args(p, "out/compare", 64)
-  p.add_argument("--methods", nargs="+", default=list(limits.PERSONALIZERS), choices=limits.PERSONALIZERS,
+  p.add_argument("--methods", nargs="+", default=list(limits.COMPARE_DEFAULT), choices=limits.PERSONALIZERS,
                  help="which personalizers; the oracle (the ceiling) is added unless --no-oracle")
   p.add_argument("--no-oracle", dest="no_oracle", action="store_true", help="leave out the oracle's ceiling")
   _add_lanes_arg(p)

@@ -11,9 +11,12 @@ Timeline, per subject and asynchronous across subjects (each follows its own det
    bounds keeps the old timings (paper, Trial 3) or, with `out_of_bounds="clip"`, is clipped.
    The personalizer is pluggable (`personalizer.py`): at every window it gets the same η̄ and
    sets the next timing; LSPI is the paper's;
-3. stop when |η̄ − η_t| <= `stop_tol` for `stop_count` consecutive action updates (converged), or
-   after `max_assist_s` of assisted walking (not converged); then zero-torque mode, and the
-   subject's simulation ends. `stop_after_s` (default 0: the paper's rule) counts only updates at
+3. stop when |η̄ − η_t| <= `stop_tol` for `stop_count` consecutive action updates (converged; a
+   personalizer with a stopping rule of its own, `Personalizer.stop`, decides instead), or
+   after `max_assist_s` of assisted walking (not converged); then, with `final_hold_s` > 0, the
+   final timing is walked that long (no more learning: the `assisted_*` cycle means and
+   `hold_metabolic_w` then measure what the chosen timing costs the wearer), then zero-torque
+   mode, and the subject's simulation ends. `stop_after_s` (default 0: the paper's rule) counts only updates at
    or after that trial time: a speed- or load-change run sets the change's time, so it walks on
    through a hold before the change and stops once it re-holds after it.
 
@@ -21,6 +24,13 @@ The learner runs between blocks of `sim.BLOCK_STEPS` 1 kHz steps, on the window 
 cycle start closed in that block (at most one per block: strides are ≫ 50 ms), so the LSTD-Q solve
 is not repeated at 1 kHz; the action reaches the controller at most one block (50 ms) after the
 window closes, like the paper's MATLAB-over-UDP learner.
+
+With a personalizer that `measures_metabolic` (`personalize.metabolic`), the lab's respirometry
+runs too (`physics.respirometry`, its parameters `respirometry`): once per block the measured
+rate's first-order lag advances on the last complete cycle's metabolic power of the modelled
+muscles, one noisy reading per breath goes into a ring of the last breaths, and every window hands
+the method that ring and the time its walked timing began; without such a method none of this is
+compiled.
 """
 
 import dataclasses
@@ -31,17 +41,23 @@ import jax.numpy as jnp
 import numpy as np
 
 from hipexo_jax.personalize import lspi, registry as personalizers
-from hipexo_jax.physics import metrics, profile, sim
+from hipexo_jax.physics import metrics, profile, respirometry, sim
 from hipexo_jax.core.pytrees import pytree
 from hipexo_jax.personalize.base import Problem, Window, random_timing
 from hipexo_jax.core.validation import Bounds, Integer, Range, check_fields, field
 
-ZERO_TORQUE, ASSIST, DONE = 1, 2, 3
+ZERO_TORQUE, ASSIST, DONE, HOLD = 1, 2, 3, 4
 
 
 def _sides(name, value):
   if len(value) != 2 or not any(value) or not all(isinstance(v, (bool, np.bool_)) for v in value):
     raise ValueError(f"{name}={value!r} is not allowed: (left, right) booleans with at least one true")
+
+
+def _respirometry(name, value):
+  if not isinstance(value, respirometry.RespirometryParams):
+    raise ValueError(f"{name}={value!r} is not allowed: must be a respirometry.RespirometryParams "
+                     "(a [protocol.respirometry] table)")
 
 
 def _method(name, value):
@@ -74,6 +90,8 @@ class ProtocolConfig:
   assist_sides: tuple = field((True, False), _sides)  # left assisted, right zero-torque (paper)
   metrics_cycles: int = field(20, Integer(1))  # cycles averaged for the power/effort/η summaries (paper: 20)
   personalizer: object = field(lspi.LSPIConfig(), _method)  # what drives the timing
+  final_hold_s: float = field(0.0, Range(0.0, 600.0))  # after the stop, the final timing walked this long, s
+  respirometry: object = field(respirometry.RespirometryParams(), _respirometry)  # the lab's metabolic measurement
 
   def __post_init__(self):
     if isinstance(self.personalizer, str):  # a method's name: its default config
@@ -88,6 +106,11 @@ class ProtocolConfig:
         check_box(self.peak_bounds_pct, self.offset_bounds_pct, self.min_gap_pct)
       except ValueError as e:
         raise ValueError(f"personalizer.{e}") from None
+
+  @property
+  def measures_metabolic(self) -> bool:
+    """Whether the loop runs the respirometry (its personalizer asks for it)."""
+    return bool(getattr(self.personalizer, "measures_metabolic", False))
 
   @property
   def learner_side(self) -> int:
@@ -135,11 +158,13 @@ class ProtocolConfig:
     # A field added after studies were written appears only when set, so that their manifests and
     # chunk fingerprints (which hold this table) stay valid.
     d = {k: v for k, v in d.items() if not (k in _LATER_FIELDS and v == _LATER_FIELDS[k])}
+    if "respirometry" in d:
+      d["respirometry"] = dataclasses.asdict(d["respirometry"])
     return {**d, "personalizer": personalizers.as_dict(self.personalizer)}
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(ProtocolConfig))
-_LATER_FIELDS = {"stop_after_s": 0.0}  # field: its default (see `as_dict`)
+_LATER_FIELDS = {"stop_after_s": 0.0, "final_hold_s": 0.0, "respirometry": respirometry.RespirometryParams()}  # field: its default (see `as_dict`)
 TRACED_FIELDS = ("alpha", "eta_target", "window_cycles", "stop_tol", "stop_count", "stop_after_s", "max_assist_s", "zero_torque_s",
                  "peak_bounds_pct", "offset_bounds_pct", "min_gap_pct")
 
@@ -194,6 +219,24 @@ class ProtocolState:
   ring_as: metrics.CycleMetrics  # the same for assisted cycles
   n_zt: jax.Array
   n_as: jax.Array
+  hold_until: jax.Array  # trial time at which the final hold ends, s
+  hold_sum: jax.Array  # the hold's sum and count of cycle metabolic power
+  hold_n: jax.Array
+  condition_t0: jax.Array  # trial time at which the walked timing began, s
+  resp: "Breathing"  # the respirometry (a ring of one, unused, without it)
+
+
+@pytree
+class Breathing:
+  """The lab's respirometry in the loop (`physics.respirometry`): the lagged rate and its input,
+  the time of its last update and of the next breath, and the ring of the last breaths."""
+  y: jax.Array  # the measured rate's noise-free level, W (NaN until the first cycle)
+  x: jax.Array  # the last complete cycle's metabolic power, W
+  t: jax.Array  # trial time of the last update, s
+  next_breath: jax.Array  # trial time of the next breath, s
+  breath_t: jax.Array  # (B,) times of the readings, s (NaN: empty)
+  breath_y: jax.Array  # (B,) the readings, W
+  n: jax.Array  # breaths so far
 
 
 def problem(p: ProtocolParams) -> Problem:
@@ -209,12 +252,17 @@ def init(cfg: ProtocolConfig, p: ProtocolParams, key) -> ProtocolState:
       p.personalizer, problem(p), random_timing(problem(p), k_t), k_l)  # the initial timing is shared
   n_fields = len(dataclasses.fields(metrics.CycleMetrics))
   ring = lambda: metrics.CycleMetrics(*(jnp.full((mc,), jnp.nan) for _ in range(n_fields)))
+  ring_b = respirometry.ring_size(cfg.respirometry) if cfg.measures_metabolic else 1
+  nan0 = jnp.asarray(jnp.nan, jnp.float32)
+  resp = Breathing(y=nan0, x=nan0, t=z, next_breath=jnp.asarray(cfg.respirometry.breath_s, jnp.float32),
+                   breath_t=jnp.full((ring_b,), jnp.nan), breath_y=jnp.full((ring_b,), jnp.nan), n=zi)
   return ProtocolState(
       phase=jnp.asarray(ZERO_TORQUE), t_assist_start=z, t_stop=jnp.asarray(jnp.nan, jnp.float32),
       cycles_in_phase=zi, window_sum=z, window_n=zi, window_metabolic=z, window_gluteus=z, timing=timing, in_tol=zi,
       n_updates=zi, converged=jnp.zeros((), bool), last_eta=jnp.asarray(jnp.nan, jnp.float32),
       records=Records(nan, nan, nan, jnp.full((cap, 2), jnp.nan), nan, nan, nan, nan), personalizer=pz_state,
-      ring_zt=ring(), ring_as=ring(), n_zt=zi, n_as=zi)
+      ring_zt=ring(), ring_as=ring(), n_zt=zi, n_as=zi, hold_until=nan0, hold_sum=z, hold_n=zi,
+      condition_t0=z, resp=resp)
 
 
 def on_window(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, eta_bar, time_s, key,
@@ -231,14 +279,16 @@ def on_window(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, eta_bar,
   # The stopping rule's count: only updates at or after `stop_after_s` (0: all, the paper's rule; a
   # change run sets the event's time, so it stops once it re-holds: `report.hold_time`'s test).
   in_tol = jnp.where(window_in_tol & (time_s >= p.stop_after_s), s.in_tol + 1, 0)
-  stop = in_tol >= p.stop_count
   window = Window(do=do, eta_bar=eta_bar, x=x, cost=((eta_bar - p.eta_target) / p.stop_tol) ** 2,
-                  in_tol=window_in_tol, timing=s.timing)
-  pz_state, new_timing = cfg.personalizer.make().tell_ask(p.personalizer, problem(p), s.personalizer,
-                                                           window, key)
+                  in_tol=window_in_tol, timing=s.timing, time_s=jnp.asarray(time_s, jnp.float32),
+                  condition_t0=s.condition_t0, breath_t=s.resp.breath_t, breath_y=s.resp.breath_y)
+  pz = cfg.personalizer.make()
+  pz_state, new_timing = pz.tell_ask(p.personalizer, problem(p), s.personalizer, window, key)
+  stop = in_tol >= p.stop_count if pz.stop is None else pz.stop(pz_state)
   applied = new_timing - s.timing
-  new_timing = jnp.where(stop, s.timing, new_timing)
-  applied = jnp.where(stop, 0.0, applied)
+  if pz.stop is None:  # the η̄ rule stops at the timing that held; a method's own rule at its answer
+    new_timing = jnp.where(stop, s.timing, new_timing)
+    applied = jnp.where(stop, 0.0, applied)
   k = s.n_updates
   r = s.records
   kk = jnp.clip(k, 0, cfg.capacity - 1)
@@ -249,9 +299,35 @@ def on_window(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, eta_bar,
       metabolic_w=put(r.metabolic_w, effort[0]), gluteus_rms=put(r.gluteus_rms, effort[1]))
   new = s.replace(
       timing=new_timing, in_tol=in_tol, n_updates=k + 1, converged=stop, last_eta=eta_bar,
-      records=records, personalizer=pz_state,
-      phase=jnp.where(stop, DONE, s.phase), t_stop=jnp.where(stop, time_s, s.t_stop))
+      records=records, personalizer=pz_state, t_stop=jnp.where(stop, time_s, s.t_stop),
+      condition_t0=jnp.where(jnp.any(new_timing != s.timing), time_s, s.condition_t0))
+  new = _end(cfg, new, stop, time_s)
   return jax.tree.map(lambda a, b: jnp.where(do, a, b), new, s)
+
+
+def _end(cfg: ProtocolConfig, s: ProtocolState, end, time_s) -> ProtocolState:
+  """The learning's end where `end`: the final hold (`final_hold_s` > 0) or done."""
+  if cfg.final_hold_s > 0:
+    return s.replace(phase=jnp.where(end, HOLD, s.phase),
+                     hold_until=jnp.where(end, time_s + cfg.final_hold_s, s.hold_until))
+  return s.replace(phase=jnp.where(end, DONE, s.phase))
+
+
+def _breathe(cfg: ProtocolConfig, r: Breathing, event, cycle_metabolic_w, time_s, key) -> Breathing:
+  """The respirometry's block: the lag advanced over the time since its last update on the last
+  complete cycle's power, and a reading (relative noise σ_b) into the ring if a breath fell due."""
+  rp = cfg.respirometry
+  x = jnp.where(event & jnp.isfinite(cycle_metabolic_w), cycle_metabolic_w, r.x)
+  y = jnp.where(jnp.isnan(x), r.y, respirometry.lag_step(r.y, x, time_s - r.t, rp.tau_s))
+  due = time_s >= r.next_breath
+  take = due & jnp.isfinite(y)
+  reading = y * (1.0 + rp.breath_sd * jax.random.normal(key))
+  i = r.n % r.breath_t.shape[0]
+  return Breathing(y=y, x=x, t=jnp.asarray(time_s, jnp.float32),
+                   next_breath=jnp.where(due, r.next_breath + rp.breath_s, r.next_breath),
+                   breath_t=r.breath_t.at[i].set(jnp.where(take, time_s, r.breath_t[i])),
+                   breath_y=r.breath_y.at[i].set(jnp.where(take, reading, r.breath_y[i])),
+                   n=r.n + take.astype(jnp.int32))
 
 
 def _push(ring: metrics.CycleMetrics, n, row: metrics.CycleMetrics, do):
@@ -264,15 +340,24 @@ def on_cycle(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, event, cy
              time_s, key) -> ProtocolState:
   """Bookkeeping at a detected, complete gait cycle of the learner side (masked by `event`)."""
   in_zt, in_as = event & (s.phase == ZERO_TORQUE), event & (s.phase == ASSIST)
+  if cfg.measures_metabolic:
+    s = s.replace(resp=_breathe(cfg, s.resp, event, cycle.metabolic_w, time_s, jax.random.fold_in(key, 1)))
   ring_zt, n_zt = _push(s.ring_zt, s.n_zt, cycle, in_zt)
-  ring_as, n_as = _push(s.ring_as, s.n_as, cycle, in_as)
+  if cfg.final_hold_s > 0:  # the hold's cycles are assisted cycles too; its cost is summed apart
+    in_hold = event & (s.phase == HOLD)
+    ring_as, n_as = _push(s.ring_as, s.n_as, cycle, in_as | in_hold)
+    s = s.replace(hold_sum=s.hold_sum + jnp.where(in_hold, cycle.metabolic_w, 0.0),
+                  hold_n=s.hold_n + in_hold.astype(jnp.int32))
+  else:
+    ring_as, n_as = _push(s.ring_as, s.n_as, cycle, in_as)
   s = s.replace(ring_zt=ring_zt, n_zt=n_zt, ring_as=ring_as, n_as=n_as,
                 cycles_in_phase=s.cycles_in_phase + event.astype(jnp.int32))
   # Zero-torque → assisted at the first cycle start after zero_torque_s.
   start = in_zt & (time_s >= p.zero_torque_s)
   s = s.replace(phase=jnp.where(start, ASSIST, s.phase),
                 t_assist_start=jnp.where(start, time_s, s.t_assist_start),
-                cycles_in_phase=jnp.where(start, 0, s.cycles_in_phase))
+                cycles_in_phase=jnp.where(start, 0, s.cycles_in_phase),
+                condition_t0=jnp.where(start, time_s, s.condition_t0))
   # Learning windows once the ramp is complete.
   eta = cycle.eta
   learning = in_as & (s.cycles_in_phase > cfg.ramp_cycles)
@@ -287,7 +372,13 @@ def on_cycle(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, event, cy
   s = on_window(cfg, p, s, wsum / wnf, time_s, key, do=closes, effort=(wmet / wnf, wglu / wnf))
   # The cap on assisted walking.
   over = (s.phase == ASSIST) & (time_s - s.t_assist_start >= p.max_assist_s)
-  return s.replace(phase=jnp.where(over, DONE, s.phase), t_stop=jnp.where(over, time_s, s.t_stop))
+  recommend = cfg.personalizer.make().recommend
+  if recommend is not None:  # the method's answer, not its last candidate, is walked after the cap
+    s = s.replace(timing=jnp.where(over, recommend(s.personalizer, problem(p), s.timing), s.timing))
+  s = _end(cfg, s.replace(t_stop=jnp.where(over, time_s, s.t_stop)), over, time_s)
+  if cfg.final_hold_s > 0:
+    s = s.replace(phase=jnp.where((s.phase == HOLD) & (time_s >= s.hold_until), DONE, s.phase))
+  return s
 
 
 @pytree
@@ -303,13 +394,15 @@ class TrialResult:
   assisted: metrics.CycleMetrics  # means over the last `metrics_cycles` assisted cycles
   zero_torque: metrics.CycleMetrics  # the same for zero-torque cycles
   sim_time_s: jax.Array
+  hold_metabolic_w: jax.Array  # mean metabolic power of the final hold's cycles, W (NaN: no hold)
+  t_assist_start_s: jax.Array  # trial time at which assisted walking began, s
   personalizer: dict  # the personalizer's own diagnostics (`Personalizer.report`)
 
 
 def inputs(cfg: ProtocolConfig, s: ProtocolState) -> sim.SimInputs:
   """What the protocol sets for the next block of steps: the mode of its phase, the timing it owns,
   its sides and ramp."""
-  return sim.SimInputs(mode=jnp.where(s.phase == ASSIST, sim.ASSIST, sim.ZERO_TORQUE),
+  return sim.SimInputs(mode=jnp.where((s.phase == ASSIST) | (s.phase == HOLD), sim.ASSIST, sim.ZERO_TORQUE),
                        assist_sides=jnp.asarray(cfg.assist_sides),
                        timing_pct=jnp.broadcast_to(s.timing, (2, 2)),
                        ramp_cycles=jnp.asarray(cfg.ramp_cycles, jnp.float32))
@@ -398,7 +491,9 @@ def finish(cfg: ProtocolConfig, loop: Loop) -> TrialResult:
   mean = lambda ring: jax.tree.map(lambda r: jnp.nanmean(r, 0), ring)
   return TrialResult(
       records=ps.records, converged=ps.converged, action_updates=ps.n_updates,
-      assisted_time_s=jnp.where(ps.phase == DONE, ps.t_stop, ss.time_s) - ps.t_assist_start,
+      assisted_time_s=jnp.where((ps.phase == DONE) | (ps.phase == HOLD), ps.t_stop, ss.time_s) - ps.t_assist_start,
       t_peak=ps.timing[0], t_offset=ps.timing[1], eta_final=ps.last_eta, initial_timing=initial,
       assisted=mean(ps.ring_as), zero_torque=mean(ps.ring_zt), sim_time_s=ss.time_s,
+      hold_metabolic_w=jnp.where(ps.hold_n > 0, ps.hold_sum / jnp.maximum(ps.hold_n, 1), jnp.nan),
+      t_assist_start_s=ps.t_assist_start,
       personalizer=pz.report(ps.personalizer))

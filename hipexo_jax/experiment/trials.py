@@ -76,14 +76,14 @@ def run_segments(b: batch_lib.SubjectBatch, cfg: ProtocolConfig, max_time_s: flo
 
 
 def max_time_s(cfg: ProtocolConfig, subjects: Sequence[Subject], protocol_params=None) -> float:
-  """Simulated-time bound: zero-torque phase, ramp, the cap, and one window of slack, rounded up
-  to 60 s so that nearby populations share a compile."""
+  """Simulated-time bound: zero-torque phase, ramp, the cap, the final hold and one window of
+  slack, rounded up to 60 s so that nearby populations share a compile."""
   stride = max(max(s.stride_s, s.stride_after_event_s) for s in subjects) * 1.3
   pp = protocol_params or [cfg.traced()]
   zt = max(float(p.zero_torque_s) for p in pp)
   cap = max(float(p.max_assist_s) for p in pp)
   wc = max(int(p.window_cycles) for p in pp)
-  t = zt + (cfg.ramp_cycles + 2 * wc + 2) * stride + cap
+  t = zt + (cfg.ramp_cycles + 2 * wc + 2) * stride + cap + cfg.final_hold_s
   return float(60.0 * math.ceil(t / 60.0))
 
 

@@ -7,11 +7,15 @@ functions, written for one subject and chosen once, outside any loop:
     tell_ask(params, problem, state, window, key) -> (state, next timing)
 
 plus `report(state) -> {name: array}`, the method's own per-subject diagnostics (e.g. LSPI's
-policy-update counts) for the study's dataset. `params` are the method's traced parameters
+policy-update counts) for the study's dataset, and optionally `stop(state) -> bool`: a method
+with a stopping rule of its own (the metabolic methods', `metabolic.py`) says when it has
+converged; without one the protocol's rule on η̄ applies. `params` are the method's traced parameters
 (sweepable as lanes of one compiled loop); everything static is closed over when the method's
 config builds its `Personalizer` (`config.make()`). `problem` is the timing box every method
 must stay in; `window` is what every method sees at the end of a measurement window: the same
-η̄ at the timing just walked. The protocol (`protocol.py`) owns the stopping rule, the records
+η̄ at the timing just walked and, where the protocol runs the lab's respirometry
+(`physics.respirometry`; a config that sets `measures_metabolic`), the breaths measured so far
+and when the walked timing began. The protocol (`protocol.py`) owns the stopping rule, the records
 and the timing, and knows no method by name.
 
 A method that is expensive per window runs its update under `only_if(window.do, ...)`, so that
@@ -44,6 +48,10 @@ class Window:
   cost: jax.Array  # ((η̄ − η_t) / tol)²: 1 at the edge of the stopping tolerance
   in_tol: jax.Array  # bool: |η̄ − η_t| <= tol
   timing: jax.Array  # (2,) the timing walked in this window, %
+  time_s: jax.Array  # trial time at the window's close, s
+  condition_t0: jax.Array  # trial time at which the walked timing began (its condition), s
+  breath_t: jax.Array  # (B,) times of the last B breaths, s (NaN: none; B = 1 without respirometry)
+  breath_y: jax.Array  # (B,) their metabolic-rate readings, W
 
 
 class Personalizer(NamedTuple):
@@ -51,6 +59,8 @@ class Personalizer(NamedTuple):
   init: Callable  # (params, problem, timing0, key) -> (state, timing)
   tell_ask: Callable  # (params, problem, state, window, key) -> (state, timing)
   report: Callable  # (state) -> {name: per-subject array}
+  stop: Callable | None = None  # (state) -> bool: the method's own convergence (None: the η̄ rule)
+  recommend: Callable | None = None  # (state, problem, timing) -> the final timing at the cap (None: timing)
 
 
 class StaticConfig:

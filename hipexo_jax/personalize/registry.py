@@ -10,7 +10,10 @@ returns its traced parameters. A new method is a config class with `name`, `TRAC
 - `cmaes`: CMA-ES (`cmaes.CMAESConfig`);
 - `fixed`: no personalization, `timing_pct` throughout (`fixed.FixedConfig`): the floor;
 - `oracle`: walks to the η_t contour point of the subject's measured landscape
-  (`oracle.OracleConfig`): the ceiling of what the timing alone can do for that subject.
+  (`oracle.OracleConfig`): the ceiling of what the timing alone can do for that subject;
+- `metabolic_bo`, `metabolic_cmaes`, `metabolic_refine`: optimize the lab's measured metabolic
+  cost instead of η (`metabolic.py`: Ding et al. 2018's BO, Zhang et al. 2017's CMA-ES, and the
+  η proxy refined on a few metabolic conditions).
 
 A method whose traced parameters differ per subject (the oracle's landscape) gets them from the
 layer that can measure them (`experiment.trials.subject_params`); a config of one's own may bring
@@ -23,12 +26,14 @@ a `subject_params(subjects, subject_ids, seed, cfg)` method instead.
 import dataclasses
 
 from hipexo_jax.core import limits
-from hipexo_jax.personalize import bayesopt, cmaes, lspi
+from hipexo_jax.personalize import bayesopt, cmaes, lspi, metabolic
 from hipexo_jax.personalize.fixed import FixedConfig
 from hipexo_jax.personalize.oracle import OracleConfig
 
 
-METHODS = {c.name: c for c in (lspi.LSPIConfig, bayesopt.BOConfig, cmaes.CMAESConfig, FixedConfig, OracleConfig)}
+METHODS = {c.name: c for c in (lspi.LSPIConfig, bayesopt.BOConfig, cmaes.CMAESConfig, FixedConfig, OracleConfig,
+                                metabolic.MetabolicBOConfig, metabolic.MetabolicCMAESConfig,
+                                metabolic.MetabolicRefineConfig)}
 NAMES = tuple(METHODS)
 assert NAMES == limits.PERSONALIZERS, NAMES  # the command line's choices (`limits.py`)
 

@@ -33,17 +33,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hipexo_jax.core import first_order
+from hipexo_jax.core.first_order import (BREATH_S, TAU_S, TWO_MIN_SD, first_order_fit,  # noqa: F401  (re-exported)
+                                         first_order_fit_sd, fit_masked, mean_masked)
 from hipexo_jax.core.validation import Range, check_fields, field
-
-TAU_S = 42.0  # Selinger & Donelan 2014: the fitted time constant of the measured rate's response
-TWO_MIN_SD = 0.046  # Kutulakos & Slade 2024: the SD of a 2-min steady-state estimate, relative
 
 
 @dataclasses.dataclass(frozen=True)
 class RespirometryParams:
   """The measurement's parameters, each with its allowed range."""
   tau_s: float = field(TAU_S, Range(1.0, 300.0))  # the first-order lag, s
-  breath_s: float = field(3.0, Range(0.5, 20.0))  # the interval between breaths, s (an assumption)
+  breath_s: float = field(BREATH_S, Range(0.5, 20.0))  # the interval between breaths, s (an assumption)
   two_min_sd: float = field(TWO_MIN_SD, Range(0.0, 0.5))  # SD of a 2-min mean at steady state, relative
   window_s: float = field(120.0, Range(10.0, 1800.0))  # `steady_state_mean`'s window, s
 
@@ -53,7 +53,7 @@ class RespirometryParams:
   @property
   def breath_sd(self) -> float:
     """A breath's relative noise σ_b that gives `two_min_sd` to the mean of 2 min of breaths."""
-    return self.two_min_sd * math.sqrt(120.0 / self.breath_s)
+    return first_order.breath_sd(self.two_min_sd, self.breath_s)
 
 
 def response(power, dt_s: float, tau_s: float, y0):
@@ -88,24 +88,23 @@ def steady_state_mean(t, y, window_s: float = 120.0) -> float:
   return float(np.mean(y[keep]))
 
 
-def first_order_fit(t, y, tau_s: float = TAU_S) -> tuple:
-  """(steady state x̂, start y₀): least squares of y(t) = x̂ (1 − e^{−t/τ}) + y₀ e^{−t/τ} over the
-  readings since the condition began (t: s from its start; Selinger & Donelan 2014)."""
-  t, y = np.asarray(t, float), np.asarray(y, float)
-  e = np.exp(-t / tau_s)
-  basis = np.stack([1.0 - e, e], axis=1)
-  (x_ss, y0), *_ = np.linalg.lstsq(basis, y, rcond=None)
-  return float(x_ss), float(y0)
+# The same measurement online, inside the compiled protocol (`experiment.protocol`): the lag
+# advanced once per block of steps on the last complete cycle's metabolic power, one reading per
+# breath into a ring of the last `ring_size` breaths, and the two estimators on that ring (masked,
+# fixed shapes), so a personalizer can estimate the cost of the timing it walks as a lab does.
+
+RING_S = 420.0  # the breath ring covers the last 7 min: longer than any condition a method may walk
 
 
-def first_order_fit_sd(t, tau_s: float, breath_sd: float, x_ss: float, y0: float) -> float:
-  """The standard deviation of `first_order_fit`'s x̂ for readings at times `t` with independent
-  relative noise `breath_sd` around the curve from `y0` to `x_ss` (each reading's SD is σ_b times
-  its level; the least-squares sandwich (BᵀB)⁻¹ Bᵀ diag(σᵢ²) B (BᵀB)⁻¹): the fit's stated error,
-  against which the tests check it."""
-  e = np.exp(-np.asarray(t, float) / tau_s)
-  basis = np.stack([1.0 - e, e], axis=1)
-  sd = breath_sd * (x_ss * (1.0 - e) + y0 * e)
-  inv = np.linalg.inv(basis.T @ basis)
-  cov = inv @ (basis.T * sd ** 2) @ basis @ inv
-  return float(np.sqrt(cov[0, 0]))
+def ring_size(params: RespirometryParams) -> int:
+  """Breaths kept in the ring: `RING_S` of breaths at `breath_s`."""
+  return int(math.ceil(RING_S / params.breath_s))
+
+
+def lag_step(y, x, dt_s, tau_s):
+  """y after `dt_s` of power x held (the exact first-order step of `response`); y NaN (nothing
+  measured yet) starts at x: the subject walked at that rate before the trial began."""
+  y = jnp.where(jnp.isnan(y), x, y)
+  return x + (y - x) * jnp.exp(-dt_s / tau_s)
+
+

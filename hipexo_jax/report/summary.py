@@ -38,6 +38,7 @@ def summarize(ds) -> dict:
     t = ds["assisted_time_s"].values[mask][c]
     return {"subjects": int(mask.sum()), "success_rate": float(c.mean()) if mask.any() else None,
             "median_action_updates": float(np.median(upd)) if len(upd) else None,
+            "median_time_to_stop_s": _median(ds, "assisted_time_s", mask),  # every subject: the converged and the capped
             "median_assisted_time_s": float(np.median(t)) if len(t) else None,
             "p90_assisted_time_s": float(np.percentile(t, 90)) if len(t) else None,  # of those converged
             "median_effort_reduction": _reduction(ds, "human_effort_nm", mask),

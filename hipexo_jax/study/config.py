@@ -2,7 +2,9 @@
 
 A file may hold a `[protocol]` table (fields of `protocol.ProtocolConfig`) with its
 personalizer either named (`personalizer = "bayesopt"`: that method's defaults) or given as a
-`[protocol.personalizer]` table (`method = "lspi"` and that method's fields, e.g. `gamma`), and,
+`[protocol.personalizer]` table (`method = "lspi"` and that method's fields, e.g. `gamma`), the
+lab's metabolic measurement as a `[protocol.respirometry]` table (`respirometry.RespirometryParams`:
+`tau_s`, `breath_s`, `two_min_sd`, `window_s`), and,
 for population studies, a `[study]` table read by the study runner. Unknown tables or fields, wrong types and
 out-of-range values raise ValueError naming the field, before anything is built or compiled.
 """
@@ -16,6 +18,7 @@ import tomllib
 from hipexo_jax.core import limits
 from hipexo_jax.experiment.protocol import ProtocolConfig
 from hipexo_jax.personalize import registry as personalizers
+from hipexo_jax.physics.respirometry import RespirometryParams
 from hipexo_jax.study.spec import StudySpec
 
 
@@ -132,6 +135,8 @@ def protocol_config(data: dict, personalizer=None) -> ProtocolConfig:
                        f"{owners[k]!r}")
   pz = table.pop("personalizer", personalizer)
   pz = None if pz is None else personalizer_config(pz)
+  if "respirometry" in table:
+    table["respirometry"] = build_dataclass(RespirometryParams, table["respirometry"], "protocol.respirometry")
   cfg = build_dataclass(ProtocolConfig, table, "protocol")
   if pz is None:
     return cfg

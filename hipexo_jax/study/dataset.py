@@ -21,7 +21,8 @@ from hipexo_jax.report import failures
 
 # Kept per subject: these, the cycle metrics (`assisted_*`, `zero_torque_*`) and every scalar the
 # personalizer reports (e.g. LSPI's policy-update counts).
-PER_SUBJECT = ("converged", "action_updates", "assisted_time_s", "t_peak", "t_offset", "eta_final", "sim_time_s")
+PER_SUBJECT = ("converged", "action_updates", "assisted_time_s", "t_peak", "t_offset", "eta_final", "sim_time_s",
+               "hold_metabolic_w", "t_assist_start_s")
 PER_UPDATE = ("rec_time_s", "rec_eta", "rec_x", "rec_t_peak", "rec_t_offset", "rec_metabolic_w", "rec_gluteus_rms")
 METRICS = tuple(f"{part}_{f.name}" for part in ("assisted", "zero_torque") for f in dataclasses.fields(metrics.CycleMetrics))
 UNITS = ("time s; timings % of gait cycle; power W (metabolic_w: of the modelled muscles, both legs); human_effort_nm "

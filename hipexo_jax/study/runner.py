@@ -50,7 +50,7 @@ ASSEMBLY_S = 5.3
 
 def run_study(spec: StudySpec, out_dir, progress: bool = True, lanes: int | None = None,
               compute_chunk=execute.compute_chunk, workers: int | None = 1, scheduler: str | None = None,
-              client=None, security=None) -> pathlib.Path:
+              client=None, security=None, upto: int | None = None) -> pathlib.Path | None:
   """Runs (or resumes) a study into `out_dir`; returns the path of `study.nc`. One writer at a
   time (`storage.locked`). `lanes`: stream the subjects through this many lanes of one compiled
   loop (`stream.stream`) instead of running chunk after chunk; the chunk files, and so the
@@ -58,10 +58,14 @@ def run_study(spec: StudySpec, out_dir, progress: bool = True, lanes: int | None
   index, bar) -> arrays`: how a chunk is computed when chunked (default: the protocol in MJX;
   tests of the storage logic pass a cheap one, always in this process). `workers`, `scheduler`,
   `client`, `security`: where the chunks run (`cluster.connect`: 1, the default here, is this
-  process; None `cluster.default_workers`; the same dataset bit for bit either way)."""
+  process; None `cluster.default_workers`; the same dataset bit for bit either way). `upto`:
+  compute only the chunks before this index (a long study in parts, each part's chunks finished
+  and kept; `partial_dataset` reads them); None is returned while chunks are left."""
   out = pathlib.Path(out_dir)
   if lanes is not None:
     Integer(1)("lanes", lanes)
+  if upto is not None:
+    Integer(1)("upto", upto)
   _check_unit_size([(out, spec)], lanes)  # before anything is built
   trials.check_devices(spec.protocol)
   if compute_chunk is not execute.compute_chunk:
@@ -71,6 +75,13 @@ def run_study(spec: StudySpec, out_dir, progress: bool = True, lanes: int | None
     store = ChunkStore(out)
     store.open(spec.manifest(), spec.fingerprint)
     todo = _todo(store, spec)
+    if upto is not None and any(i >= upto for i in todo):
+      todo = [i for i in todo if i < upto]
+      if not todo:
+        return None
+      for i in todo:
+        store.finish(i, compute_chunk(spec, i, None), spec.fingerprint(i))
+      return None
     with cluster.connect(workers, scheduler, client, security, n_tasks=len(todo)) as c:
       if c is not None:
         cluster.run_tasks(c, _tasks([(store, spec)], todo, lanes, c), progress, _describe(spec),

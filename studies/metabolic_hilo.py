@@ -1,0 +1,230 @@
+"""The η proxy against metabolic human-in-the-loop optimization on the same simulated people
+(issue 37): time to stop, and the metabolic cost the chosen timing leaves the wearer.
+
+On the held-out adults of `heldout.py` (seed 0, every adaptation model), every method runs the
+same subjects through the same protocol (`study.compare.method_protocol`): BO on η (`bayesopt`,
+the project's best η method), the paper's LSPI, `lspi_all` (the held-out study's variant, with the
+training population's prior `--prior`), the oracle (the η ceiling), `metabolic_bo` (Ding et al.
+2018), `metabolic_cmaes` (Zhang et al. 2017) and `metabolic_refine` (the η proxy, then a few
+metabolic conditions near its answer). The metabolic methods get the 40-min cap, the η methods keep
+15 min; then every method walks its final timing for 2 min (`final_hold_s`), and the mean
+metabolic power of the modelled muscles over that hold (`hold_metabolic_w`) is what the method
+bought. Per subject:
+
+- time to stop: assisted walking until the method's stop (converged) or the cap, s;
+- benefit against zero torque: 1 − hold / the trial's own zero-torque walking (its last cycles);
+- against the subject's own optimum: hold / the lowest metabolic power of the subject's landscape
+  (`landscapes.population`, the 6 × 6 grid of the bounds, adaptation off, 20 cycles a cell) − 1,
+  and the share of the optimum's benefit it got (1 − hold/zero) / (1 − optimum/zero).
+
+Paired comparisons on the same subjects (Wilcoxon signed-rank, Holm over the methods): each method
+against `metabolic_bo` (the HILO anchor) and against `bayesopt` (the proxy), on benefit and on
+time to stop. OUT/hilo.json, OUT/hilo.png (benefit against time, one point per method, medians
+with their 95 % intervals).
+
+A long CPU run goes in parts (`--parts K`: the first K chunks of `--chunk-size` subjects, for every
+method and the landscapes, part after part, so that every finished part holds the same subjects for
+all; a run resumes from its finished chunks); `--report` computes nothing and reports the parts
+every method has finished.
+
+  python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --parts 2 --out out/hilo256   # 2 parts, ~1 h each here
+  python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --report --out out/hilo256
+"""
+
+import dataclasses
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+import _common
+import heldout
+from hipexo_jax.experiment import landscapes
+from hipexo_jax.personalize import prior as prior_lib
+from hipexo_jax.report import effort, plots, stats
+from hipexo_jax.study import compare, dataset, runner
+
+METHODS = ("bayesopt", "lspi", "lspi_all", "oracle", "metabolic_bo", "metabolic_cmaes", "metabolic_refine")
+ANCHORS = ("metabolic_bo", "bayesopt")
+
+
+def settings(base, prior, metabolic_cap_s: float = compare.METABOLIC_CAP_S) -> list:
+  """(name, StudySpec) of every method (module docstring), in `METHODS` order."""
+  named = dict(heldout.settings(base, heldout.DEFAULT_LEVELS, prior))
+  out = []
+  for m in METHODS:
+    own = named[m].protocol.personalizer if m in named else None
+    pm = m if m not in named else named[m].protocol.personalizer.name
+    out.append((m, dataclasses.replace(base, protocol=compare.method_protocol(base.protocol, pm, own, compare.HOLD_S,
+                                                                                   metabolic_cap_s))))
+  return out
+
+
+def land_spec_path(out: pathlib.Path, part: int) -> pathlib.Path:
+  return out / "landscapes" / f"part{part:03d}.nc"
+
+
+def run_parts(named: list, base, args, out: pathlib.Path) -> None:
+  """The first `args.parts` chunks of every method, and their subjects' landscapes, part-major."""
+  n_chunks = named[0][1].n_chunks
+  for part in range(min(args.parts, n_chunks)):
+    first = part * base.chunk_size
+    n = min(base.chunk_size, base.subjects - first)
+    for name, spec in named:
+      t0 = time.time()
+      runner.run_study(spec, out / "test" / name, progress=False, upto=part + 1)
+      print(f"part {part}: {name} done ({time.time() - t0:.0f} s)", flush=True)
+    path = land_spec_path(out, part)
+    if not path.exists():
+      t0 = time.time()
+      ds = landscapes.population(base.preset, n, base.seed, chunk_size=min(8, n), progress=False, first=first)
+      path.parent.mkdir(parents=True, exist_ok=True)
+      dataset.write(ds, path)
+      print(f"part {part}: landscapes done ({time.time() - t0:.0f} s)", flush=True)
+
+
+def _ci(x) -> dict:
+  x = np.asarray(x, float)
+  x = x[np.isfinite(x)]
+  if not len(x):
+    return {"median": None, "ci95": [None, None], "n": 0}
+  m, lo, hi = stats.median_ci(x)
+  nan = lambda v: None if not np.isfinite(v) else float(v)
+  return {"median": m, "ci95": [nan(lo), nan(hi)], "n": int(len(x))}
+
+
+def per_subject(ds, land) -> dict:
+  """Per-subject arrays of one method's study and the subjects' landscapes (module docstring)."""
+  hold = ds["hold_metabolic_w"].values.astype(float)
+  zero = ds["zero_torque_metabolic_w"].values.astype(float)
+  best = np.array([effort.optimum(land["metabolic_w"].values[i], land["peak"].values, land["offset"].values)["grid_value"]
+                   for i in range(land.sizes["subject"])])
+  zero_land = land["zero_metabolic_w"].values.astype(float)
+  with np.errstate(all="ignore"):
+    benefit = 1.0 - hold / zero
+    best_benefit = 1.0 - best / zero_land
+    return {"time_s": ds["assisted_time_s"].values.astype(float), "converged": ds["converged"].values.astype(bool),
+            "benefit": benefit, "gap_to_optimum": hold / best - 1.0,
+            "share_of_optimum": np.where(best_benefit > 0.002, benefit / best_benefit, np.nan),
+            "adaptation_model": ds["adaptation_model"].values}
+
+
+def _wilcoxon(a, b) -> dict:
+  from scipy.stats import wilcoxon
+  ok = np.isfinite(a) & np.isfinite(b)
+  d = b[ok] - a[ok]
+  if ok.sum() < 2 or np.all(d == 0):
+    return {"n": int(ok.sum()), "median_difference": float(np.median(d)) if ok.any() else None, "p": 1.0}
+  return {"n": int(ok.sum()), "median_difference": float(np.median(d)), "p": float(wilcoxon(a[ok], b[ok]).pvalue)}
+
+
+def analyze(rows: dict) -> dict:
+  """Per method: n, stopped by its own rule, time to stop, benefit, gap and share of the optimum,
+  per adaptation model too; each method against each anchor (Holm over the methods)."""
+  res = {}
+  for m, r in rows.items():
+    models = r["adaptation_model"]
+    res[m] = {"subjects": int(len(r["time_s"])), "converged": int(r["converged"].sum()),
+              "time_to_stop_s": _ci(r["time_s"]), "benefit": _ci(r["benefit"]),
+              "gap_to_optimum": _ci(r["gap_to_optimum"]), "share_of_optimum": _ci(r["share_of_optimum"]),
+              "by_adaptation_model": {str(g): {"benefit": _ci(r["benefit"][models == g]),
+                                               "time_to_stop_s": _ci(r["time_s"][models == g])}
+                                      for g in np.unique(models)}}
+  for ref in ANCHORS:
+    if ref not in rows:
+      continue
+    others = [m for m in rows if m != ref]
+    for key in ("benefit", "time_s"):
+      tests = [_wilcoxon(rows[ref][key], rows[m][key]) for m in others]
+      for t, p in zip(tests, stats.holm([t["p"] for t in tests])):
+        t["p_holm"] = p
+      for m, t in zip(others, tests):
+        res[m].setdefault(f"vs_{ref}", {})[key] = t
+  return res
+
+
+def figure(res: dict, path: pathlib.Path, n: int):
+  plt = plots.pyplot()
+  fig, ax = plt.subplots(figsize=(7.0, 4.6))
+  for m, r in res.items():
+    t, b = r["time_to_stop_s"], r["benefit"]
+    if t["median"] is None or b["median"] is None:
+      continue
+    x, y = t["median"] / 60.0, 100.0 * b["median"]
+    lo_hi = lambda d, k, c: (c - k * (d["ci95"][0] if d["ci95"][0] is not None else d["median"]),
+                             k * (d["ci95"][1] if d["ci95"][1] is not None else d["median"]) - c)
+    xerr = np.array(lo_hi(t, 1 / 60.0, x)).reshape(2, 1)
+    yerr = np.array(lo_hi(b, 100.0, y)).reshape(2, 1)
+    metabolic = m.startswith("metabolic")
+    ax.errorbar(x, y, xerr=xerr, yerr=yerr, fmt="s" if metabolic else "o", capsize=3,
+                label=f"{m} ({r['converged']}/{r['subjects']} stopped by its rule)")
+  ax.set_xlabel("assisted walking until the method stopped, min (median, 95 % CI)")
+  ax.set_ylabel("metabolic benefit vs zero torque, % (median, 95 % CI)")
+  ax.set_title(f"The η proxy against metabolic HILO on the same {n} held-out adults\n"
+               "(benefit: modelled muscles' metabolic power over a 2-min hold at the final timing)", fontsize=9)
+  ax.axhline(0.0, color="0.6", lw=0.8)
+  ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+  fig.tight_layout()
+  return plots.save(fig, path)
+
+
+def report(named: list, base, out: pathlib.Path, prior) -> dict:
+  import xarray as xr
+  have = {n: runner.finished_chunks(sp, out / "test" / n) for n, sp in named}
+  parts = min(have.values())
+  while parts and not land_spec_path(out, parts - 1).exists():
+    parts -= 1
+  if parts == 0:
+    raise ValueError(f"out={str(out)!r} is not allowed with --report: no part is finished by every method yet")
+  studies = {n: runner.partial_dataset(sp, out / "test" / n, parts) if parts < sp.n_chunks
+             else dataset.load(out / "test" / n / "study.nc") for n, sp in named}
+  land = xr.concat([xr.load_dataset(land_spec_path(out, k)) for k in range(parts)], "subject")
+  subj = next(iter(studies.values()))["subject"].values
+  if not np.array_equal(land["subject"].values, subj):
+    raise ValueError("landscapes: their subjects are not the studies' (a part's landscapes belong to another population)")
+  rows = {m: per_subject(ds, land) for m, ds in studies.items()}
+  res = {"held_out": {"preset": base.preset, "seed": base.seed, "subjects": int(len(subj)),
+                      "of": base.subjects, "parts": parts},
+         "prior": prior.as_dict(), "methods": analyze(rows),
+         "caps_s": {m: float(sp.protocol.max_assist_s) for m, sp in named}, "hold_s": compare.HOLD_S,
+         "git_commit": ",".join(sorted({c for ds in studies.values() for c in ds.attrs["git_commit"].split(",")}))}
+  _common.write_json(out / "hilo.json", res)
+  figure(res["methods"], out / "hilo.png", len(subj))
+  return res
+
+
+def main(argv=None):
+  ap = _common.parser(__doc__, subjects=256, out="out/hilo")
+  ap.add_argument("--parts", type=int, default=1, help="compute the first PARTS chunks of every method (default 1)")
+  ap.add_argument("--report", action="store_true", help="compute nothing: report the parts every method has finished")
+  ap.add_argument("--prior", default="results/heldout256/prior.json",
+                  help="the training population's prior for lspi_all (heldout.py's; default the committed one)")
+  ap.add_argument("--metabolic-cap", type=float, default=compare.METABOLIC_CAP_S,
+                  help=f"the metabolic methods' cap on assisted walking, s (default {compare.METABOLIC_CAP_S:g})")
+  args = ap.parse_args(argv)
+  if args.parts < 1:
+    raise ValueError(f"parts={args.parts!r} is not allowed: must be an integer >= 1")
+  if not pathlib.Path(args.prior).is_file():
+    raise ValueError(f"prior={args.prior!r} is not allowed: no such file (heldout.py writes OUT/prior.json)")
+  base = _common.base_spec(args)
+  prior = prior_lib.load(args.prior)
+  named = settings(base, prior, args.metabolic_cap)
+  out = pathlib.Path(args.out)
+  if not args.report:
+    run_parts(named, base, args, out)
+  res = report(named, base, out, prior)
+  h = res["held_out"]
+  print(f"{h['subjects']} of {h['of']} held-out adults (seed {h['seed']}, {h['parts']} part(s)); hold {compare.HOLD_S:g} s")
+  for m, r in res["methods"].items():
+    t, b, g = r["time_to_stop_s"], r["benefit"], r["share_of_optimum"]
+    f = lambda d, k=1.0, fmt=".1f": "-" if d["median"] is None else (
+        f"{k * d['median']:{fmt}} [" + ", ".join("-" if v is None else f"{k * v:{fmt}}" for v in d["ci95"]) + "]")
+    print(f"  {m:16s} stopped {r['converged']:3d}/{r['subjects']}  time {f(t, 1 / 60)} min  benefit {f(b, 100)} %  "
+          f"share of optimum {f(g, 1.0, '.2f')}")
+  print(f"wrote {out / 'hilo.json'}, {out / 'hilo.png'}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(_common.run(main))
