@@ -29,6 +29,11 @@ every method has finished.
 
   python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --parts 2 --out out/hilo256   # 2 parts, ~1 h each here
   python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --report --out out/hilo256
+  python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --only metabolic_bo --lanes 256 --out out/hilo256  # a GPU
+
+With `--lanes L` (a GPU: a step costs about the same at 16 lanes as at 256) the methods of `--only`
+run whole, their subjects streamed through L lanes into the same chunk files the parts would write
+(`runner.run_study`), and nothing else is done: no landscapes, no report.
 """
 
 import dataclasses
@@ -200,6 +205,7 @@ def main(argv=None):
   ap.add_argument("--report", action="store_true", help="compute nothing: report the parts every method has finished")
   ap.add_argument("--prior", default="results/heldout256/prior.json",
                   help="the training population's prior for lspi_all (heldout.py's; default the committed one)")
+  ap.add_argument("--only", nargs="+", choices=METHODS, help="with --lanes: the methods to run whole")
   ap.add_argument("--metabolic-cap", type=float, default=compare.METABOLIC_CAP_S,
                   help=f"the metabolic methods' cap on assisted walking, s (default {compare.METABOLIC_CAP_S:g})")
   args = ap.parse_args(argv)
@@ -211,6 +217,15 @@ def main(argv=None):
   prior = prior_lib.load(args.prior)
   named = settings(base, prior, args.metabolic_cap)
   out = pathlib.Path(args.out)
+  if args.lanes is not None:
+    if args.report or not args.only:
+      raise ValueError("lanes is not allowed here: --lanes runs the methods of --only whole (and no --report)")
+    for name, spec in named:
+      if name in args.only:
+        t0 = time.time()
+        runner.run_study(spec, out / "test" / name, progress=not args.quiet, lanes=args.lanes)
+        print(f"{name}: {spec.subjects} subjects through {args.lanes} lanes ({time.time() - t0:.0f} s)", flush=True)
+    return 0
   if not args.report:
     run_parts(named, base, args, out)
   res = report(named, base, out, prior)

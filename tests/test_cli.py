@@ -118,6 +118,34 @@ def test_compare_json_has_every_method(tmp_path, capsys):
   assert (tmp_path / "o" / "compare.json").exists() and (tmp_path / "o" / "compare.png").exists()
 
 
+@pytest.mark.slow
+def test_compare_runs_metabolic_methods_beside_the_eta_ones(tmp_path, capsys):
+  """`hipexo compare --methods bayesopt metabolic_bo`: both on the same subjects, the metabolic one
+  under its own cap (here 30 s) and both walking their answer 120 s after it; the table reports
+  each method's time to stop and metabolic benefit."""
+  cfg = tmp_path / "c.toml"
+  cfg.write_text("[study]\nsubjects = 2\nchunk_size = 2\n" + SHORT_TOML)
+  assert cli.main(["compare", "--config", str(cfg), "--out", str(tmp_path / "o"), "--methods", "bayesopt",
+                   "metabolic_bo", "--no-oracle", "--metabolic-cap", "30", "--quiet"]) == 0
+  out = capsys.readouterr().out
+  assert "time to stop (s)" in out and "metab. red. (%)" in out
+  from hipexo_jax.study import dataset
+  bo, met = (dataset.load(tmp_path / "o" / m / "study.nc") for m in ("bayesopt", "metabolic_bo"))
+  assert np.array_equal(bo["subject"].values, met["subject"].values)
+  np.testing.assert_allclose(met["assisted_time_s"].values, 30.0, atol=0.06)
+  assert np.all(bo["assisted_time_s"].values <= 12.0 + 0.06)
+  for ds in (bo, met):
+    assert np.all(np.isfinite(ds["hold_metabolic_w"].values))
+    np.testing.assert_allclose(ds["sim_time_s"].values - ds["t_assist_start_s"].values - ds["assisted_time_s"].values,
+                               120.0, atol=1.5)
+
+
+def test_compare_refuses_a_bad_metabolic_cap(tmp_path, capsys):
+  assert cli.main(["compare", "--out", str(tmp_path / "o"), "--metabolic-cap", "0"]) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and "metabolic_cap=0.0 is not allowed" in err[0]
+
+
 @pytest.mark.slow  # a corner sweep; the cut-off's range and one-line errors stay in the default run
 @pytest.mark.sim
 def test_velocity_cutoff_corners_work():

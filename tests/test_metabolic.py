@@ -1,6 +1,7 @@
 """The metabolic HILO methods (`personalize.metabolic`) and the protocol's respirometry, cap and
 final hold, without physics (`experiment.surrogate.trial`: the whole protocol per block on a
-known cost landscape) and against closed forms; one MJX trial under `slow`."""
+known cost landscape) and against closed forms; CMA-ES's and the hybrid's runs on the known
+landscape and one MJX trial under `slow`."""
 
 import math
 
@@ -93,6 +94,7 @@ def test_metabolic_bo_finds_the_known_optimum_within_the_cap():
   assert stopped.max() < 2400.0
 
 
+@pytest.mark.slow  # 20-30 s each; BO's sibling below the same protocol stays in the default run
 def test_metabolic_cmaes_converges_on_the_optimum_without_noise():
   """Zhang et al.'s CMA-ES on the known landscape, noise-free breaths, 2-h cap: its mean ends a
   median 0.02 of the range from the optimum (measured; worst 0.03), asserted <= 0.05 / 0.1;
@@ -106,6 +108,7 @@ def test_metabolic_cmaes_converges_on_the_optimum_without_noise():
   assert np.median(dist) <= 0.25
 
 
+@pytest.mark.slow  # 20-30 s each; BO's sibling below the same protocol stays in the default run
 def test_metabolic_refine_starts_from_the_proxy_and_improves_on_it():
   """The hybrid on a landscape whose optimum (22, 40) lies off the calibrated η landscape's η_t
   contour: the η phase converges (each subject's proxy timing recorded) and the 5 metabolic

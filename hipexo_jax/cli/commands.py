@@ -386,10 +386,12 @@ def _pct(v):
 
 
 def cmd_compare(args):
+  if not 0.0 < args.metabolic_cap <= 7200.0:
+    raise ValueError(f"metabolic_cap={args.metabolic_cap!r} is not allowed: must be in (0, 7200] s")
   spec = _study_spec(args, chunk_size=64)
   methods = list(dict.fromkeys(args.methods + ([] if args.no_oracle else ["oracle"])))
   res = compare.run(spec, args.out, methods, progress=not (args.json or args.quiet), lanes=args.lanes,
-                    **_where(args))
+                    metabolic_cap_s=args.metabolic_cap, **_where(args))
   if _write_result(args, "compare.json", res):
     return
   print(f"{spec.subjects} subjects ({spec.preset}, seed {spec.seed}, adaptation {spec.adaptation}), each method on all of them")
@@ -407,7 +409,7 @@ def cmd_compare(args):
           + (f" {_fmt(r['median_time_to_stop_s'], '16.0f')} {_fmt(_pct(r['metabolic_reduction']), '15.1f')}" if metabolic else ""))
   print(f"  {_table_note(spec.protocol)}")
   if metabolic:
-    print(f"  the metabolic methods: their own stopping rule, a {compare.METABOLIC_CAP_S:g} s cap; every method then "
+    print(f"  the metabolic methods: their own stopping rule, a {max(args.metabolic_cap, spec.protocol.max_assist_s):g} s cap; every method then "
           f"walked its final timing {compare.HOLD_S:g} s; time to stop: every subject's assisted walking to its stop or "
           "cap; metab. red.: the drop of the modelled muscles' metabolic power from zero-torque walking to the hold's "
           "last cycles, % (median)")

@@ -131,6 +131,8 @@ def parser():
   p.add_argument("--methods", nargs="+", default=list(limits.COMPARE_DEFAULT), choices=limits.PERSONALIZERS,
                  help="which personalizers; the oracle (the ceiling) is added unless --no-oracle")
   p.add_argument("--no-oracle", dest="no_oracle", action="store_true", help="leave out the oracle's ceiling")
+  p.add_argument("--metabolic-cap", dest="metabolic_cap", type=float, default=2400.0, metavar="S",
+                 help="the metabolic methods' cap on assisted walking, s (default 2400: 40 min; at least the protocol's)")
   _add_lanes_arg(p)
   _add_cluster_args(p)
   p.set_defaults(fn="compare")

@@ -140,6 +140,11 @@ def bo_tell_ask(s: MetBOState, bounds, min_gap, timing, est, seeds, length_scale
 @dataclasses.dataclass(frozen=True)
 class _MetabolicConfig(StaticConfig):
   """The measurement settings every metabolic method has (module docstring)."""
+  condition_s: float = field(120.0, Range(30.0, 360.0))  # each evaluated timing walked this long, s
+  estimator: str = field("fit", OneOf(ESTIMATORS))  # Selinger-Donelan fit, or the steady-state mean
+  estimator_tau_s: float = field(first_order.TAU_S, Range(1.0, 300.0))  # the fit's assumed time constant, s
+  mean_window_s: float = field(120.0, Range(10.0, 360.0))  # the mean's window (the condition's last part), s
+
   measures_metabolic: ClassVar[bool] = True
 
   def _estimate(self, w: Window):
@@ -149,21 +154,9 @@ class _MetabolicConfig(StaticConfig):
     return w.do & (w.time_s - w.condition_t0 >= self.condition_s)
 
 
-def _measure_fields():
-  return dict(
-      condition_s=field(120.0, Range(30.0, 360.0)),  # each evaluated timing walked this long, s
-      estimator=field("fit", OneOf(ESTIMATORS)),  # Selinger-Donelan fit, or the steady-state mean
-      estimator_tau_s=field(first_order.TAU_S, Range(1.0, 300.0)),  # the fit's assumed time constant, s
-      mean_window_s=field(120.0, Range(10.0, 360.0)))  # the mean's window (the condition's last part), s
-
-
 @dataclasses.dataclass(frozen=True)
 class MetabolicBOConfig(_MetabolicConfig):
   """Bayesian optimization of the measured metabolic cost (Ding et al. 2018; module docstring)."""
-  condition_s: float = _measure_fields()["condition_s"]
-  estimator: str = _measure_fields()["estimator"]
-  estimator_tau_s: float = _measure_fields()["estimator_tau_s"]
-  mean_window_s: float = _measure_fields()["mean_window_s"]
   length_scale: float = field(0.3, Range(0.01, 10.0))  # kernel length scale, normalized timing
   converge_tol: float = field(0.05, Range(0.0, 1.0, lo_open=True))  # recommendation's move, normalized
   converge_count: int = field(3, Integer(1))  # evaluations in a row within converge_tol to stop
@@ -205,10 +198,6 @@ class MetCMAState:
 @dataclasses.dataclass(frozen=True)
 class MetabolicCMAESConfig(_MetabolicConfig):
   """CMA-ES on the measured metabolic cost (Zhang et al. 2017; module docstring)."""
-  condition_s: float = _measure_fields()["condition_s"]
-  estimator: str = _measure_fields()["estimator"]
-  estimator_tau_s: float = _measure_fields()["estimator_tau_s"]
-  mean_window_s: float = _measure_fields()["mean_window_s"]
   sigma0: float = field(0.25, Range(0.0, 1.0, lo_open=True))  # initial step size, normalized timing
   converge_tol: float = field(0.05, Range(0.0, 1.0, lo_open=True))  # TolX on σ·√λ_max(C), normalized
 
@@ -258,10 +247,6 @@ class RefineState:
 @dataclasses.dataclass(frozen=True)
 class MetabolicRefineConfig(_MetabolicConfig):
   """The η proxy, then a few metabolic conditions near its answer (module docstring)."""
-  condition_s: float = _measure_fields()["condition_s"]
-  estimator: str = _measure_fields()["estimator"]
-  estimator_tau_s: float = _measure_fields()["estimator_tau_s"]
-  mean_window_s: float = _measure_fields()["mean_window_s"]
   eta_hold_windows: int = field(10, Integer(1))  # the η phase's stop: windows in tolerance in a row
   radius_pct: float = field(5.0, Range(0.5, 25.0))  # the local box's half-width, % of the cycle
   refine_evals: int = field(5, Integer(1, 30))  # metabolic conditions after the proxy
