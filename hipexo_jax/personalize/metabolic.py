@@ -4,7 +4,8 @@
 Each evaluated timing is walked for one condition of `condition_s` (2 min in Ding et al. 2018 and
 Zhang et al. 2017) while the protocol's respirometry (`physics.respirometry`, run because these
 configs set `measures_metabolic`) records breaths; at the first window that closes after
-`condition_s` the condition's cost is estimated from those breaths, by the Selinger & Donelan
+`condition_s` the condition's cost is estimated from its breaths (a timing proposed again is
+walked for a fresh condition: no two evaluations share breaths), by the Selinger & Donelan
 (2014) first-order fit over the breaths since the timing began (`estimator = "fit"`, with the
 lab's assumed time constant `estimator_tau_s`, 42 s) or by the mean of its last `mean_window_s`
 (`"mean"`: a steady-state mean, which wants a condition ~1 min longer than its window). Windows
@@ -79,14 +80,23 @@ def estimate_error(condition_s: float, tau_s: float) -> float:
   return max(first_order.first_order_fit_sd(t, tau_s, first_order.breath_sd(), 1.0, 1.0), 1e-3)
 
 
-def condition_estimate(w: Window, estimator: str, tau_s: float, mean_window_s: float):
-  """The cost (W) of the walked timing's condition from the breaths since it began (NaN: too few)."""
+NO_EVALUATION_S = -1e9  # `t_eval` before a method's first evaluation
+
+
+def condition_start(w: Window, t_eval):
+  """When the condition now being walked began: the walked timing's start, or the method's last
+  evaluation if that came later (a timing proposed again is walked for a fresh condition, so that
+  no two evaluations share breaths: their noise stays independent, as the GP assumes)."""
+  return jnp.maximum(w.condition_t0, t_eval)
+
+
+def condition_estimate(w: Window, t0, estimator: str, tau_s: float, mean_window_s: float):
+  """The cost (W) of the condition that began at `t0` from its breaths (NaN: too few)."""
   valid = jnp.isfinite(w.breath_t)
   if estimator == "fit":
-    est = first_order.fit_masked(w.breath_t, w.breath_y, valid, w.condition_t0, tau_s)
+    est = first_order.fit_masked(w.breath_t, w.breath_y, valid, t0, tau_s)
   else:
-    est = first_order.mean_masked(w.breath_t, w.breath_y, valid & (w.breath_t >= w.condition_t0),
-                                   w.time_s - mean_window_s)
+    est = first_order.mean_masked(w.breath_t, w.breath_y, valid & (w.breath_t >= t0), w.time_s - mean_window_s)
   return est
 
 
@@ -97,6 +107,7 @@ class MetBOState:
   rec: jax.Array  # (2,) the recommended timing, %
   steady: jax.Array  # consecutive evaluations whose recommendation moved <= converge_tol
   done: jax.Array  # bool
+  t_eval: jax.Array  # trial time of the last evaluation, s
 
 
 def _snap(bounds, min_gap, u):
@@ -109,12 +120,13 @@ def _snap(bounds, min_gap, u):
 def bo_init(max_points: int, timing):
   return MetBOState(gp=bayesopt.init(max_points), scale=jnp.asarray(jnp.nan, jnp.float32),
                     rec=jnp.asarray(timing, jnp.float32), steady=jnp.zeros((), jnp.int32),
-                    done=jnp.zeros((), bool))
+                    done=jnp.zeros((), bool), t_eval=jnp.asarray(NO_EVALUATION_S, jnp.float32))
 
 
-def bo_tell_ask(s: MetBOState, bounds, min_gap, timing, est, seeds, length_scale, noise_var, rel_err,
+def bo_tell_ask(s: MetBOState, bounds, min_gap, timing, est, time_s, seeds, length_scale, noise_var, rel_err,
                 converge_tol, converge_count, key):
-  """Adds the condition's estimate at `timing` (% of the cycle, inside `bounds`); returns (state,
+  """Adds the condition's estimate at `timing` (% of the cycle, inside `bounds`), made at trial
+  time `time_s`; returns (state,
   next timing %): the next seed while any is left, else the EI maximizer; `rec` and the stopping
   count updated (module docstring)."""
   scale = jnp.where(jnp.isnan(s.scale) & jnp.isfinite(est), est * rel_err, s.scale)
@@ -134,7 +146,7 @@ def bo_tell_ask(s: MetBOState, bounds, min_gap, timing, est, seeds, length_scale
   steady = jnp.where(in_seeds | (gp.n <= n_seeds), 0, jnp.where(moved <= converge_tol, s.steady + 1, 0))
   done = steady >= converge_count
   nxt = jnp.where(in_seeds, seed_next, jnp.where(done, rec, ei_next))
-  return MetBOState(gp=gp, scale=scale, rec=rec, steady=steady, done=done), nxt
+  return MetBOState(gp=gp, scale=scale, rec=rec, steady=steady, done=done, t_eval=time_s), nxt
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,11 +159,11 @@ class _MetabolicConfig(StaticConfig):
 
   measures_metabolic: ClassVar[bool] = True
 
-  def _estimate(self, w: Window):
-    return condition_estimate(w, self.estimator, self.estimator_tau_s, self.mean_window_s)
+  def _estimate(self, w: Window, t_eval):
+    return condition_estimate(w, condition_start(w, t_eval), self.estimator, self.estimator_tau_s, self.mean_window_s)
 
-  def _ready(self, w: Window):
-    return w.do & (w.time_s - w.condition_t0 >= self.condition_s)
+  def _ready(self, w: Window, t_eval):
+    return w.do & (w.time_s - condition_start(w, t_eval) >= self.condition_s)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,11 +189,11 @@ class MetabolicBOConfig(_MetabolicConfig):
     def update(a):
       s, problem, w, key = a
       sd = _snap(problem.bounds, problem.min_gap_pct, seeds)
-      return bo_tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, self._estimate(w), sd, ls, 1.0, rel,
-                         tol, cnt, key)
+      return bo_tell_ask(s, problem.bounds, problem.min_gap_pct, w.timing, self._estimate(w, s.t_eval), w.time_s,
+                         sd, ls, 1.0, rel, tol, cnt, key)
 
     def tell_ask_fn(params, problem: Problem, s: MetBOState, w: Window, key):
-      return only_if(self._ready(w) & ~s.done, update, (s, problem, w, key), (s, w.timing))
+      return only_if(self._ready(w, s.t_eval) & ~s.done, update, (s, problem, w, key), (s, w.timing))
 
     return Personalizer(self.name, init_fn, tell_ask_fn,
                         lambda s: {"evaluations": s.gp.n, "answer_t_peak": s.rec[0], "answer_t_offset": s.rec[1]},
@@ -193,6 +205,7 @@ class MetCMAState:
   es: cmaes.CMAState
   evaluations: jax.Array
   done: jax.Array
+  t_eval: jax.Array  # trial time of the last evaluation, s
 
 
 @dataclasses.dataclass(frozen=True)
@@ -208,7 +221,8 @@ class MetabolicCMAESConfig(_MetabolicConfig):
 
     def init_fn(params, problem: Problem, timing0, key):
       es = cmaes.init(problem.bounds, problem.min_gap_pct, timing0, sigma0, jax.random.fold_in(key, 1))
-      return MetCMAState(es=es, evaluations=jnp.zeros((), jnp.int32), done=jnp.zeros((), bool)), timing0
+      return MetCMAState(es=es, evaluations=jnp.zeros((), jnp.int32), done=jnp.zeros((), bool),
+                         t_eval=jnp.asarray(NO_EVALUATION_S, jnp.float32)), timing0
 
     def recommend(s: MetCMAState, problem: Problem, timing=None):
       lo, hi = problem.bounds[:, 0], problem.bounds[:, 1]
@@ -216,16 +230,16 @@ class MetabolicCMAESConfig(_MetabolicConfig):
 
     def update(a):
       s, problem, w, key = a
-      est = self._estimate(w)
+      est = self._estimate(w, s.t_eval)
       cost = jnp.where(jnp.isfinite(est), est, jnp.inf)
       es, nxt = cmaes.tell_ask(s.es, problem.bounds, problem.min_gap_pct, w.timing, cost, jnp.zeros((), bool), key)
       spread = es.sigma * jnp.sqrt(jnp.max(jnp.linalg.eigvalsh(es.cov)))
       done = (es.generation > 0) & (spread < tol)
-      s = MetCMAState(es=es, evaluations=s.evaluations + 1, done=done)
+      s = MetCMAState(es=es, evaluations=s.evaluations + 1, done=done, t_eval=w.time_s)
       return s, jnp.where(done, recommend(s, problem), nxt)
 
     def tell_ask_fn(params, problem: Problem, s: MetCMAState, w: Window, key):
-      return only_if(self._ready(w) & ~s.done, update, (s, problem, w, key), (s, w.timing))
+      return only_if(self._ready(w, s.t_eval) & ~s.done, update, (s, problem, w, key), (s, w.timing))
 
     return Personalizer(self.name, init_fn, tell_ask_fn,
                         lambda s: {"evaluations": s.evaluations, "generations": s.es.generation,
@@ -287,15 +301,15 @@ class MetabolicRefineConfig(_MetabolicConfig):
     def update(a):
       s, problem, w, key = a
       box = s.box
-      met, nxt = bo_tell_ask(s.met, box, problem.min_gap_pct, w.timing, self._estimate(w), local_seed, ls, 1.0, rel,
-                             1.0, 10 ** 6, key)
+      met, nxt = bo_tell_ask(s.met, box, problem.min_gap_pct, w.timing, self._estimate(w, s.met.t_eval), w.time_s,
+                             local_seed, ls, 1.0, rel, 1.0, 10 ** 6, key)
       done = met.gp.n >= k
       met = met.replace(done=done)
       return s.replace(met=met), jnp.where(done, met.rec, nxt)
 
     def tell_ask_fn(params, problem: Problem, s: RefineState, w: Window, key):
       def refine(s):
-        return only_if(self._ready(w) & ~s.met.done, update, (s, problem, w, key), (s, w.timing))
+        return only_if(self._ready(w, s.met.t_eval) & ~s.met.done, update, (s, problem, w, key), (s, w.timing))
       s_eta, t_eta = eta_phase(params, problem, s, w.replace(do=w.do & ~s.refining), key)
       s_met, t_met = refine(s)
       pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(s.refining, x, y), a, b)
