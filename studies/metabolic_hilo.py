@@ -151,7 +151,7 @@ def analyze(rows: dict) -> dict:
 
 def figure(res: dict, path: pathlib.Path, n: int):
   plt = plots.pyplot()
-  fig, ax = plt.subplots(figsize=(7.0, 4.6))
+  fig, ax = plt.subplots(figsize=(9.5, 4.8))
   for m, r in res.items():
     t, b = r["time_to_stop_s"], r["benefit"]
     if t["median"] is None or b["median"] is None:
@@ -169,8 +169,8 @@ def figure(res: dict, path: pathlib.Path, n: int):
   ax.set_title(f"The η proxy against metabolic HILO on the same {n} held-out adults\n"
                "(benefit: modelled muscles' metabolic power over a 2-min hold at the final timing)", fontsize=9)
   ax.axhline(0.0, color="0.6", lw=0.8)
-  ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
-  fig.tight_layout()
+  ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+  fig.subplots_adjust(left=0.08, right=0.62, top=0.88, bottom=0.11)
   return plots.save(fig, path)
 
 
