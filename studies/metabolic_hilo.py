@@ -211,15 +211,17 @@ def main(argv=None):
   args = ap.parse_args(argv)
   if args.parts < 1:
     raise ValueError(f"parts={args.parts!r} is not allowed: must be an integer >= 1")
+  if not 0.0 < args.metabolic_cap <= 7200.0:
+    raise ValueError(f"metabolic_cap={args.metabolic_cap!r} is not allowed: must be in (0, 7200] s")
   if not pathlib.Path(args.prior).is_file():
     raise ValueError(f"prior={args.prior!r} is not allowed: no such file (heldout.py writes OUT/prior.json)")
+  if args.lanes is not None and (args.report or not args.only):
+    raise ValueError("lanes is not allowed here: --lanes runs the methods of --only whole (and no --report)")
   base = _common.base_spec(args)
   prior = prior_lib.load(args.prior)
   named = settings(base, prior, args.metabolic_cap)
   out = pathlib.Path(args.out)
   if args.lanes is not None:
-    if args.report or not args.only:
-      raise ValueError("lanes is not allowed here: --lanes runs the methods of --only whole (and no --report)")
     for name, spec in named:
       if name in args.only:
         t0 = time.time()

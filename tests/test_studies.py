@@ -216,3 +216,14 @@ def test_heldout_bad_input_is_one_line(tmp_path, args, field):
     r = script("at_scale.py", tmp_path, *args)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and field in r.stderr, r.stderr
     assert not (tmp_path / "out" / "heldout").exists()
+
+
+@pytest.mark.parametrize("args,field", [(["--parts", "0"], "parts=0"), (["--metabolic-cap", "-1"], "metabolic_cap=-1.0"),
+                                        (["--lanes", "4"], "lanes is not allowed"),
+                                        (["--prior", "nope.json"], "prior='nope.json'"),
+                                        (["--report"], "no part is finished")])
+def test_metabolic_hilo_bad_input_is_one_line(tmp_path, args, field):
+  prior = [] if "--prior" in args else ["--prior", str(ROOT / "results" / "heldout256" / "prior.json")]
+  r = script("metabolic_hilo.py", tmp_path, "--subjects", "4", "--chunk-size", "2", *prior, *args)
+  assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and field in r.stderr, r.stderr
+  assert not (tmp_path / "out" / "test").exists()
