@@ -309,7 +309,9 @@ class MetabolicRefineConfig(_MetabolicConfig):
 
     def tell_ask_fn(params, problem: Problem, s: RefineState, w: Window, key):
       def refine(s):
-        return only_if(self._ready(w, s.met.t_eval) & ~s.met.done, update, (s, problem, w, key), (s, w.timing))
+        # only while refining: in the η phase its result is discarded below, so it would be work for nothing
+        return only_if(s.refining & self._ready(w, s.met.t_eval) & ~s.met.done, update, (s, problem, w, key),
+                       (s, w.timing))
       s_eta, t_eta = eta_phase(params, problem, s, w.replace(do=w.do & ~s.refining), key)
       s_met, t_met = refine(s)
       pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(s.refining, x, y), a, b)
