@@ -24,16 +24,20 @@ with their 95 % intervals).
 
 A long CPU run goes in parts (`--parts K`: the first K chunks of `--chunk-size` subjects, for every
 method and the landscapes, part after part, so that every finished part holds the same subjects for
-all; a run resumes from its finished chunks); `--report` computes nothing and reports the parts
-every method has finished.
+all; a run resumes from its finished chunks; `--only` without `--lanes`: the parts of just those
+methods, or of "landscapes"). `--report` computes nothing: every method on the leading chunks it has
+finished (its own n; the gap to the optimum on those whose landscapes are finished too), the paired
+tests on the subjects both methods have.
 
   python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --parts 2 --out out/hilo256   # 2 parts, ~1 h each here
+  python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --parts 16 --only landscapes --out out/hilo256
   python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --report --out out/hilo256
   python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --only metabolic_bo --lanes 256 --out out/hilo256  # a GPU
 
 With `--lanes L` (a GPU: a step costs about the same at 16 lanes as at 256) the methods of `--only`
 run whole, their subjects streamed through L lanes into the same chunk files the parts would write
-(`runner.run_study`), and nothing else is done: no landscapes, no report.
+(`runner.run_study`; a subject's row is kept as it finishes, so an interrupted run loses only the
+subjects still running), and nothing else is done: no landscapes, no report.
 """
 
 import dataclasses
@@ -70,18 +74,21 @@ def land_spec_path(out: pathlib.Path, part: int) -> pathlib.Path:
   return out / "landscapes" / f"part{part:03d}.nc"
 
 
-def run_parts(named: list, base, args, out: pathlib.Path) -> None:
-  """The first `args.parts` chunks of every method, and their subjects' landscapes, part-major."""
+def run_parts(named: list, base, args, out: pathlib.Path, only=None) -> None:
+  """The first `args.parts` chunks of every method, and their subjects' landscapes, part-major
+  (`only`: just these names of `METHODS` and "landscapes")."""
   n_chunks = named[0][1].n_chunks
   for part in range(min(args.parts, n_chunks)):
     first = part * base.chunk_size
     n = min(base.chunk_size, base.subjects - first)
     for name, spec in named:
+      if only and name not in only:
+        continue
       t0 = time.time()
       runner.run_study(spec, out / "test" / name, progress=False, upto=part + 1)
       print(f"part {part}: {name} done ({time.time() - t0:.0f} s)", flush=True)
     path = land_spec_path(out, part)
-    if not path.exists():
+    if not path.exists() and (not only or "landscapes" in only):
       t0 = time.time()
       ds = landscapes.population(base.preset, n, base.seed, chunk_size=min(8, n), progress=False, first=first)
       path.parent.mkdir(parents=True, exist_ok=True)
@@ -100,12 +107,15 @@ def _ci(x) -> dict:
 
 
 def per_subject(ds, land) -> dict:
-  """Per-subject arrays of one method's study and the subjects' landscapes (module docstring)."""
+  """Per-subject arrays of one method's study and the subjects' landscapes (module docstring). The
+  landscapes may cover fewer subjects (the leading ones): the others' gap and share are NaN."""
   hold = ds["hold_metabolic_w"].values.astype(float)
   zero = ds["zero_torque_metabolic_w"].values.astype(float)
-  best = np.array([effort.optimum(land["metabolic_w"].values[i], land["peak"].values, land["offset"].values)["grid_value"]
-                   for i in range(land.sizes["subject"])])
-  zero_land = land["zero_metabolic_w"].values.astype(float)
+  n, k = len(hold), min(len(hold), land.sizes["subject"])
+  best, zero_land = np.full(n, np.nan), np.full(n, np.nan)
+  best[:k] = [effort.optimum(land["metabolic_w"].values[i], land["peak"].values, land["offset"].values)["grid_value"]
+              for i in range(k)]
+  zero_land[:k] = land["zero_metabolic_w"].values[:k].astype(float)
   with np.errstate(all="ignore"):
     benefit = 1.0 - hold / zero
     best_benefit = 1.0 - best / zero_land
@@ -116,7 +126,10 @@ def per_subject(ds, land) -> dict:
 
 
 def _wilcoxon(a, b) -> dict:
+  """Paired on the subjects both have (the leading ones: every method's subjects are in one order)."""
   from scipy.stats import wilcoxon
+  k = min(len(a), len(b))
+  a, b = a[:k], b[:k]
   ok = np.isfinite(a) & np.isfinite(b)
   d = b[ok] - a[ok]
   if ok.sum() < 2 or np.all(d == 0):
@@ -149,7 +162,7 @@ def analyze(rows: dict) -> dict:
   return res
 
 
-def figure(res: dict, path: pathlib.Path, n: int):
+def figure(res: dict, path: pathlib.Path):
   plt = plots.pyplot()
   fig, ax = plt.subplots(figsize=(9.5, 4.8))
   for m, r in res.items():
@@ -163,10 +176,10 @@ def figure(res: dict, path: pathlib.Path, n: int):
     yerr = np.array(lo_hi(b, 100.0, y)).reshape(2, 1)
     metabolic = m.startswith("metabolic")
     ax.errorbar(x, y, xerr=xerr, yerr=yerr, fmt="s" if metabolic else "o", capsize=3,
-                label=f"{m} ({r['converged']}/{r['subjects']} stopped by its rule)")
+                label=f"{m} (n = {r['subjects']}; {r['converged']} stopped by its rule)")
   ax.set_xlabel("assisted walking until the method stopped, min (median, 95 % CI)")
   ax.set_ylabel("metabolic benefit vs zero torque, % (median, 95 % CI)")
-  ax.set_title(f"The η proxy against metabolic HILO on the same {n} held-out adults\n"
+  ax.set_title("The η proxy against metabolic HILO on the same held-out adults (the first n of each method)\n"
                "(benefit: modelled muscles' metabolic power over a 2-min hold at the final timing)", fontsize=9)
   ax.axhline(0.0, color="0.6", lw=0.8)
   ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
@@ -175,27 +188,32 @@ def figure(res: dict, path: pathlib.Path, n: int):
 
 
 def report(named: list, base, out: pathlib.Path, prior) -> dict:
+  """Every method on the leading chunks it has finished (its own n), the gap and share of the
+  optimum on those of them whose landscapes are finished, paired tests on the subjects both have."""
   import xarray as xr
   have = {n: runner.finished_chunks(sp, out / "test" / n) for n, sp in named}
-  parts = min(have.values())
-  while parts and not land_spec_path(out, parts - 1).exists():
-    parts -= 1
-  if parts == 0:
-    raise ValueError(f"out={str(out)!r} is not allowed with --report: no part is finished by every method yet")
-  studies = {n: runner.partial_dataset(sp, out / "test" / n, parts) if parts < sp.n_chunks
-             else dataset.load(out / "test" / n / "study.nc") for n, sp in named}
-  land = xr.concat([xr.load_dataset(land_spec_path(out, k)) for k in range(parts)], "subject")
-  subj = next(iter(studies.values()))["subject"].values
-  if not np.array_equal(land["subject"].values, subj):
-    raise ValueError("landscapes: their subjects are not the studies' (a part's landscapes belong to another population)")
+  land_parts = 0
+  while land_parts < named[0][1].n_chunks and land_spec_path(out, land_parts).exists():
+    land_parts += 1
+  if max(have.values()) == 0 or land_parts == 0:
+    raise ValueError(f"out={str(out)!r} is not allowed with --report: no part is finished by a method and its landscapes yet")
+  studies = {n: runner.partial_dataset(sp, out / "test" / n, have[n]) if have[n] < sp.n_chunks
+             else dataset.load(out / "test" / n / "study.nc") for n, sp in named if have[n]}
+  land = xr.concat([xr.load_dataset(land_spec_path(out, k)) for k in range(land_parts)], "subject")
+  for ds in studies.values():
+    k = min(ds.sizes["subject"], land.sizes["subject"])
+    if not np.array_equal(land["subject"].values[:k], ds["subject"].values[:k]):
+      raise ValueError("landscapes: their subjects are not the studies' (a part's landscapes belong to another population)")
   rows = {m: per_subject(ds, land) for m, ds in studies.items()}
-  res = {"held_out": {"preset": base.preset, "seed": base.seed, "subjects": int(len(subj)),
-                      "of": base.subjects, "parts": parts},
+  res = {"held_out": {"preset": base.preset, "seed": base.seed, "of": base.subjects,
+                      "subjects": {m: int(ds.sizes["subject"]) for m, ds in studies.items()},
+                      "landscape_subjects": int(land.sizes["subject"]),
+                      "not_started": [m for m in have if not have[m]]},
          "prior": prior.as_dict(), "methods": analyze(rows),
          "caps_s": {m: float(sp.protocol.max_assist_s) for m, sp in named}, "hold_s": compare.HOLD_S,
          "git_commit": ",".join(sorted({c for ds in studies.values() for c in ds.attrs["git_commit"].split(",")}))}
   _common.write_json(out / "hilo.json", res)
-  figure(res["methods"], out / "hilo.png", len(subj))
+  figure(res["methods"], out / "hilo.png")
   return res
 
 
@@ -205,7 +223,8 @@ def main(argv=None):
   ap.add_argument("--report", action="store_true", help="compute nothing: report the parts every method has finished")
   ap.add_argument("--prior", default="results/heldout256/prior.json",
                   help="the training population's prior for lspi_all (heldout.py's; default the committed one)")
-  ap.add_argument("--only", nargs="+", choices=METHODS, help="with --lanes: the methods to run whole")
+  ap.add_argument("--only", nargs="+", choices=METHODS + ("landscapes",),
+                  help="with --lanes: the methods to run whole; without: the parts of just these (and 'landscapes')")
   ap.add_argument("--metabolic-cap", type=float, default=compare.METABOLIC_CAP_S,
                   help=f"the metabolic methods' cap on assisted walking, s (default {compare.METABOLIC_CAP_S:g})")
   args = ap.parse_args(argv)
@@ -215,8 +234,10 @@ def main(argv=None):
     raise ValueError(f"metabolic_cap={args.metabolic_cap!r} is not allowed: must be in (0, 7200] s")
   if not pathlib.Path(args.prior).is_file():
     raise ValueError(f"prior={args.prior!r} is not allowed: no such file (heldout.py writes OUT/prior.json)")
-  if args.lanes is not None and (args.report or not args.only):
-    raise ValueError("lanes is not allowed here: --lanes runs the methods of --only whole (and no --report)")
+  if args.lanes is not None and (args.report or not args.only or "landscapes" in args.only):
+    raise ValueError("lanes is not allowed here: --lanes runs the methods of --only whole (no landscapes, no --report)")
+  if args.report and args.only:
+    raise ValueError("only is not allowed with --report: the report reads every method")
   base = _common.base_spec(args)
   prior = prior_lib.load(args.prior)
   named = settings(base, prior, args.metabolic_cap)
@@ -229,15 +250,16 @@ def main(argv=None):
         print(f"{name}: {spec.subjects} subjects through {args.lanes} lanes ({time.time() - t0:.0f} s)", flush=True)
     return 0
   if not args.report:
-    run_parts(named, base, args, out)
+    run_parts(named, base, args, out, args.only)
   res = report(named, base, out, prior)
   h = res["held_out"]
-  print(f"{h['subjects']} of {h['of']} held-out adults (seed {h['seed']}, {h['parts']} part(s)); hold {compare.HOLD_S:g} s")
+  print(f"of {h['of']} held-out adults (seed {h['seed']}; landscapes of the first {h['landscape_subjects']}); "
+        f"hold {compare.HOLD_S:g} s" + (f"; not started: {', '.join(h['not_started'])}" if h["not_started"] else ""))
   for m, r in res["methods"].items():
     t, b, g = r["time_to_stop_s"], r["benefit"], r["share_of_optimum"]
     f = lambda d, k=1.0, fmt=".1f": "-" if d["median"] is None else (
         f"{k * d['median']:{fmt}} [" + ", ".join("-" if v is None else f"{k * v:{fmt}}" for v in d["ci95"]) + "]")
-    print(f"  {m:16s} stopped {r['converged']:3d}/{r['subjects']}  time {f(t, 1 / 60)} min  benefit {f(b, 100)} %  "
+    print(f"  {m:16s} n {r['subjects']:3d}  stopped {r['converged']:3d}  time {f(t, 1 / 60)} min  benefit {f(b, 100)} %  "
           f"share of optimum {f(g, 1.0, '.2f')}")
   print(f"wrote {out / 'hilo.json'}, {out / 'hilo.png'}")
   return 0

@@ -73,7 +73,12 @@ def test_fixed_never_moves():
   np.testing.assert_array_equal(np.asarray(path), np.tile([27.0, 44.0], (30, 1)))
 
 
-@pytest.mark.parametrize("name", [n if n != "cmaes" else pytest.param(n, marks=pytest.mark.slow) for n in registry.NAMES]
+# CMA-ES's two and the hybrid (10-15 s each, compiles) under `slow`: metabolic_bo keeps the
+# metabolic methods' shared base (`metabolic._MetabolicConfig`) in the default run.
+SLOW_INTERFACE = ("cmaes", "metabolic_cmaes", "metabolic_refine")
+
+
+@pytest.mark.parametrize("name", [n if n not in SLOW_INTERFACE else pytest.param(n, marks=pytest.mark.slow) for n in registry.NAMES]
                          + [pytest.param("lspi_shrink_forget", marks=pytest.mark.slow), pytest.param("bayesopt_fit", marks=pytest.mark.slow)])
 def test_shared_interface(name):
   cfg = dataclasses.replace(CFG, personalizer=VARIANTS.get(name, name), stop_count=10 ** 6)  # never stop: all windows

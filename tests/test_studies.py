@@ -220,6 +220,8 @@ def test_heldout_bad_input_is_one_line(tmp_path, args, field):
 
 @pytest.mark.parametrize("args,field", [(["--parts", "0"], "parts=0"), (["--metabolic-cap", "-1"], "metabolic_cap=-1.0"),
                                         (["--lanes", "4"], "lanes is not allowed"),
+                                        (["--only", "landscapes", "--lanes", "4"], "lanes is not allowed"),
+                                        (["--report", "--only", "bayesopt"], "only is not allowed"),
                                         (["--prior", "nope.json"], "prior='nope.json'"),
                                         (["--report"], "no part is finished")])
 def test_metabolic_hilo_bad_input_is_one_line(tmp_path, args, field):
