@@ -159,12 +159,20 @@ def analyze(rows: dict) -> dict:
         t["p_holm"] = p
       for m, t in zip(others, tests):
         res[m].setdefault(f"vs_{ref}", {})[key] = t
+    for m in others:  # for whom: the paired benefit difference within each adaptation model (Holm over them)
+      k = min(len(rows[ref]["benefit"]), len(rows[m]["benefit"]))
+      models = rows[ref]["adaptation_model"][:k]
+      groups = [str(g) for g in np.unique(models)]
+      tests = [_wilcoxon(rows[ref]["benefit"][:k][models == g], rows[m]["benefit"][:k][models == g]) for g in groups]
+      for t, p in zip(tests, stats.holm([t["p"] for t in tests])):
+        t["p_holm"] = p
+      res[m][f"vs_{ref}"]["benefit_by_adaptation_model"] = dict(zip(groups, tests))
   return res
 
 
 def figure(res: dict, path: pathlib.Path):
   plt = plots.pyplot()
-  fig, ax = plt.subplots(figsize=(9.5, 4.8))
+  fig, ax = plt.subplots(figsize=(9.0, 6.0))
   for m, r in res.items():
     t, b = r["time_to_stop_s"], r["benefit"]
     if t["median"] is None or b["median"] is None:
@@ -182,8 +190,8 @@ def figure(res: dict, path: pathlib.Path):
   ax.set_title("The η proxy against metabolic HILO on the same held-out adults (the first n of each method)\n"
                "(benefit: modelled muscles' metabolic power over a 2-min hold at the final timing)", fontsize=9)
   ax.axhline(0.0, color="0.6", lw=0.8)
-  ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-  fig.subplots_adjust(left=0.08, right=0.62, top=0.88, bottom=0.11)
+  ax.legend(fontsize=7.5, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2)
+  fig.subplots_adjust(left=0.08, right=0.97, top=0.9, bottom=0.3)
   return plots.save(fig, path)
 
 
