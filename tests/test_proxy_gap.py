@@ -90,3 +90,38 @@ def test_what_cannot_be_joined_or_read_is_one_line(tmp_path):
     code, err = run(tmp_path, *files)
     assert code == 2 and what in err and err.count("\n") == 1, err
   assert not (tmp_path / "out").exists()
+
+
+def test_metabolic_hilo_reports_each_method_on_its_own_leading_subjects():
+  """studies/metabolic_hilo.py's report arithmetic on synthetic studies (no simulation): every
+  method on the subjects it has (its own n), the gap to the optimum only where landscapes exist
+  (NaN beyond), and paired tests on the leading subjects both methods have."""
+  import importlib
+  import xarray as xr
+  hilo = importlib.import_module("metabolic_hilo")
+  land = fake_landscapes(range(4))  # optimum: 100 + (15 − 15) + (55 − 55) = 100 W; zero torque 140 W
+  rng = np.random.default_rng(0)
+
+  def study(n, hold):
+    models = np.array(["none", "error_based", "error_effort", "none"] * 3)[:n]
+    return xr.Dataset({"hold_metabolic_w": (("subject",), hold), "zero_torque_metabolic_w": (("subject",), np.full(n, 140.0)),
+                       "assisted_time_s": (("subject",), rng.uniform(60, 900, n)),
+                       "converged": (("subject",), np.ones(n, bool)), "adaptation_model": (("subject",), models)},
+                      coords={"subject": np.arange(n)})
+  a = study(8, np.linspace(120.0, 134.0, 8))
+  b = study(6, np.linspace(120.0, 134.0, 8)[:6] - np.arange(1.0, 7.0))  # 1..6 W lower than a on a's first 6
+  rows = {m: hilo.per_subject(ds, land) for m, ds in (("bayesopt", a), ("metabolic_bo", b))}
+  ra = rows["bayesopt"]
+  np.testing.assert_allclose(ra["benefit"], 1.0 - a["hold_metabolic_w"].values / 140.0)
+  np.testing.assert_allclose(ra["gap_to_optimum"][:4], a["hold_metabolic_w"].values[:4] / 100.0 - 1.0)
+  np.testing.assert_allclose(ra["share_of_optimum"][:4], ra["benefit"][:4] / (1.0 - 100.0 / 140.0))
+  assert np.all(np.isnan(ra["gap_to_optimum"][4:])) and np.all(np.isnan(ra["share_of_optimum"][4:]))
+  res = hilo.analyze(rows)
+  assert res["bayesopt"]["subjects"] == 8 and res["metabolic_bo"]["subjects"] == 6
+  assert res["bayesopt"]["gap_to_optimum"]["n"] == 4 and res["bayesopt"]["benefit"]["n"] == 8
+  t = res["metabolic_bo"]["vs_bayesopt"]["benefit"]
+  assert t["n"] == 6
+  np.testing.assert_allclose(t["median_difference"], np.median(np.arange(1.0, 7.0) / 140.0), rtol=1e-6)
+  assert res["bayesopt"]["vs_metabolic_bo"]["benefit"]["median_difference"] == pytest.approx(-t["median_difference"])
+  by = res["metabolic_bo"]["vs_bayesopt"]["benefit_by_adaptation_model"]
+  assert sum(g["n"] for g in by.values()) == 6 and by["none"]["n"] == 3
