@@ -56,6 +56,7 @@ from hipexo_jax.study import compare, dataset, runner
 
 METHODS = ("bayesopt", "lspi", "lspi_all", "oracle", "metabolic_bo", "metabolic_cmaes", "metabolic_refine")
 ANCHORS = ("metabolic_bo", "bayesopt")
+BODY = ("body_mass_kg", "height_m", "speed_mps")  # for whom: the paired difference's rank correlation with each
 
 
 def settings(base, prior, metabolic_cap_s: float = compare.METABOLIC_CAP_S) -> list:
@@ -122,7 +123,8 @@ def per_subject(ds, land) -> dict:
     return {"time_s": ds["assisted_time_s"].values.astype(float), "converged": ds["converged"].values.astype(bool),
             "benefit": benefit, "gap_to_optimum": hold / best - 1.0,
             "share_of_optimum": np.where(best_benefit > 0.002, benefit / best_benefit, np.nan),
-            "adaptation_model": ds["adaptation_model"].values}
+            "adaptation_model": ds["adaptation_model"].values,
+            **{k: ds[k].values.astype(float) for k in BODY if k in ds}}
 
 
 def _wilcoxon(a, b) -> dict:
@@ -167,7 +169,19 @@ def analyze(rows: dict) -> dict:
       for t, p in zip(tests, stats.holm([t["p"] for t in tests])):
         t["p_holm"] = p
       res[m][f"vs_{ref}"]["benefit_by_adaptation_model"] = dict(zip(groups, tests))
+      res[m][f"vs_{ref}"]["benefit_spearman"] = {b: _spearman(rows[m]["benefit"][:k] - rows[ref]["benefit"][:k], rows[ref][b][:k])
+                                                 for b in BODY if b in rows[ref]}
   return res
+
+
+def _spearman(d, x) -> dict:
+  """Spearman's rank correlation of the paired differences `d` with a body feature `x` (SciPy)."""
+  from scipy.stats import spearmanr
+  ok = np.isfinite(d) & np.isfinite(x)
+  if ok.sum() < 3:
+    return {"n": int(ok.sum()), "rho": None, "p": None}
+  r = spearmanr(d[ok], x[ok])
+  return {"n": int(ok.sum()), "rho": float(r.statistic), "p": float(r.pvalue)}
 
 
 def figure(res: dict, path: pathlib.Path):

@@ -106,7 +106,8 @@ def test_metabolic_hilo_reports_each_method_on_its_own_leading_subjects():
     models = np.array(["none", "error_based", "error_effort", "none"] * 3)[:n]
     return xr.Dataset({"hold_metabolic_w": (("subject",), hold), "zero_torque_metabolic_w": (("subject",), np.full(n, 140.0)),
                        "assisted_time_s": (("subject",), rng.uniform(60, 900, n)),
-                       "converged": (("subject",), np.ones(n, bool)), "adaptation_model": (("subject",), models)},
+                       "converged": (("subject",), np.ones(n, bool)), "adaptation_model": (("subject",), models),
+                       "body_mass_kg": (("subject",), np.linspace(40.0, 190.0, n))},
                       coords={"subject": np.arange(n)})
   a = study(8, np.linspace(120.0, 134.0, 8))
   b = study(6, np.linspace(120.0, 134.0, 8)[:6] - np.arange(1.0, 7.0))  # 1..6 W lower than a on a's first 6
@@ -125,3 +126,5 @@ def test_metabolic_hilo_reports_each_method_on_its_own_leading_subjects():
   assert res["bayesopt"]["vs_metabolic_bo"]["benefit"]["median_difference"] == pytest.approx(-t["median_difference"])
   by = res["metabolic_bo"]["vs_bayesopt"]["benefit_by_adaptation_model"]
   assert sum(g["n"] for g in by.values()) == 6 and by["none"]["n"] == 3
+  rho = res["metabolic_bo"]["vs_bayesopt"]["benefit_spearman"]["body_mass_kg"]  # d rises with the subject index, so does mass
+  assert rho["n"] == 6 and rho["rho"] == pytest.approx(1.0)
