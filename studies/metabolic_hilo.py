@@ -13,6 +13,9 @@ bought. Per subject:
 
 - time to stop: assisted walking until the method's stop (converged) or the cap, s;
 - benefit against zero torque: 1 − hold / the trial's own zero-torque walking (its last cycles);
+- the timing's own benefit: 1 − the subject's landscape (adaptation off) at the final timing / its
+  zero torque: what the timing buys a wearer who does not adapt, apart from the minutes of
+  adaptation a longer protocol gives an adapting one (the hold's benefit includes them);
 - against the subject's own optimum: hold / the lowest metabolic power of the subject's landscape
   (`landscapes.population`, the 6 × 6 grid of the bounds, adaptation off, 20 cycles a cell) − 1,
   and the share of the optimum's benefit it got (1 − hold/zero) / (1 − optimum/zero).
@@ -117,14 +120,34 @@ def per_subject(ds, land) -> dict:
   best[:k] = [effort.optimum(land["metabolic_w"].values[i], land["peak"].values, land["offset"].values)["grid_value"]
               for i in range(k)]
   zero_land[:k] = land["zero_metabolic_w"].values[:k].astype(float)
+  at_timing = np.full(n, np.nan)
+  if "final_t_peak" in ds:
+    t = np.stack([ds["final_t_peak"].values, ds["final_t_offset"].values], -1).astype(float)
+    at_timing[:k] = [landscape_at(land["metabolic_w"].values[i], land["peak"].values, land["offset"].values, t[i])
+                     for i in range(k)]
   with np.errstate(all="ignore"):
     benefit = 1.0 - hold / zero
     best_benefit = 1.0 - best / zero_land
     return {"time_s": ds["assisted_time_s"].values.astype(float), "converged": ds["converged"].values.astype(bool),
-            "benefit": benefit, "gap_to_optimum": hold / best - 1.0,
+            "benefit": benefit, "timing_benefit": 1.0 - at_timing / zero_land, "gap_to_optimum": hold / best - 1.0,
             "share_of_optimum": np.where(best_benefit > 0.002, benefit / best_benefit, np.nan),
             "adaptation_model": ds["adaptation_model"].values,
             **{k: ds[k].values.astype(float) for k in BODY if k in ds}}
+
+
+def landscape_at(grid, peaks, offsets, t) -> float:
+  """The subject's landscape (adaptation off) at timing `t` (peak, offset %), bilinear on the 5-%
+  grid (SciPy's RegularGridInterpolator); the grid's cells below the minimum gap (NaN) take their
+  nearest measured cell's value first, so a timing next to the gap still interpolates."""
+  from scipy import interpolate, ndimage
+  grid = np.asarray(grid, float)
+  bad = ~np.isfinite(grid)
+  if bad.all() or not np.all(np.isfinite(t)):
+    return np.nan
+  idx = ndimage.distance_transform_edt(bad, return_distances=False, return_indices=True)
+  filled = grid[tuple(idx)]
+  f = interpolate.RegularGridInterpolator((np.asarray(peaks, float), np.asarray(offsets, float)), filled)
+  return float(f(np.clip(t, [peaks[0], offsets[0]], [peaks[-1], offsets[-1]]))[0])
 
 
 def _wilcoxon(a, b) -> dict:
@@ -146,29 +169,31 @@ def analyze(rows: dict) -> dict:
   for m, r in rows.items():
     models = r["adaptation_model"]
     res[m] = {"subjects": int(len(r["time_s"])), "converged": int(r["converged"].sum()),
-              "time_to_stop_s": _ci(r["time_s"]), "benefit": _ci(r["benefit"]),
+              "time_to_stop_s": _ci(r["time_s"]), "benefit": _ci(r["benefit"]), "timing_benefit": _ci(r["timing_benefit"]),
               "gap_to_optimum": _ci(r["gap_to_optimum"]), "share_of_optimum": _ci(r["share_of_optimum"]),
               "by_adaptation_model": {str(g): {"benefit": _ci(r["benefit"][models == g]),
+                                               "timing_benefit": _ci(r["timing_benefit"][models == g]),
                                                "time_to_stop_s": _ci(r["time_s"][models == g])}
                                       for g in np.unique(models)}}
   for ref in ANCHORS:
     if ref not in rows:
       continue
     others = [m for m in rows if m != ref]
-    for key in ("benefit", "time_s"):
+    for key in ("benefit", "timing_benefit", "time_s"):
       tests = [_wilcoxon(rows[ref][key], rows[m][key]) for m in others]
       for t, p in zip(tests, stats.holm([t["p"] for t in tests])):
         t["p_holm"] = p
       for m, t in zip(others, tests):
         res[m].setdefault(f"vs_{ref}", {})[key] = t
-    for m in others:  # for whom: the paired benefit difference within each adaptation model (Holm over them)
+    for m in others:  # for whom: the paired differences within each adaptation model (Holm over them)
       k = min(len(rows[ref]["benefit"]), len(rows[m]["benefit"]))
       models = rows[ref]["adaptation_model"][:k]
       groups = [str(g) for g in np.unique(models)]
-      tests = [_wilcoxon(rows[ref]["benefit"][:k][models == g], rows[m]["benefit"][:k][models == g]) for g in groups]
-      for t, p in zip(tests, stats.holm([t["p"] for t in tests])):
-        t["p_holm"] = p
-      res[m][f"vs_{ref}"]["benefit_by_adaptation_model"] = dict(zip(groups, tests))
+      for key in ("benefit", "timing_benefit"):
+        tests = [_wilcoxon(rows[ref][key][:k][models == g], rows[m][key][:k][models == g]) for g in groups]
+        for t, p in zip(tests, stats.holm([t["p"] for t in tests])):
+          t["p_holm"] = p
+        res[m][f"vs_{ref}"][f"{key}_by_adaptation_model"] = dict(zip(groups, tests))
       res[m][f"vs_{ref}"]["benefit_spearman"] = {b: _spearman(rows[m]["benefit"][:k] - rows[ref]["benefit"][:k], rows[ref][b][:k])
                                                  for b in BODY if b in rows[ref]}
   return res

@@ -107,7 +107,8 @@ def test_metabolic_hilo_reports_each_method_on_its_own_leading_subjects():
     return xr.Dataset({"hold_metabolic_w": (("subject",), hold), "zero_torque_metabolic_w": (("subject",), np.full(n, 140.0)),
                        "assisted_time_s": (("subject",), rng.uniform(60, 900, n)),
                        "converged": (("subject",), np.ones(n, bool)), "adaptation_model": (("subject",), models),
-                       "body_mass_kg": (("subject",), np.linspace(40.0, 190.0, n))},
+                       "body_mass_kg": (("subject",), np.linspace(40.0, 190.0, n)),
+                       "final_t_peak": (("subject",), np.full(n, 22.0)), "final_t_offset": (("subject",), np.full(n, 47.0))},
                       coords={"subject": np.arange(n)})
   a = study(8, np.linspace(120.0, 134.0, 8))
   b = study(6, np.linspace(120.0, 134.0, 8)[:6] - np.arange(1.0, 7.0))  # 1..6 W lower than a on a's first 6
@@ -126,5 +127,10 @@ def test_metabolic_hilo_reports_each_method_on_its_own_leading_subjects():
   assert res["bayesopt"]["vs_metabolic_bo"]["benefit"]["median_difference"] == pytest.approx(-t["median_difference"])
   by = res["metabolic_bo"]["vs_bayesopt"]["benefit_by_adaptation_model"]
   assert sum(g["n"] for g in by.values()) == 6 and by["none"]["n"] == 3
+  # the timing's own benefit: the landscape at the final timing, bilinear (exact on this plane)
+  assert hilo.landscape_at(land["metabolic_w"].values[0], P, O, (22.0, 47.0)) == pytest.approx(115.0)
+  assert np.isfinite(hilo.landscape_at(land["metabolic_w"].values[0], P, O, (33.0, 38.0)))  # next to the gap
+  np.testing.assert_allclose(ra["timing_benefit"][:4], 1.0 - 115.0 / 140.0, rtol=1e-6)  # final timing (22, 47) %
+  assert np.all(np.isnan(ra["timing_benefit"][4:]))
   rho = res["metabolic_bo"]["vs_bayesopt"]["benefit_spearman"]["body_mass_kg"]  # d rises with the subject index, so does mass
   assert rho["n"] == 6 and rho["rho"] == pytest.approx(1.0)
