@@ -44,6 +44,7 @@ subjects still running), and nothing else is done: no landscapes, no report.
 """
 
 import dataclasses
+import json
 import pathlib
 import sys
 import time
@@ -259,6 +260,8 @@ def report(named: list, base, out: pathlib.Path, prior) -> dict:
          "prior": prior.as_dict(), "methods": analyze(rows),
          "caps_s": {m: float(sp.protocol.max_assist_s) for m, sp in named}, "hold_s": compare.HOLD_S,
          "git_commit": ",".join(sorted({c for ds in studies.values() for c in ds.attrs["git_commit"].split(",")}))}
+  if (out / "provenance.json").is_file():  # which machine computed which subjects (the chunks record only the commit)
+    res["provenance"] = json.loads((out / "provenance.json").read_text())
   _common.write_json(out / "hilo.json", res)
   figure(res["methods"], out / "hilo.png")
   return res
