@@ -15,6 +15,7 @@ from short import CHUNK, SHORT, SHORT_TOML  # noqa: E402  (the suite's shared sh
 pytestmark = pytest.mark.p1
 
 
+@pytest.mark.slow  # the whole range (30 s on the suite's p1 worker); test_study's streamed study stays in the default run
 def test_streamed_subjects_equal_their_runs_alone_at_the_corners():
   """The corners of the accepted bodies and speeds and the nominal subject, 5 jobs queued through
   the suite's 4 lanes (the fifth takes the first lane that frees, mid-run): every result
