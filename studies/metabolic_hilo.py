@@ -13,8 +13,8 @@ bought. Per subject:
 
 - time to stop: assisted walking until the method's stop (converged) or the cap, s;
 - benefit against zero torque: 1 − hold / the trial's own zero-torque walking (its last cycles);
-- the timing's own benefit: 1 − the subject's landscape (adaptation off) at the final timing / its
-  zero torque: what the timing buys a wearer who does not adapt, apart from the minutes of
+- the timing's own benefit: 1 − the subject's landscape (adaptation off) at the final timing
+  (`effort.at`, bilinear over the valid cells) / its zero torque: what the timing buys a wearer who does not adapt, apart from the minutes of
   adaptation a longer protocol gives an adapting one (the hold's benefit includes them);
 - against the subject's own optimum: hold / the lowest metabolic power of the subject's landscape
   (`landscapes.population`, the 6 × 6 grid of the bounds, adaptation off, 20 cycles a cell) − 1,
@@ -124,7 +124,7 @@ def per_subject(ds, land) -> dict:
   at_timing = np.full(n, np.nan)
   if "final_t_peak" in ds:
     t = np.stack([ds["final_t_peak"].values, ds["final_t_offset"].values], -1).astype(float)
-    at_timing[:k] = [landscape_at(land["metabolic_w"].values[i], land["peak"].values, land["offset"].values, t[i])
+    at_timing[:k] = [effort.at(land["metabolic_w"].values[i], land["peak"].values, land["offset"].values, t[i])
                      for i in range(k)]
   with np.errstate(all="ignore"):
     benefit = 1.0 - hold / zero
@@ -134,21 +134,6 @@ def per_subject(ds, land) -> dict:
             "share_of_optimum": np.where(best_benefit > 0.002, benefit / best_benefit, np.nan),
             "adaptation_model": ds["adaptation_model"].values,
             **{k: ds[k].values.astype(float) for k in BODY if k in ds}}
-
-
-def landscape_at(grid, peaks, offsets, t) -> float:
-  """The subject's landscape (adaptation off) at timing `t` (peak, offset %), bilinear on the 5-%
-  grid (SciPy's RegularGridInterpolator); the grid's cells below the minimum gap (NaN) take their
-  nearest measured cell's value first, so a timing next to the gap still interpolates."""
-  from scipy import interpolate, ndimage
-  grid = np.asarray(grid, float)
-  bad = ~np.isfinite(grid)
-  if bad.all() or not np.all(np.isfinite(t)):
-    return np.nan
-  idx = ndimage.distance_transform_edt(bad, return_distances=False, return_indices=True)
-  filled = grid[tuple(idx)]
-  f = interpolate.RegularGridInterpolator((np.asarray(peaks, float), np.asarray(offsets, float)), filled)
-  return float(f(np.clip(t, [peaks[0], offsets[0]], [peaks[-1], offsets[-1]]))[0])
 
 
 def _wilcoxon(a, b) -> dict:

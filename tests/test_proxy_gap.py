@@ -128,8 +128,11 @@ def test_metabolic_hilo_reports_each_method_on_its_own_leading_subjects():
   by = res["metabolic_bo"]["vs_bayesopt"]["benefit_by_adaptation_model"]
   assert sum(g["n"] for g in by.values()) == 6 and by["none"]["n"] == 3
   # the timing's own benefit: the landscape at the final timing, bilinear (exact on this plane)
-  assert hilo.landscape_at(land["metabolic_w"].values[0], P, O, (22.0, 47.0)) == pytest.approx(115.0)
-  assert np.isfinite(hilo.landscape_at(land["metabolic_w"].values[0], P, O, (33.0, 38.0)))  # next to the gap
+  from hipexo_jax.report import effort
+  assert effort.at(land["metabolic_w"].values[0], P, O, (22.0, 47.0)) == pytest.approx(115.0)
+  assert np.isfinite(effort.at(land["metabolic_w"].values[0], P, O, (33.0, 38.0)))  # next to the gap
+  for t, want in (((15.0, 30.0), 125.0), ((40.0, 55.0), 125.0), ((40.0, 45.0), 135.0), ((15.0, 55.0), 100.0)):
+    assert effort.at(land["metabolic_w"].values[0], P, O, t) == pytest.approx(want)  # the bounds' corners, the steepest
   np.testing.assert_allclose(ra["timing_benefit"][:4], 1.0 - 115.0 / 140.0, rtol=1e-6)  # final timing (22, 47) %
   assert np.all(np.isnan(ra["timing_benefit"][4:]))
   rho = res["metabolic_bo"]["vs_bayesopt"]["benefit_spearman"]["body_mass_kg"]  # d rises with the subject index, so does mass
