@@ -83,7 +83,8 @@ def fake_stream(stop_after: int | None = None, group: int = 2, seen: list | None
   """A stand-in for `stream.stream` without physics: finishes the jobs `group` at a time (each
   job's row is `fake_results`'), records how many jobs each call was given in `seen`, and raises
   KeyboardInterrupt once `stop_after` jobs have been handed over."""
-  def run(jobs, cfg, lanes, seed=0, on_done=None, progress=None, refill=None):
+  def run(jobs, cfg, lanes, seed=0, on_done=None, progress=None, refill=None, checkpoint=None, job_keys=None):
+    assert checkpoint is None or len(set(job_keys)) == len(jobs)  # one key per job, none repeated
     if seen is not None:
       seen.append(len(jobs))
     done = 0

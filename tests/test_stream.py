@@ -161,3 +161,71 @@ def test_a_bad_compaction_threshold_is_one_line(monkeypatch, capsys, text):
   assert cli.main(["run", "--subjects", "2", "--out", "/nonexistent/never-written"]) == 2
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and "HIPEXO_COMPACT_AT" in err[0], err
+
+
+def test_an_interrupted_stream_takes_its_walking_lanes_up_where_they_stood(tmp_path):
+  """A stream interrupted after its second segment (the suite's 4 lanes, every subject still
+  walking) saves the lanes' state; the next call with the same checkpoint and the jobs in another
+  order resumes them: every result bit-identical to the subjects' chunked run, and the file is
+  removed once all have finished."""
+  from hipexo_jax.core import interrupt
+  from hipexo_jax.experiment import inflight
+  from hipexo_jax.people.subjects import RANGES, Subject
+  m, h, v = RANGES["body_mass_kg"], RANGES["height_m"], RANGES["speed_mps"]
+  subs = [Subject(body_mass_kg=m[0], height_m=h[0], speed_mps=v[1]), Subject(),
+          Subject(body_mass_kg=m[1], height_m=h[1], speed_mps=v[0], adaptation="error_effort"),
+          Subject(body_mass_kg=m[1], height_m=h[0], speed_mps=v[1], adaptation="error_based")]
+  ref = trials.run(subs, SHORT, seed=3)
+  jobs = [(s, i, None) for i, s in enumerate(subs)]
+  keys = [f"subject-{i}" for i in range(CHUNK)]
+  path = tmp_path / "inflight.npz"
+  got, calls = {}, []
+  def on_done(idx, r):
+    for j, i in enumerate(idx):
+      got[int(i)] = {k: x[j] for k, x in r.items()}
+  def stop_once(p):
+    calls.append(p)
+    if len(calls) == 1:
+      interrupt.STATE.pending = True  # as a Ctrl-C held until the next segment's check
+  with pytest.raises(KeyboardInterrupt):
+    stream.stream(jobs, SHORT, lanes=CHUNK, seed=3, on_done=on_done, progress=stop_once, checkpoint=path, job_keys=keys)
+  assert path.exists() and not got, "every subject was still walking: nothing handed over, the lanes saved"
+  saved = inflight.load(path, keys)
+  assert sorted(saved["lane_keys"]) == keys and (saved["blocks"] > 0).all() and (saved["blocks"] < saved["total"]).all()
+  back = [3, 0, 2, 1]  # the caller's order differs: the keys, not the positions, name the lanes' jobs
+  got_back = {}
+  def on_done_back(idx, r):
+    for j, i in enumerate(idx):
+      got_back[back[int(i)]] = {k: x[j] for k, x in r.items()}
+  st = stream.stream([jobs[i] for i in back], SHORT, lanes=CHUNK, seed=3, on_done=on_done_back, checkpoint=path,
+                     job_keys=[keys[i] for i in back])
+  assert not path.exists() and sorted(got_back) == list(range(CHUNK)) and st.widths == (CHUNK,)
+  for k in ref:
+    for i in range(CHUNK):
+      np.testing.assert_array_equal(got_back[i][k], ref[k][i], err_msg=f"{k}[{i}]")
+
+
+def test_a_damaged_or_foreign_inflight_state_is_named_and_not_trusted(tmp_path, capsys):
+  """`inflight.load` refuses a truncated file, one whose bytes changed (checksum) and one whose
+  lanes hold jobs the run does not have, each with a line on stderr; an intact one loads."""
+  import jax
+  import jax.numpy as jnp
+  from hipexo_jax.experiment import inflight
+  loop = {"q": jnp.arange(6.0).reshape(3, 2), "key": jax.random.split(jax.random.key(0), 3)}
+  path = tmp_path / "inflight.npz"
+  inflight.save(path, "static", loop, ["a", "", "b"], [4, 9, 2], 12)
+  ok = inflight.load(path, ["a", "b", "c"])
+  assert ok["lane_keys"] == ["a", "", "b"] and ok["total"] == 12 and ok["blocks"].tolist() == [4, 9, 2]
+  back = inflight.restore(ok, "static", loop)
+  np.testing.assert_array_equal(back["q"], loop["q"])
+  assert inflight.restore(ok, "another static", loop) is None
+  assert inflight.load(path, ["a", "c"]) is None and "does not have" in capsys.readouterr().err
+  raw = bytearray(path.read_bytes())
+  path.write_bytes(raw[:len(raw) // 2])
+  assert inflight.load(path, ["a", "b"]) is None and "unreadable" in capsys.readouterr().err
+  inflight.save(path, "static", {"q": loop["q"] + 1}, ["a", "", "b"], [4, 9, 2], 12)
+  with np.load(path) as f:
+    z = dict(f)
+  z["leaf_0000"] = z["leaf_0000"] * 2
+  np.savez(path, **z)
+  assert inflight.load(path, ["a", "b"]) is None and "checksum" in capsys.readouterr().err

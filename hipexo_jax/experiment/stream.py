@@ -14,7 +14,7 @@ import numpy as np
 
 from hipexo_jax.core import interrupt, runtime, segments, sharding
 from hipexo_jax.core import progress as progress_lib
-from hipexo_jax.experiment import batch as batch_lib, protocol, trials
+from hipexo_jax.experiment import batch as batch_lib, inflight, protocol, trials
 from hipexo_jax.experiment.protocol import ProtocolConfig
 from hipexo_jax.physics import sim
 
@@ -140,7 +140,7 @@ class StreamStats:
 
 
 def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, progress=None,
-           refill: int | None = None, compact: float | None | str = "default"):
+           refill: int | None = None, compact: float | None | str = "default", checkpoint=None, job_keys=None):
   """Streams `jobs` through `lanes` lanes of one compiled loop: when a lane's subject stops, the
   lane takes the next job between segments, with no recompilation. A job is (subject, subject_id,
   traced ProtocolParams or None); each job's result is the one `run` gives it alone (its stream
@@ -154,10 +154,28 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
 
   `on_done(job_indices, results)`: called with each group of finished jobs (flat NumPy arrays,
   `flatten`'s names, one row per job). `refill`: lanes replaced per call (default lanes // 4, one
-  compile). Returns `StreamStats`."""
+  compile). Returns `StreamStats`.
+
+  `checkpoint` (a path) with `job_keys` (one string per job, naming it across runs): when the run
+  is interrupted (Ctrl-C, or `timeout -s INT`), the walking lanes' state is saved there
+  (`inflight`) before the interrupt leaves; a later call with the same checkpoint takes those
+  subjects up where they stood, at the saved width, each still with the result it gets alone, and
+  removes the file once every job has finished."""
   jobs = list(jobs)
   if not jobs:
     raise ValueError("jobs: need at least one")
+  if checkpoint is not None and (job_keys is None or len(job_keys) != len(jobs)):
+    raise ValueError("job_keys: one per job is needed with a checkpoint")
+  saved = inflight.load(checkpoint, job_keys) if checkpoint is not None else None
+  order = np.arange(len(jobs))  # this run's job i is the caller's order[i]
+  if saved is not None:  # the saved lanes' jobs first, in lane order; the rest queue behind them
+    at = {k: i for i, k in enumerate(job_keys)}
+    held = [at[k] for k in saved["lane_keys"] if k]
+    order = np.array(held + sorted(set(range(len(jobs))) - set(held)))
+    jobs = [jobs[i] for i in order]
+    if on_done is not None:
+      caller_done = on_done
+      on_done = lambda idx, r: caller_done(order[idx], r)
   if compact == "default":
     compact = compact_default()
   if compact is not None and not (isinstance(compact, (int, float)) and 0 < compact < 1):
@@ -170,89 +188,115 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
                              subject_ids=[j[1] for j in js])
   bound_s = trials.max_time_s(cfg, [j[0] for j in jobs], pp(jobs))
   t0 = time.perf_counter()
-  b = build(jobs[:lanes])
+  restored = None
+  if saved is not None:  # the saved width's lanes: the held jobs, stopped lanes padded with the first
+    lane_job = [order.tolist().index(at[k]) if k else -1 for k in saved["lane_keys"]]
+    b = build([jobs[j if j >= 0 else 0] for j in lane_job])
+    restored = inflight.restore(saved, static, trials.start_batch(b, cfg=static))
+    if restored is None or b.size != len(lane_job):
+      restored = None
+      b = build(jobs[:lanes])
+  else:
+    b = build(jobs[:lanes])
   total = protocol.max_blocks(bound_s, b.sim.dt)
   block_s = sim.BLOCK_STEPS * b.sim.dt
   width = b.size  # lanes plus device padding
   job_of = np.full(width, -1)
-  job_of[:lanes] = np.arange(lanes)
-  queued = lanes
+  if restored is not None:
+    total = max(total, saved["total"])
+    job_of[:] = lane_job
+    lanes = width
+    queued = int((job_of >= 0).sum())
+    refill = int(max(1, min(refill, lanes)))
+  else:
+    job_of[:lanes] = np.arange(lanes)
+    queued = lanes
   with interrupt.Deferred() as intr:  # a Ctrl-C is taken between segments
-    loop = trials.start_batch(b, cfg=static)
-    loop, blocks, t, alive = trials.advance_batch(b, loop, jnp.zeros((width,), jnp.int32), cfg=static)
-    jax.block_until_ready(alive)
+    loop = restored if restored is not None else trials.start_batch(b, cfg=static)
+    start_blocks = saved["blocks"] if restored is not None else np.zeros(width, np.int64)
+    loop, blocks, t, alive = trials.advance_batch(b, loop, jnp.asarray(start_blocks, jnp.int32), cfg=static)
+    jax.block_until_ready(alive)  # compiled here; a restored loop's lanes run no block
     intr.check()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    blocks = np.zeros(width, np.int64)
+    blocks, t = np.asarray(blocks).astype(np.int64), np.asarray(t)
+    idle = list(np.flatnonzero(job_of < 0)) if restored is not None else []  # restored stopped lanes: refilled
     step = segments.first_step(block_s, total)
     n_segments, busy, spent, busy_q, spent_q = 0, 0, 0, 0, 0
     finished, loop_s = 0, 0.0
     widths, compact_s = [width], 0.0
     job_t, job_running = np.zeros(len(jobs)), np.ones(len(jobs), bool)  # each job's simulated time; still walking
-    while True:
-      active = job_of >= 0
-      until = np.where(active, np.minimum(blocks + step, total), blocks)
-      ts = time.perf_counter()
-      loop, blk, t, alive = trials.advance_batch(b, loop, jnp.asarray(until, jnp.int32), cfg=static)
-      blk, alive, t = np.asarray(blk).astype(np.int64), np.asarray(alive), np.asarray(t)
-      seg_wall, seg_width = time.perf_counter() - ts, width
-      n_segments += 1
-      loop_s += step * block_s
-      ran = blk - blocks
-      busy += int(ran[active].sum())
-      spent += int(step * width)
-      if queued < len(jobs):
-        busy_q, spent_q = busy_q + int(ran[active].sum()), spent_q + int(step * width)
-      blocks = blk
-      done = active & (~alive | (blocks >= total))
-      ended_s = t[done].tolist()
-      job_t[job_of[active]] = t[active]
-      job_running[job_of[done]] = False
-      if done.any():
-        r = trials.flatten(trials.finish_batch(loop, cfg=static), width)
-        idx = np.flatnonzero(done)
-        if on_done is not None:
-          on_done(job_of[idx].copy(), {k: v[idx] for k, v in r.items()})
-        finished += len(idx)
-        job_of[idx] = -1
-      intr.check()  # after the finished subjects are handed over, before the refill's dispatch
-      free = list(np.flatnonzero(done))
-      while free and queued < len(jobs):  # refill, `refill` lanes per call (one compiled shape)
-        take, free = free[:refill], free[refill:]
-        take = take[:len(jobs) - queued]
-        new = jobs[queued:queued + len(take)]
-        nb = build(batch_lib.pad(new, refill))  # one jit signature: see model.stack_models
-        nl = trials.start_batch(nb, cfg=static)
-        dest = np.full(nb.size, width)  # padding entries: dropped
-        dest[:len(take)] = take
-        b, loop = _put_lanes(b, loop, nb, nl, jnp.asarray(dest))
-        job_of[take] = np.arange(queued, queued + len(take))
-        blocks[take] = 0
-        queued += len(take)
-      walking = job_of >= 0
-      if compact is not None and queued == len(jobs) and 0 < walking.sum() <= compact * width:
-        new_width = compacted_width(int(walking.sum()), width, jax.device_count())
-        if new_width < width:  # gather the walking lanes, padded with stopped ones (at their bound: idle)
-          tc = time.perf_counter()
-          keep = np.concatenate([np.flatnonzero(walking), np.flatnonzero(~walking)])[:new_width]
-          b, loop = _take_lanes(b, loop, jnp.asarray(keep))
-          job_of, blocks, width = job_of[keep], blocks[keep], new_width
-          # the new width's loop compiled here (no lane runs a block), not in the next segment's time
-          loop, _, _, _ = trials.advance_batch(b, loop, jnp.asarray(blocks, jnp.int32), cfg=static)
-          jax.block_until_ready(loop)
-          t = t[keep]
-          widths.append(width)
-          walking = job_of >= 0
-          compact_s += time.perf_counter() - tc
-      if progress is not None:
-        progress(StreamProgress(len(jobs), finished, int(walking.sum()), lanes, compile_s, time.perf_counter() - t0,
-                                busy / max(spent, 1), len(jobs) - queued, loop_s, t[walking & (blocks > 0)].tolist(),
-                                ended_s, bound_s, width, seg_wall, step * block_s, job_t.copy(), job_running.copy(),
-                                len(widths) - 1, compact_s, seg_width))
-      if finished == len(jobs):
-        break
-      step = segments.next_step(seg_wall / step, total)
+    try:
+      while True:
+        active = job_of >= 0
+        until = np.where(active, np.minimum(blocks + step, total), blocks)
+        ts = time.perf_counter()
+        loop, blk, t, alive = trials.advance_batch(b, loop, jnp.asarray(until, jnp.int32), cfg=static)
+        blk, alive, t = np.asarray(blk).astype(np.int64), np.asarray(alive), np.asarray(t)
+        seg_wall, seg_width = time.perf_counter() - ts, width
+        n_segments += 1
+        loop_s += step * block_s
+        ran = blk - blocks
+        busy += int(ran[active].sum())
+        spent += int(step * width)
+        if queued < len(jobs):
+          busy_q, spent_q = busy_q + int(ran[active].sum()), spent_q + int(step * width)
+        blocks = blk
+        done = active & (~alive | (blocks >= total))
+        ended_s = t[done].tolist()
+        job_t[job_of[active]] = t[active]
+        job_running[job_of[done]] = False
+        if done.any():
+          r = trials.flatten(trials.finish_batch(loop, cfg=static), width)
+          idx = np.flatnonzero(done)
+          if on_done is not None:
+            on_done(job_of[idx].copy(), {k: v[idx] for k, v in r.items()})
+          finished += len(idx)
+          job_of[idx] = -1
+        intr.check()  # after the finished subjects are handed over, before the refill's dispatch
+        free, idle = list(np.flatnonzero(done)) + idle, []
+        while free and queued < len(jobs):  # refill, `refill` lanes per call (one compiled shape)
+          take, free = free[:refill], free[refill:]
+          take = take[:len(jobs) - queued]
+          new = jobs[queued:queued + len(take)]
+          nb = build(batch_lib.pad(new, refill))  # one jit signature: see model.stack_models
+          nl = trials.start_batch(nb, cfg=static)
+          dest = np.full(nb.size, width)  # padding entries: dropped
+          dest[:len(take)] = take
+          b, loop = _put_lanes(b, loop, nb, nl, jnp.asarray(dest))
+          job_of[take] = np.arange(queued, queued + len(take))
+          blocks[take] = 0
+          queued += len(take)
+        walking = job_of >= 0
+        if compact is not None and queued == len(jobs) and 0 < walking.sum() <= compact * width:
+          new_width = compacted_width(int(walking.sum()), width, jax.device_count())
+          if new_width < width:  # gather the walking lanes, padded with stopped ones (at their bound: idle)
+            tc = time.perf_counter()
+            keep = np.concatenate([np.flatnonzero(walking), np.flatnonzero(~walking)])[:new_width]
+            b, loop = _take_lanes(b, loop, jnp.asarray(keep))
+            job_of, blocks, width = job_of[keep], blocks[keep], new_width
+            # the new width's loop compiled here (no lane runs a block), not in the next segment's time
+            loop, _, _, _ = trials.advance_batch(b, loop, jnp.asarray(blocks, jnp.int32), cfg=static)
+            jax.block_until_ready(loop)
+            t = t[keep]
+            widths.append(width)
+            walking = job_of >= 0
+            compact_s += time.perf_counter() - tc
+        if progress is not None:
+          progress(StreamProgress(len(jobs), finished, int(walking.sum()), lanes, compile_s, time.perf_counter() - t0,
+                                  busy / max(spent, 1), len(jobs) - queued, loop_s, t[walking & (blocks > 0)].tolist(),
+                                  ended_s, bound_s, width, seg_wall, step * block_s, job_t.copy(), job_running.copy(),
+                                  len(widths) - 1, compact_s, seg_width))
+        if finished == len(jobs):
+          break
+        step = segments.next_step(seg_wall / step, total)
+    except KeyboardInterrupt:
+      if checkpoint is not None and (job_of >= 0).any():
+        inflight.save(checkpoint, static, loop, [job_keys[order[j]] if j >= 0 else "" for j in job_of],
+                      blocks, total)
+      raise
+    if checkpoint is not None:
+      inflight.remove(checkpoint)
     return StreamStats(lanes, n_segments, compile_s, time.perf_counter() - t0, busy / max(spent, 1),
                        busy_q / spent_q if spent_q else float("nan"), tuple(widths), compact_s, spent)
 

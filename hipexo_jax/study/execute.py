@@ -8,9 +8,11 @@ import dataclasses
 import numpy as np
 
 from hipexo_jax.core import progress as progress_lib
-from hipexo_jax.experiment import stream, trials
+from hipexo_jax.experiment import inflight, stream, trials
 from hipexo_jax.personalize.lanes import Lanes
 from hipexo_jax.study import dataset, eta_prior
+
+INFLIGHT = "inflight.npz"  # a streamed run's walking lanes, saved when it is interrupted (`stream_chunks`)
 
 
 def own_params(spec, subs, ids) -> list:
@@ -106,10 +108,13 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -
   (atomically) once its last subject finishes, the file its chunked run writes. Until then each
   finished subject's row is kept in the store's pending rows, so a rerun after an interruption
   streams only the subjects not yet finished. Returns the run's `stream.StreamStats` (None when
-  nothing was left to run; `bar`: told of every segment instead of a bar of its own)."""
+  nothing was left to run; `bar`: told of every segment instead of a bar of its own). An
+  interrupted run also leaves its walking lanes' state in the first study's chunks/inflight.npz
+  (`experiment.inflight`), which the next run takes up, so a subject longer than a sitting is not
+  restarted."""
   base, todo = studies[0][1], set(todo)
   cfg, wrap, outputs = lanes_protocol([sp for _, sp in studies])
-  jobs, where, chunks = [], [], {}
+  jobs, where, keys, chunks = [], [], [], {}
 
   def write_if_complete(s_i, i):
     c = chunks[(s_i, i)]
@@ -131,8 +136,11 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -
         if rows[j] is None:
           jobs.append((subs[j], int(ids[j]), wrap(s_i, own[j])))
           where.append((s_i, i, j))
+          keys.append(f"{sp.fingerprint(i)}:{j}")
       write_if_complete(s_i, i)
+  checkpoint = studies[0][0].chunks / INFLIGHT
   if not jobs:
+    inflight.remove(checkpoint)
     return None
   prior = eta_prior.for_protocols([sp.protocol for _, sp in studies])
   if bar is None:
@@ -148,7 +156,8 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -
       store.write_row(i, j, c["rows"][j], sp.fingerprint(i))
       write_if_complete(s_i, i)
   try:
-    return stream.stream(jobs, cfg, lanes, seed=base.seed, on_done=on_done, progress=bar)
+    return stream.stream(jobs, cfg, lanes, seed=base.seed, on_done=on_done, progress=bar, checkpoint=checkpoint,
+                         job_keys=keys)
   finally:
     if bar is not None:
       bar.close()

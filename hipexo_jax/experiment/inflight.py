@@ -1,0 +1,112 @@
+"""A streamed run's walking lanes, saved when it is interrupted and taken up again by the next run
+(`stream.stream`'s `checkpoint`): the loop's state of every lane (`protocol.Loop`: the simulation,
+the controller, the personalizer, the records so far), the blocks each lane has run and which job
+each lane holds, by the job's key. Everything else a lane has (its model, its stream, its traced
+parameters) is rebuilt from the job itself, as a refill builds it, so a resumed subject's result
+is the one it gets alone, bit for bit.
+
+The file is one `.npz`, written atomically, with a SHA-256 of its arrays and a signature of the
+compiled loop (the static configuration and every leaf's shape and dtype): a file that is damaged,
+from another configuration, or whose lanes name jobs the run does not have is named on stderr and
+not trusted (the run starts those subjects afresh)."""
+
+import hashlib
+import pathlib
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hipexo_jax.core import storage
+
+VERSION = 1
+
+
+def _digest(arrays: dict) -> str:
+  """SHA-256 of the arrays (names, dtypes, shapes and bytes, in name order)."""
+  h = hashlib.sha256()
+  for k in sorted(arrays):
+    a = np.ascontiguousarray(arrays[k])
+    h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+    h.update(a.tobytes())
+  return h.hexdigest()
+
+
+def _is_key(x) -> bool:
+  return jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def signature(static, loop) -> str:
+  """What a saved state must match to be taken up: the static configuration (its repr) and the
+  loop's leaves' shapes and dtypes (keys as their raw data)."""
+  leaves = [jax.random.key_data(x) if _is_key(x) else x for x in jax.tree.leaves(loop)]
+  text = repr(static) + "|" + ";".join(f"{tuple(x.shape)}:{x.dtype}" for x in leaves)
+  return hashlib.sha256(text.encode()).hexdigest()
+
+
+def save(path, static, loop, lane_keys, blocks, total: int) -> pathlib.Path:
+  """Writes the lanes' state: `lane_keys` one string per lane ("" for a lane whose subject has
+  stopped), `blocks` the blocks each lane has run, `total` the loop's bound in blocks."""
+  arrays = {f"leaf_{i:04d}": np.asarray(jax.random.key_data(x) if _is_key(x) else x)
+            for i, x in enumerate(jax.tree.leaves(loop))}
+  arrays.update(lane_keys=np.asarray(list(lane_keys), dtype=str), blocks=np.asarray(blocks, np.int64),
+                total=np.asarray(int(total)), version=np.asarray(VERSION),
+                signature=np.asarray(signature(static, loop)))
+  arrays["digest"] = np.asarray(_digest(arrays))
+
+  def write(p):
+    with open(p, "wb") as f:
+      np.savez(f, **arrays)
+  return storage.atomic_write(path, write)
+
+
+def load(path, job_keys) -> dict | None:
+  """The saved lanes of `path` if it exists, is intact and names only jobs of `job_keys`:
+  {"lane_keys", "blocks", "total", "leaves", "signature"}; else None (a reason on stderr when a
+  file was there)."""
+  path = pathlib.Path(path)
+  if not path.exists():
+    return None
+  try:
+    with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # the handle closed on a bad file too
+      arrays = {k: z[k] for k in z.files}
+    want = str(arrays.pop("digest"))
+    problem = None if want == _digest(arrays) else "damaged (checksum mismatch)"
+  except Exception as e:  # a truncated or foreign file
+    arrays, problem = {}, f"unreadable ({type(e).__name__})"
+  if problem is None and int(arrays.get("version", -1)) != VERSION:
+    problem = "another version"
+  if problem is None:
+    keys = [str(k) for k in arrays["lane_keys"]]
+    missing = sorted(set(k for k in keys if k) - set(job_keys))
+    if missing:
+      problem = f"its lanes hold {len(missing)} subject(s) this run does not have (another study or selection)"
+    elif not any(keys):
+      problem = "no lane was walking"
+  if problem is not None:
+    print(f"{path}: a saved in-flight state is not taken up: {problem}; those subjects start afresh",
+          file=sys.stderr)
+    return None
+  leaves = [arrays[k] for k in sorted(k for k in arrays if k.startswith("leaf_"))]
+  return {"lane_keys": keys, "blocks": arrays["blocks"].astype(np.int64), "total": int(arrays["total"]),
+          "leaves": leaves, "signature": str(arrays["signature"])}
+
+
+def restore(saved: dict, static, fresh_loop):
+  """The loop of `saved`'s leaves in the structure, key types and layout of `fresh_loop` (a
+  `start_batch` of the same lanes' jobs); None where the signature differs (named on stderr)."""
+  if signature(static, fresh_loop) != saved["signature"]:
+    print("a saved in-flight state is not taken up: it was saved by another configuration or width; "
+          "those subjects start afresh", file=sys.stderr)
+    return None
+  leaves, treedef = jax.tree.flatten(fresh_loop)
+  out = []
+  for ref, a in zip(leaves, saved["leaves"]):
+    x = jax.random.wrap_key_data(jnp.asarray(a), impl=jax.random.key_impl(ref)) if _is_key(ref) else jnp.asarray(a)
+    out.append(jax.device_put(x, ref.sharding))
+  return treedef.unflatten(out)
+
+
+def remove(path) -> None:
+  pathlib.Path(path).unlink(missing_ok=True)
