@@ -229,3 +229,31 @@ def test_a_damaged_or_foreign_inflight_state_is_named_and_not_trusted(tmp_path, 
   z["leaf_0000"] = z["leaf_0000"] * 2
   np.savez(path, **z)
   assert inflight.load(path, ["a", "b"]) is None and "checksum" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # a 2-lane loop's compile of its own
+def test_a_saved_narrow_loop_is_taken_up_in_a_wider_one(tmp_path):
+  """Two subjects' lanes saved mid-walk from a 2-lane stream are taken up by a 4-lane one whose
+  other lanes take the queued subjects: all four results bit-identical to their chunked run."""
+  from hipexo_jax.core import interrupt
+  from hipexo_jax.people.subjects import RANGES, Subject
+  m, h, v = RANGES["body_mass_kg"], RANGES["height_m"], RANGES["speed_mps"]
+  subs = [Subject(body_mass_kg=m[1], height_m=h[1], speed_mps=v[0]), Subject(adaptation="error_effort"),
+          Subject(body_mass_kg=m[0], height_m=h[0], speed_mps=v[1]), Subject(body_mass_kg=m[1], height_m=h[0], speed_mps=v[1])]
+  ref = trials.run(subs, SHORT, seed=4)
+  jobs, keys = [(s, i, None) for i, s in enumerate(subs)], [f"s{i}" for i in range(CHUNK)]
+  path = tmp_path / "inflight.npz"
+  def stop(p):
+    interrupt.STATE.pending = True
+  with pytest.raises(KeyboardInterrupt):
+    stream.stream(jobs[:2], SHORT, lanes=2, seed=4, on_done=lambda *a: None, progress=stop, checkpoint=path,
+                  job_keys=keys[:2])
+  got = {}
+  def on_done(idx, r):
+    for j, i in enumerate(idx):
+      got[int(i)] = {k: x[j] for k, x in r.items()}
+  st = stream.stream(jobs, SHORT, lanes=CHUNK, seed=4, on_done=on_done, checkpoint=path, job_keys=keys)
+  assert st.widths == (CHUNK,) and sorted(got) == list(range(CHUNK)) and not path.exists()
+  for k in ref:
+    for i in range(CHUNK):
+      np.testing.assert_array_equal(got[i][k], ref[k][i], err_msg=f"{k}[{i}]")

@@ -39,9 +39,9 @@ def _is_key(x) -> bool:
 
 def signature(static, loop) -> str:
   """What a saved state must match to be taken up: the static configuration (its repr) and the
-  loop's leaves' shapes and dtypes (keys as their raw data)."""
+  loop's leaves' shapes but the lanes' and dtypes (keys as their raw data)."""
   leaves = [jax.random.key_data(x) if _is_key(x) else x for x in jax.tree.leaves(loop)]
-  text = repr(static) + "|" + ";".join(f"{tuple(x.shape)}:{x.dtype}" for x in leaves)
+  text = repr(static) + "|" + ";".join(f"{tuple(x.shape[1:])}:{x.dtype}" for x in leaves)
   return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -94,16 +94,20 @@ def load(path, job_keys) -> dict | None:
 
 
 def restore(saved: dict, static, fresh_loop):
-  """The loop of `saved`'s leaves in the structure, key types and layout of `fresh_loop` (a
-  `start_batch` of the same lanes' jobs); None where the signature differs (named on stderr)."""
-  if signature(static, fresh_loop) != saved["signature"]:
-    print("a saved in-flight state is not taken up: it was saved by another configuration or width; "
+  """`fresh_loop` (a `start_batch` whose first lanes hold the saved lanes' jobs, as wide as the
+  saved loop or wider) with those lanes' state replaced by `saved`'s, in its structure, key types
+  and layout; None where the signature differs (named on stderr)."""
+  leaves, treedef = jax.tree.flatten(fresh_loop)
+  n = len(saved["blocks"])
+  if signature(static, fresh_loop) != saved["signature"] or any(x.shape[0] < n for x in leaves):
+    print("a saved in-flight state is not taken up: it was saved by another configuration; "
           "those subjects start afresh", file=sys.stderr)
     return None
-  leaves, treedef = jax.tree.flatten(fresh_loop)
   out = []
   for ref, a in zip(leaves, saved["leaves"]):
-    x = jax.random.wrap_key_data(jnp.asarray(a), impl=jax.random.key_impl(ref)) if _is_key(ref) else jnp.asarray(a)
+    raw = jax.random.key_data(ref) if _is_key(ref) else ref
+    x = jnp.asarray(raw).at[:n].set(jnp.asarray(a))
+    x = jax.random.wrap_key_data(x, impl=jax.random.key_impl(ref)) if _is_key(ref) else x
     out.append(jax.device_put(x, ref.sharding))
   return treedef.unflatten(out)
 

@@ -159,8 +159,9 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
   `checkpoint` (a path) with `job_keys` (one string per job, naming it across runs): when the run
   is interrupted (Ctrl-C, or `timeout -s INT`), the walking lanes' state is saved there
   (`inflight`) before the interrupt leaves; a later call with the same checkpoint takes those
-  subjects up where they stood, at the saved width, each still with the result it gets alone, and
-  removes the file once every job has finished."""
+  subjects up where they stood (in a loop of the saved width, or of `lanes` where that is wider,
+  queued jobs filling the rest), each still with the result it gets alone, and removes the file
+  once every job has finished."""
   jobs = list(jobs)
   if not jobs:
     raise ValueError("jobs: need at least one")
@@ -189,12 +190,15 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
   bound_s = trials.max_time_s(cfg, [j[0] for j in jobs], pp(jobs))
   t0 = time.perf_counter()
   restored = None
-  if saved is not None:  # the saved width's lanes: the held jobs, stopped lanes padded with the first
-    lane_job = [order.tolist().index(at[k]) if k else -1 for k in saved["lane_keys"]]
+  if saved is not None:  # the saved lanes first (stopped ones padded with the first job), then new ones
+    held_lanes = [order.tolist().index(at[k]) if k else -1 for k in saved["lane_keys"]]
+    n_held = sum(j >= 0 for j in held_lanes)
+    more = max(0, min(lanes, len(jobs)) - len(held_lanes))  # a wider loop than the saved one: queued jobs fill it
+    lane_job = held_lanes + list(range(n_held, n_held + more))
     b = build([jobs[j if j >= 0 else 0] for j in lane_job])
-    restored = inflight.restore(saved, static, trials.start_batch(b, cfg=static))
-    if restored is None or b.size != len(lane_job):
-      restored = None
+    if b.size == len(lane_job):
+      restored = inflight.restore(saved, static, trials.start_batch(b, cfg=static))
+    if restored is None:
       b = build(jobs[:lanes])
   else:
     b = build(jobs[:lanes])
@@ -206,14 +210,16 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
     total = max(total, saved["total"])
     job_of[:] = lane_job
     lanes = width
-    queued = int((job_of >= 0).sum())
+    queued = n_held + more
     refill = int(max(1, min(refill, lanes)))
   else:
     job_of[:lanes] = np.arange(lanes)
     queued = lanes
   with interrupt.Deferred() as intr:  # a Ctrl-C is taken between segments
     loop = restored if restored is not None else trials.start_batch(b, cfg=static)
-    start_blocks = saved["blocks"] if restored is not None else np.zeros(width, np.int64)
+    start_blocks = np.zeros(width, np.int64)
+    if restored is not None:
+      start_blocks[:len(saved["blocks"])] = saved["blocks"]
     loop, blocks, t, alive = trials.advance_batch(b, loop, jnp.asarray(start_blocks, jnp.int32), cfg=static)
     jax.block_until_ready(alive)  # compiled here; a restored loop's lanes run no block
     intr.check()
