@@ -47,6 +47,29 @@ def test_streamed_study_is_the_chunked_study(reference, tmp_path):
   assert trials.advance_batch.cache_size() == before
 
 
+def test_a_streamed_study_interrupted_mid_walk_resumes_its_walking_lanes(reference, tmp_path, monkeypatch):
+  """Interrupted after its second segment (as a Ctrl-C held to the segment's end), a streamed study
+  leaves its walking lanes in chunks/inflight.npz; the rerun takes them up and writes the chunked
+  study's dataset, and removes the file."""
+  from hipexo_jax.core import interrupt, progress as progress_lib
+  class Stop:
+    def __init__(self, *a, **k):
+      self.n = 0
+    def __call__(self, p):
+      self.n += 1
+      interrupt.STATE.pending = self.n == 1 or interrupt.STATE.pending
+    def close(self):
+      pass
+  monkeypatch.setattr(progress_lib, "stream_bar", Stop)
+  with pytest.raises(KeyboardInterrupt):
+    runner.run_study(spec(CHUNK), tmp_path, progress=False, lanes=CHUNK)
+  saved = tmp_path / "chunks" / "inflight.npz"
+  assert saved.exists() and not list((tmp_path / "chunks").glob("chunk_*.npz"))
+  monkeypatch.undo()
+  _same(dataset.load(runner.run_study(spec(CHUNK), tmp_path, progress=False, lanes=CHUNK)), reference)
+  assert not saved.exists()
+
+
 def test_chunk_size_invariance(reference, tmp_path):
   """Chunks of 2 (3 files, the last padded) give the chunks-of-4 dataset, each subject in other
   company: streamed through the 4 lanes, they need no other loop."""

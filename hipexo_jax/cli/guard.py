@@ -47,6 +47,7 @@ def guarded(fn, prog: str) -> int:
   except KeyboardInterrupt:
     interrupt.STATE.pending = False
     interrupt.settle()
-    return fail("interrupted; finished chunks are kept (rerun the same command to resume)", EXIT_INTERRUPTED)
+    return fail("interrupted; finished chunks are kept, and a streamed run's finished subjects and walking lanes "
+                "(rerun the same command to resume)", EXIT_INTERRUPTED)
   finally:
     sys.unraisablehook = hook
