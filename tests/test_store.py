@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -363,3 +364,45 @@ def test_two_studies_may_not_share_a_folder(tmp_path):
   with pytest.raises(ValueError, match="share a folder"):
     runner.compute([(tmp_path / "x", spec()), (tmp_path / "x" / ".." / "x", dataclasses.replace(spec(), seed=9))])
   assert not pathlib.Path(tmp_path / "x").exists()
+
+
+def test_per_subject_parameters_of_an_unfinished_chunk_are_computed_once(tmp_path, monkeypatch, capsys):
+  """The oracle's per-subject parameters (its measured landscapes, minutes of simulation a chunk)
+  are kept for an unfinished chunk: a second streamed run of it reads them, bit for bit, instead of
+  measuring again; a damaged file is moved aside and they are measured again; the chunk's file
+  drops them."""
+  from hipexo_jax.experiment import trials
+  from hipexo_jax.personalize.oracle import OracleConfig, OracleParams
+  from hipexo_jax.study import execute
+  from hipexo_jax.study.store import ChunkStore
+  sp = dataclasses.replace(spec(), protocol=SHORT.replace(personalizer=OracleConfig()))
+  calls = []
+  def measured(personalizer, subs, ids, seed, cfg):
+    if not isinstance(personalizer, OracleConfig):
+      return None
+    calls.append(list(ids))
+    rng = np.random.default_rng(list(ids))
+    return [OracleParams(points=rng.uniform(10, 60, (OracleConfig.N_POINTS, 2)).astype(np.float32),
+                         closest=rng.uniform(10, 60, 2).astype(np.float32)) for _ in ids]
+  monkeypatch.setattr(trials, "subject_params", measured)
+  store = ChunkStore(tmp_path)
+  subs, ids, _, n = sp.chunk_subjects(0)
+  first = execute.kept_own_params(store, sp, 0, subs[:n], ids[:n])
+  again = execute.kept_own_params(store, sp, 0, subs[:n], ids[:n])
+  assert len(calls) == 1 and store.own_path(0).exists()
+  for a, b in zip(first, again):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+      np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+      assert np.asarray(x).dtype == np.asarray(y).dtype
+  plain = ChunkStore(tmp_path / "plain")  # a personalizer with no per-subject parameters: the protocol's, nothing kept
+  got = execute.kept_own_params(plain, spec(), 0, subs[:n], ids[:n])
+  assert len(got) == n and not plain.own_path(0).exists()
+  for x, y in zip(jax.tree.leaves(got[0]), jax.tree.leaves(spec().protocol.traced())):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  raw = bytearray(store.own_path(0).read_bytes())
+  raw[-200] ^= 0xFF
+  store.own_path(0).write_bytes(raw)
+  execute.kept_own_params(store, sp, 0, subs[:n], ids[:n])
+  assert len(calls) == 2 and "moved to" in capsys.readouterr().err
+  store.finish(0, {"x": np.zeros(n)}, sp.fingerprint(0))
+  assert not store.own_path(0).exists()

@@ -5,6 +5,7 @@ each study would write; which chunks to compute is the runner's decision (`runne
 
 import dataclasses
 
+import jax
 import numpy as np
 
 from hipexo_jax.core import progress as progress_lib
@@ -21,6 +22,27 @@ def own_params(spec, subs, ids) -> list:
   base = spec.protocol.traced()
   own = trials.subject_params(spec.protocol.personalizer, list(subs), [int(i) for i in ids], spec.seed, spec.protocol)
   return [base] * len(subs) if own is None else [base.replace(personalizer=q) for q in own]
+
+
+def kept_own_params(store, spec, index: int, subs, ids) -> list:
+  """`own_params` of chunk `index`, kept in `store` (`ChunkStore.own`) where the personalizer's are
+  per subject, so that a streamed run interrupted before the chunk's last subject finished does not
+  compute them again (the oracle's measured landscapes: minutes of simulation per chunk). A kept
+  file whose leaves do not fit the protocol's parameters is recomputed."""
+  base = spec.protocol.traced()
+  leaves, treedef = jax.tree.flatten(base)
+  fp = spec.fingerprint(index)
+  kept = store.own(index, fp)
+  if kept is not None and len(kept) == len(leaves) and all(
+      kept[f"leaf_{k:03d}"].shape == (len(subs),) + np.shape(x) for k, x in enumerate(leaves)):
+    return [treedef.unflatten([kept[f"leaf_{k:03d}"][j] for k in range(len(leaves))]) for j in range(len(subs))]
+  own = trials.subject_params(spec.protocol.personalizer, list(subs), [int(i) for i in ids], spec.seed, spec.protocol)
+  if own is None:
+    return [base] * len(subs)
+  out = [base.replace(personalizer=q) for q in own]
+  per = [jax.tree.leaves(p) for p in out]
+  store.write_own(index, {f"leaf_{k:03d}": np.stack([np.asarray(p[k]) for p in per]) for k in range(len(leaves))}, fp)
+  return out
 
 
 def compute_chunk(spec, index: int, bar=None, compact: float | None | str = "default") -> dict:
@@ -129,7 +151,7 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -
     for s_i, ((store, sp), (subs, ids, meta, n)) in enumerate(zip(studies, lane_subjects([sp for _, sp in studies], i))):
       if (s_i, i) not in todo:
         continue
-      own = own_params(sp, subs[:n], ids[:n])
+      own = kept_own_params(store, sp, i, subs[:n], ids[:n])
       rows = store.pending_rows(i, sp.fingerprint(i), n)
       chunks[(s_i, i)] = {"subs": subs, "meta": meta, "n": n, "rows": rows}
       for j in range(n):

@@ -81,6 +81,11 @@ class ChunkStore:
   def pending_dir(self, index: int) -> pathlib.Path:
     return self.chunks / "pending" / f"chunk_{index:05d}"
 
+  def own_path(self, index: int) -> pathlib.Path:
+    """The per-subject parameters of unfinished chunk `index` that cost a computation of their own
+    (the oracle's measured landscapes: `execute.subject_params`), kept until the chunk is written."""
+    return self.chunks / "own" / f"chunk_{index:05d}.npz"
+
   # -- the manifest --------------------------------------------------------------------------
 
   def refuse_other(self, manifest: dict) -> bool:
@@ -181,9 +186,29 @@ class ChunkStore:
     self._write(d / f"row_{row:05d}.npz", data, fingerprint)
 
   def finish(self, index: int, data: dict, fingerprint: str):
-    """Writes chunk `index`'s file; the rows a streamed run kept for it are then dropped."""
+    """Writes chunk `index`'s file; the rows and parameters a streamed run kept for it are then dropped."""
     self._write(self.path(index), data, fingerprint)
     shutil.rmtree(self.pending_dir(index), ignore_errors=True)
+    self.own_path(index).unlink(missing_ok=True)
+
+  def write_own(self, index: int, data: dict, fingerprint: str):
+    """Keeps the per-subject parameters of unfinished chunk `index` (`own_path`)."""
+    self.own_path(index).parent.mkdir(parents=True, exist_ok=True)
+    self._write(self.own_path(index), data, fingerprint)
+
+  def own(self, index: int, fingerprint: str) -> dict | None:
+    """The kept per-subject parameters of chunk `index` if intact and this study's; a damaged or
+    foreign file is moved aside (the caller recomputes them)."""
+    path = self.own_path(index)
+    if not path.exists():
+      return None
+    data, problem = read_chunk(path)
+    if data is not None and str(data["_fingerprint"]) != fingerprint:
+      problem = "from another study or version (fingerprint differs)"
+    if problem is not None:
+      self.move_aside(path, problem)
+      return None
+    return {k: v for k, v in data.items() if not k.startswith("_")}
 
   def move_aside(self, path: pathlib.Path, problem: str):
     """Moves an untrusted file into chunks/damaged/ (named on stderr, with why)."""
