@@ -11,6 +11,7 @@ anything: the folder (or its nearest existing parent) must be a writable directo
 
 import contextlib
 import fcntl
+import hashlib
 import json
 import math
 import os
@@ -22,6 +23,17 @@ import numpy as np
 
 from hipexo_jax.core.errors import Locked, OutputError
 from hipexo_jax.core.validation import Range
+
+
+def checksum(data: dict) -> str:
+  """SHA-256 of a dict of arrays (names, dtypes, shapes and bytes, in name order): a chunk file's,
+  a kept row's, a saved in-flight state's."""
+  h = hashlib.sha256()
+  for k in sorted(data):
+    a = np.ascontiguousarray(data[k])
+    h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+    h.update(a.tobytes())
+  return h.hexdigest()
 
 
 def atomic_write(path, write) -> pathlib.Path:

@@ -23,16 +23,6 @@ from hipexo_jax.core import storage
 VERSION = 1
 
 
-def _digest(arrays: dict) -> str:
-  """SHA-256 of the arrays (names, dtypes, shapes and bytes, in name order)."""
-  h = hashlib.sha256()
-  for k in sorted(arrays):
-    a = np.ascontiguousarray(arrays[k])
-    h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
-    h.update(a.tobytes())
-  return h.hexdigest()
-
-
 def _is_key(x) -> bool:
   return jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
@@ -53,7 +43,7 @@ def save(path, static, loop, lane_keys, blocks, total: int) -> pathlib.Path:
   arrays.update(lane_keys=np.asarray(list(lane_keys), dtype=str), blocks=np.asarray(blocks, np.int64),
                 total=np.asarray(int(total)), version=np.asarray(VERSION),
                 signature=np.asarray(signature(static, loop)))
-  arrays["digest"] = np.asarray(_digest(arrays))
+  arrays["digest"] = np.asarray(storage.checksum(arrays))
 
   def write(p):
     with open(p, "wb") as f:
@@ -72,7 +62,7 @@ def load(path, job_keys) -> dict | None:
     with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # the handle closed on a bad file too
       arrays = {k: z[k] for k in z.files}
     want = str(arrays.pop("digest"))
-    problem = None if want == _digest(arrays) else "damaged (checksum mismatch)"
+    problem = None if want == storage.checksum(arrays) else "damaged (checksum mismatch)"
   except Exception as e:  # a truncated or foreign file
     arrays, problem = {}, f"unreadable ({type(e).__name__})"
   if problem is None and int(arrays.get("version", -1)) != VERSION:

@@ -16,7 +16,6 @@ its chunks' fingerprints are this study's, so finished chunks are never relabell
 config or seed. The caller holds the folder's lock (`core.storage.locked`) while it writes.
 """
 
-import hashlib
 import json
 import os
 import pathlib
@@ -30,16 +29,7 @@ import numpy as np
 from hipexo_jax.core import runtime, storage
 
 LEGACY = "legacy"  # the fingerprint given to a chunk from before fingerprints
-
-
-def checksum(data: dict) -> str:
-  """SHA-256 of a chunk's arrays (names, dtypes, shapes and bytes, in name order)."""
-  h = hashlib.sha256()
-  for k in sorted(data):
-    a = np.ascontiguousarray(data[k])
-    h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
-    h.update(a.tobytes())
-  return h.hexdigest()
+checksum = storage.checksum  # a chunk's arrays' SHA-256
 
 
 def savez(path, data: dict):
