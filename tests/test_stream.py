@@ -206,8 +206,9 @@ def test_an_interrupted_stream_takes_its_walking_lanes_up_where_they_stood(tmp_p
 
 
 def test_a_damaged_or_foreign_inflight_state_is_named_and_not_trusted(tmp_path, capsys):
-  """`inflight.load` refuses a truncated file, one whose bytes changed (checksum) and one whose
-  lanes hold jobs the run does not have, each with a line on stderr; an intact one loads."""
+  """`inflight.load` refuses a truncated file, one whose bytes changed (checksum) and one none of
+  whose lanes' jobs the run has, each with a line on stderr; an intact one loads, a lane whose job
+  finished since dropped."""
   import jax
   import jax.numpy as jnp
   from hipexo_jax.experiment import inflight
@@ -219,7 +220,9 @@ def test_a_damaged_or_foreign_inflight_state_is_named_and_not_trusted(tmp_path, 
   back = inflight.restore(ok, "static", loop)
   np.testing.assert_array_equal(back["q"], loop["q"])
   assert inflight.restore(ok, "another static", loop) is None
-  assert inflight.load(path, ["a", "c"]) is None and "does not have" in capsys.readouterr().err
+  part = inflight.load(path, ["a", "c"])  # b finished since: its lane dropped, a's taken up
+  assert part["lane_keys"] == ["a", "", ""] and "1 of its lanes" in capsys.readouterr().err
+  assert inflight.load(path, ["x"]) is None and "none of its lanes" in capsys.readouterr().err
   raw = bytearray(path.read_bytes())
   path.write_bytes(raw[:len(raw) // 2])
   assert inflight.load(path, ["a", "b"]) is None and "unreadable" in capsys.readouterr().err

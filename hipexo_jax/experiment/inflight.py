@@ -7,8 +7,8 @@ is the one it gets alone, bit for bit.
 
 The file is one `.npz`, written atomically, with a SHA-256 of its arrays and a signature of the
 compiled loop (the static configuration and every leaf's shape and dtype): a file that is damaged,
-from another configuration, or whose lanes name jobs the run does not have is named on stderr and
-not trusted (the run starts those subjects afresh)."""
+or from another configuration, is named on stderr and not trusted (the run starts those subjects
+afresh); a lane whose subject the run does not have (it finished since, its row kept) is dropped."""
 
 import hashlib
 import pathlib
@@ -52,7 +52,8 @@ def save(path, static, loop, lane_keys, blocks, total: int) -> pathlib.Path:
 
 
 def load(path, job_keys) -> dict | None:
-  """The saved lanes of `path` if it exists, is intact and names only jobs of `job_keys`:
+  """The saved lanes of `path` if it exists and is intact, those whose jobs are not in `job_keys`
+  marked stopped (""), if any is left:
   {"lane_keys", "blocks", "total", "leaves", "signature"}; else None (a reason on stderr when a
   file was there)."""
   path = pathlib.Path(path)
@@ -67,17 +68,20 @@ def load(path, job_keys) -> dict | None:
     arrays, problem = {}, f"unreadable ({type(e).__name__})"
   if problem is None and int(arrays.get("version", -1)) != VERSION:
     problem = "another version"
-  if problem is None:
-    keys = [str(k) for k in arrays["lane_keys"]]
-    missing = sorted(set(k for k in keys if k) - set(job_keys))
-    if missing:
-      problem = f"its lanes hold {len(missing)} subject(s) this run does not have (another study or selection)"
-    elif not any(keys):
-      problem = "no lane was walking"
+  if problem is None:  # a lane whose subject this run does not have (finished since, or another study's) is dropped
+    todo = set(job_keys)
+    saved = [str(k) for k in arrays["lane_keys"]]
+    keys = [k if k in todo else "" for k in saved]
+    if not any(keys):
+      problem = "none of its lanes' subjects is among this run's"
   if problem is not None:
     print(f"{path}: a saved in-flight state is not taken up: {problem}; those subjects start afresh",
           file=sys.stderr)
     return None
+  dropped = sum(1 for a, b in zip(saved, keys) if a and not b)
+  if dropped:
+    print(f"{path}: {dropped} of its lanes' subjects are not among this run's (finished since, or another "
+          "selection); the others are taken up", file=sys.stderr)
   leaves = [arrays[k] for k in sorted(k for k in arrays if k.startswith("leaf_"))]
   return {"lane_keys": keys, "blocks": arrays["blocks"].astype(np.int64), "total": int(arrays["total"]),
           "leaves": leaves, "signature": str(arrays["signature"])}
