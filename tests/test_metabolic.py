@@ -79,6 +79,7 @@ def test_the_masked_fit_and_mean_are_numpys():
   assert np.isnan(float(none))
 
 
+@pytest.mark.slow  # 17 s; its shared interface and the cap's records stay in the default run
 def test_metabolic_bo_finds_the_known_optimum_within_the_cap():
   """Ding et al.'s BO on a known landscape with the lab's noise (a 2-min fit's error 7.5 % of the
   rate): 16 subjects, 40-min cap. Measured at the commit: 15/16 stop by the rule, median 26 min

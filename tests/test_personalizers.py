@@ -44,7 +44,9 @@ VARIANTS = {"bayesopt_fit": bayesopt.BOConfig(fit_hypers=True),
             "lspi_shrink_forget": registry.config("lspi", explore_floor=0.2, forget=0.95)}
 
 
-@pytest.mark.parametrize("name,landscape,tol_pct", [("bayesopt", bowl, 2.5), ("cmaes", bowl, 2.5),
+@pytest.mark.parametrize("name,landscape,tol_pct", [("bayesopt", bowl, 2.5),
+                                                    # 7 s; test_cmaes_minimizes_a_quadratic_without_noise stays in the default run
+                                                    pytest.param("cmaes", bowl, 2.5, marks=pytest.mark.slow),
                                                     pytest.param("bayesopt_fit", bowl, 2.5, marks=pytest.mark.slow)])
 def test_optimizers_find_the_known_optimum(name, landscape, tol_pct):
   cfg = dataclasses.replace(CFG, personalizer=VARIANTS.get(name, name))

@@ -39,6 +39,7 @@ def test_stops_after_ten_consecutive_in_tolerance():
   assert int(states[12].in_tol) == 9
 
 
+@pytest.mark.slow  # 7 s; the stop rule's own tests (test_tolerance_edge, ...) stay in the default run
 def test_stop_after_counts_only_the_updates_from_that_time():
   """`stop_after_s` = 5 (a change at t = 5 s; here update i is at t = i s), every window in
   tolerance and exploring: the run stops at the update at t = 14, the 10th from t = 5, which is

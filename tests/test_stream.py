@@ -163,6 +163,7 @@ def test_a_bad_compaction_threshold_is_one_line(monkeypatch, capsys, text):
   assert len(err) == 1 and "HIPEXO_COMPACT_AT" in err[0], err
 
 
+@pytest.mark.slow  # 9 s on the p1 worker; test_study's interrupted streamed study stays in the default run
 def test_an_interrupted_stream_takes_its_walking_lanes_up_where_they_stood(tmp_path):
   """A stream interrupted after its second segment (the suite's 4 lanes, every subject still
   walking) saves the lanes' state; the next call with the same checkpoint and the jobs in another

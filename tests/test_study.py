@@ -70,6 +70,7 @@ def test_a_streamed_study_interrupted_mid_walk_resumes_its_walking_lanes(referen
   assert not saved.exists()
 
 
+@pytest.mark.slow  # 7 s on the p1 worker; the streamed study's equivalence stays in the default run
 def test_chunk_size_invariance(reference, tmp_path):
   """Chunks of 2 (3 files, the last padded) give the chunks-of-4 dataset, each subject in other
   company: streamed through the 4 lanes, they need no other loop."""
