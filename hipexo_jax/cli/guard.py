@@ -48,6 +48,6 @@ def guarded(fn, prog: str) -> int:
     interrupt.STATE.pending = False
     interrupt.settle()
     return fail("interrupted; finished chunks are kept, and a streamed run's finished subjects and walking lanes "
-                "(rerun the same command to resume)", EXIT_INTERRUPTED)
+                "too (rerun the same command to resume)", EXIT_INTERRUPTED)
   finally:
     sys.unraisablehook = hook
