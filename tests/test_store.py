@@ -387,22 +387,22 @@ def test_per_subject_parameters_of_an_unfinished_chunk_are_computed_once(tmp_pat
   monkeypatch.setattr(trials, "subject_params", measured)
   store = ChunkStore(tmp_path)
   subs, ids, _, n = sp.chunk_subjects(0)
-  first = execute.kept_own_params(store, sp, 0, subs[:n], ids[:n])
-  again = execute.kept_own_params(store, sp, 0, subs[:n], ids[:n])
+  first = execute.own_params(sp, subs[:n], ids[:n], store, 0)
+  again = execute.own_params(sp, subs[:n], ids[:n], store, 0)
   assert len(calls) == 1 and store.own_path(0).exists()
   for a, b in zip(first, again):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
       np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
       assert np.asarray(x).dtype == np.asarray(y).dtype
   plain = ChunkStore(tmp_path / "plain")  # a personalizer with no per-subject parameters: the protocol's, nothing kept
-  got = execute.kept_own_params(plain, spec(), 0, subs[:n], ids[:n])
+  got = execute.own_params(spec(), subs[:n], ids[:n], plain, 0)
   assert len(got) == n and not plain.own_path(0).exists()
   for x, y in zip(jax.tree.leaves(got[0]), jax.tree.leaves(spec().protocol.traced())):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
   raw = bytearray(store.own_path(0).read_bytes())
   raw[-200] ^= 0xFF
   store.own_path(0).write_bytes(raw)
-  execute.kept_own_params(store, sp, 0, subs[:n], ids[:n])
+  execute.own_params(sp, subs[:n], ids[:n], store, 0)
   assert len(calls) == 2 and "moved to" in capsys.readouterr().err
   store.finish(0, {"x": np.zeros(n)}, sp.fingerprint(0))
   assert not store.own_path(0).exists()

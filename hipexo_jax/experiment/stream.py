@@ -191,8 +191,9 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
   t0 = time.perf_counter()
   restored = None
   if saved is not None:  # the saved lanes first (stopped ones padded with the first job), then new ones
-    held_lanes = [order.tolist().index(at[k]) if k else -1 for k in saved["lane_keys"]]
-    n_held = sum(j >= 0 for j in held_lanes)
+    n_held = len(held)  # the held jobs are this run's first, in lane order
+    rank = np.cumsum([bool(k) for k in saved["lane_keys"]]) - 1
+    held_lanes = [int(r) if k else -1 for r, k in zip(rank, saved["lane_keys"])]
     more = max(0, min(lanes, len(jobs)) - len(held_lanes))  # a wider loop than the saved one: queued jobs fill it
     lane_job = held_lanes + list(range(n_held, n_held + more))
     b = build([jobs[j if j >= 0 else 0] for j in lane_job])
@@ -211,7 +212,6 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
     job_of[:] = lane_job
     lanes = width
     queued = n_held + more
-    refill = int(max(1, min(refill, lanes)))
   else:
     job_of[:lanes] = np.arange(lanes)
     queued = lanes

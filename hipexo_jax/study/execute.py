@@ -16,23 +16,16 @@ from hipexo_jax.study import dataset, eta_prior
 INFLIGHT = "inflight.npz"  # a streamed run's walking lanes, saved when it is interrupted (`stream_chunks`)
 
 
-def own_params(spec, subs, ids) -> list:
+def own_params(spec, subs, ids, store=None, index: int | None = None) -> list:
   """Each subject's traced ProtocolParams of `spec`: its protocol's, with the personalizer's
-  per-subject parameters where it has them (`trials.subject_params`, e.g. the oracle's landscape)."""
-  base = spec.protocol.traced()
-  own = trials.subject_params(spec.protocol.personalizer, list(subs), [int(i) for i in ids], spec.seed, spec.protocol)
-  return [base] * len(subs) if own is None else [base.replace(personalizer=q) for q in own]
-
-
-def kept_own_params(store, spec, index: int, subs, ids) -> list:
-  """`own_params` of chunk `index`, kept in `store` (`ChunkStore.own`) where the personalizer's are
-  per subject, so that a streamed run interrupted before the chunk's last subject finished does not
-  compute them again (the oracle's measured landscapes: minutes of simulation per chunk). A kept
-  file whose leaves do not fit the protocol's parameters is recomputed."""
+  per-subject parameters where it has them (`trials.subject_params`, e.g. the oracle's landscape).
+  With `store` and chunk `index`, those per-subject parameters are kept there (`ChunkStore.own`)
+  until the chunk is written, so that a streamed run interrupted before the chunk's last subject
+  finished does not compute them again (the oracle's measured landscapes: minutes of simulation per
+  chunk); a kept file whose leaves do not fit the protocol's parameters is recomputed."""
   base = spec.protocol.traced()
   leaves, treedef = jax.tree.flatten(base)
-  fp = spec.fingerprint(index)
-  kept = store.own(index, fp)
+  kept = store.own(index, spec.fingerprint(index)) if store is not None else None
   if kept is not None and len(kept) == len(leaves) and all(
       kept[f"leaf_{k:03d}"].shape == (len(subs),) + np.shape(x) for k, x in enumerate(leaves)):
     return [treedef.unflatten([kept[f"leaf_{k:03d}"][j] for k in range(len(leaves))]) for j in range(len(subs))]
@@ -40,8 +33,10 @@ def kept_own_params(store, spec, index: int, subs, ids) -> list:
   if own is None:
     return [base] * len(subs)
   out = [base.replace(personalizer=q) for q in own]
-  per = [jax.tree.leaves(p) for p in out]
-  store.write_own(index, {f"leaf_{k:03d}": np.stack([np.asarray(p[k]) for p in per]) for k in range(len(leaves))}, fp)
+  if store is not None:
+    per = [jax.tree.leaves(q) for q in out]
+    store.write_own(index, {f"leaf_{k:03d}": np.stack([np.asarray(q[k]) for q in per]) for k in range(len(leaves))},
+                    spec.fingerprint(index))
   return out
 
 
@@ -151,9 +146,9 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -
     for s_i, ((store, sp), (subs, ids, meta, n)) in enumerate(zip(studies, lane_subjects([sp for _, sp in studies], i))):
       if (s_i, i) not in todo:
         continue
-      own = kept_own_params(store, sp, i, subs[:n], ids[:n])
       rows = store.pending_rows(i, sp.fingerprint(i), n)
       chunks[(s_i, i)] = {"subs": subs, "meta": meta, "n": n, "rows": rows}
+      own = own_params(sp, subs[:n], ids[:n], store, i) if any(r is None for r in rows) else []  # none left: none needed
       for j in range(n):
         if rows[j] is None:
           jobs.append((subs[j], int(ids[j]), wrap(s_i, own[j])))
