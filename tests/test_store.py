@@ -406,3 +406,26 @@ def test_per_subject_parameters_of_an_unfinished_chunk_are_computed_once(tmp_pat
   assert len(calls) == 2 and "moved to" in capsys.readouterr().err
   store.finish(0, {"x": np.zeros(n)}, sp.fingerprint(0))
   assert not store.own_path(0).exists()
+
+
+def test_the_cluster_workers_store_answers_every_call_the_executor_makes():
+  """`cluster._Collect` stands in for a ChunkStore on a worker: every attribute `study.execute`
+  reads from a store (found in its source, so a new one cannot be missed) is there, and it keeps
+  nothing on the worker's disk (no chunks folder: no in-flight lanes, no kept parameters). CI's
+  slow cluster test once failed on a missing one; this catches it without a cluster or physics."""
+  import ast
+  import inspect
+
+  from hipexo_jax.study import cluster, execute
+  tree = ast.parse(inspect.getsource(execute))
+  attrs = [n for n in ast.walk(tree) if isinstance(n, ast.Attribute)]
+  used = {n.attr for n in attrs if isinstance(n.value, ast.Name) and n.value.id == "store"}  # store.X
+  used |= {n.attr for n in attrs if ast.unparse(n.value) == "studies[0][0]"}  # the first study's store
+  assert {"finish", "pending_rows", "write_row", "own", "write_own", "chunks"} <= used, used
+  worker = cluster._Collect()
+  missing = [a for a in used if not hasattr(worker, a)]
+  assert not missing, missing
+  assert worker.chunks is None and worker.own(0, "x") is None
+  assert worker.pending_rows(0, "x", 3) == [None] * 3
+  worker.finish(2, {"a": 1}, "x")
+  assert worker.done == {2: {"a": 1}}

@@ -169,10 +169,20 @@ class _Remote:
 
 class _Collect:
   """A chunk store on a worker: keeps what a task finishes (the client writes it); a streamed
-  task recomputes a chunk's rows kept by an earlier run (the same results)."""
+  task recomputes a chunk's rows kept by an earlier run (the same results). It keeps nothing on
+  the worker's disk (`chunks` None: no in-flight lanes, no kept per-subject parameters), which
+  another machine's worker may not share."""
+
+  chunks = None
 
   def __init__(self):
     self.done = {}
+
+  def own(self, index, fingerprint):
+    return None
+
+  def write_own(self, index, arrays, fingerprint):
+    pass
 
   def pending_rows(self, index, fingerprint, n):
     return [None] * n

@@ -128,7 +128,7 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -
   nothing was left to run; `bar`: told of every segment instead of a bar of its own). An
   interrupted run also leaves its walking lanes' state in the first study's chunks/inflight.npz
   (`experiment.inflight`), which the next run takes up, so a subject longer than a sitting is not
-  restarted."""
+  restarted (not for a store without a `chunks` folder)."""
   base, todo = studies[0][1], set(todo)
   cfg, wrap, outputs = lanes_protocol([sp for _, sp in studies])
   jobs, where, keys, chunks = [], [], [], {}
@@ -155,9 +155,11 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -
           where.append((s_i, i, j))
           keys.append(f"{sp.fingerprint(i)}:{j}")
       write_if_complete(s_i, i)
-  checkpoint = studies[0][0].chunks / INFLIGHT
+  folder = studies[0][0].chunks  # None: a store that keeps nothing on disk (a cluster worker's)
+  checkpoint = None if folder is None else folder / INFLIGHT
   if not jobs:
-    inflight.remove(checkpoint)
+    if checkpoint is not None:
+      inflight.remove(checkpoint)
     return None
   prior = eta_prior.for_protocols([sp.protocol for _, sp in studies])
   if bar is None:
