@@ -44,8 +44,9 @@ VARIANTS = {"bayesopt_fit": bayesopt.BOConfig(fit_hypers=True),
             "lspi_shrink_forget": registry.config("lspi", explore_floor=0.2, forget=0.95)}
 
 
-@pytest.mark.parametrize("name,landscape,tol_pct", [("bayesopt", bowl, 2.5),
-                                                    # 7 s; test_cmaes_minimizes_a_quadratic_without_noise stays in the default run
+# 7 s each: the GP's posterior and marginal likelihood against NumPy and CMA-ES on a noiseless
+# quadratic (test_cmaes_minimizes_a_quadratic_without_noise) stay in the default run
+@pytest.mark.parametrize("name,landscape,tol_pct", [pytest.param("bayesopt", bowl, 2.5, marks=pytest.mark.slow),
                                                     pytest.param("cmaes", bowl, 2.5, marks=pytest.mark.slow),
                                                     pytest.param("bayesopt_fit", bowl, 2.5, marks=pytest.mark.slow)])
 def test_optimizers_find_the_known_optimum(name, landscape, tol_pct):
@@ -58,6 +59,7 @@ def test_optimizers_find_the_known_optimum(name, landscape, tol_pct):
   assert np.all(err[conv] <= tol_pct), err
 
 
+@pytest.mark.slow  # 10 s; LSPI's own pieces (LSTD-Q, the DARE gain, the policy rules) stay in test_lspi.py
 def test_lspi_reaches_the_target_contour():
   """On the calibrated landscape the optimum is the η = η_t contour (no unique timing)."""
   eta_of = surrogate.eta_function()
@@ -168,6 +170,7 @@ def test_gp_marginal_likelihood_matches_numpy():
   assert got == pytest.approx(_numpy_nlml(x, y, np.array([0.2, 0.4]), 0.1), rel=1e-4)
 
 
+@pytest.mark.slow  # 5 s; the marginal likelihood it climbs is checked against NumPy in the default run
 def test_hyperparameter_fit_reaches_the_likelihood_optimum():
   """Adam (optax) on the masked likelihood against SciPy's L-BFGS-B on NumPy's, same bounds: the
   fitted −log likelihood within 0.05 of SciPy's optimum (values ~ 40), and the anisotropy of

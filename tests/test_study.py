@@ -79,6 +79,7 @@ def test_chunk_size_invariance(reference, tmp_path):
   assert trials.advance_batch.cache_size() == before
 
 
+@pytest.mark.slow  # 15 s; lanes of one loop against separate studies stay in the default run for methods (test_methods_as_lanes_equal_separate_studies)
 def test_settings_as_lanes_equal_separate_studies(tmp_path):
   """A sweep over traced fields runs its settings as lanes of one loop (2 settings × 2 subjects of
   each chunk: the suite's 4-lane shape); each setting's dataset equals its own study's (its 4
