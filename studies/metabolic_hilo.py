@@ -252,10 +252,40 @@ def report(named: list, base, out: pathlib.Path, prior) -> dict:
   return res
 
 
+LABELS = {"bayesopt": " (η)", "lspi": " (the paper)", "oracle": " (η ceiling)"}
+
+
+def markdown_table(methods: dict) -> str:
+  """docs/hilo.md's table of a report's `methods` (hilo.json): medians [95 % CI]; time in min,
+  benefits and gap in %, share as a fraction; paired differences (method − reference) of time /
+  benefit / the timing's own benefit, with their Holm p."""
+  def ci(d, k=100.0, fmt=".1f"):
+    if d["median"] is None:
+      return "—"
+    num = lambda v: f"{k * v:{fmt}}".replace("-", "−")
+    return f"{num(d['median'])} [" + ", ".join("—" if v is None else num(v) for v in d["ci95"]) + "]"
+
+  def vs(r, ref):
+    c = r.get(f"vs_{ref}")
+    if not c:
+      return "—"
+    pv = lambda p: f"{p:.2f}".rstrip("0").rstrip(".") if p >= 0.01 else f"{p:.2g}"
+    one = lambda d, k: f"{k * d['median_difference']:+.1f}".replace("-", "−") + f" (p {pv(d['p_holm'])})"
+    return f"{one(c['time_s'], 1 / 60)} / {one(c['benefit'], 100)} / {one(c['timing_benefit'], 100)}"
+  head = ("| method | n | stopped by its rule | time (min) | benefit (%) | timing's own benefit (%) | gap to optimum (%) "
+          "| share of optimum | vs `bayesopt`: time (min) / benefit / timing's (points) | vs `metabolic_bo`: time / benefit / timing's |\n"
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+  rows = [f"| `{m}`{LABELS.get(m, '')} | {r['subjects']} | {r['converged']}/{r['subjects']} | {ci(r['time_to_stop_s'], 1 / 60)} "
+          f"| {ci(r['benefit'])} | {ci(r['timing_benefit'])} | {ci(r['gap_to_optimum'])} | {ci(r['share_of_optimum'], 1.0, '.2f')} "
+          f"| {vs(r, 'bayesopt')} | {vs(r, 'metabolic_bo')} |" for m, r in methods.items()]
+  return "\n".join([head] + rows)
+
+
 def main(argv=None):
   ap = _common.parser(__doc__, subjects=256, out="out/hilo")
   ap.add_argument("--parts", type=int, default=1, help="compute the first PARTS chunks of every method (default 1)")
   ap.add_argument("--report", action="store_true", help="compute nothing: report the parts every method has finished")
+  ap.add_argument("--markdown", action="store_true", help="with --report: also print docs/hilo.md's table")
   ap.add_argument("--prior", default="results/heldout256/prior.json",
                   help="the training population's prior for lspi_all (heldout.py's; default the committed one)")
   ap.add_argument("--only", nargs="+", choices=METHODS + ("landscapes",),
@@ -271,6 +301,8 @@ def main(argv=None):
     raise ValueError(f"prior={args.prior!r} is not allowed: no such file (heldout.py writes OUT/prior.json)")
   if args.lanes is not None and (args.report or not args.only or "landscapes" in args.only):
     raise ValueError("lanes is not allowed here: --lanes runs the methods of --only whole (no landscapes, no --report)")
+  if args.markdown and not args.report:
+    raise ValueError("markdown is not allowed without --report: it prints the report's table")
   if args.report and args.only:
     raise ValueError("only is not allowed with --report: the report reads every method")
   base = _common.base_spec(args)
@@ -296,6 +328,8 @@ def main(argv=None):
         f"{k * d['median']:{fmt}} [" + ", ".join("-" if v is None else f"{k * v:{fmt}}" for v in d["ci95"]) + "]")
     print(f"  {m:16s} n {r['subjects']:3d}  stopped {r['converged']:3d}  time {f(t, 1 / 60)} min  benefit {f(b, 100)} %  "
           f"share of optimum {f(g, 1.0, '.2f')}")
+  if args.markdown:
+    print(markdown_table(res["methods"]))
   print(f"wrote {out / 'hilo.json'}, {out / 'hilo.png'}")
   return 0
 

@@ -223,9 +223,31 @@ def test_heldout_bad_input_is_one_line(tmp_path, args, field):
                                         (["--only", "landscapes", "--lanes", "4"], "lanes is not allowed"),
                                         (["--report", "--only", "bayesopt"], "only is not allowed"),
                                         (["--prior", "nope.json"], "prior='nope.json'"),
-                                        (["--report"], "no part is finished")])
+                                        (["--report"], "no part is finished"),
+                                        (["--markdown"], "markdown is not allowed")])
 def test_metabolic_hilo_bad_input_is_one_line(tmp_path, args, field):
   prior = [] if "--prior" in args else ["--prior", str(ROOT / "results" / "heldout256" / "prior.json")]
   r = script("metabolic_hilo.py", tmp_path, "--subjects", "4", "--chunk-size", "2", *prior, *args)
   assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and field in r.stderr, r.stderr
   assert not (tmp_path / "out" / "test").exists()
+
+
+def test_metabolic_hilo_table_is_the_reports_numbers():
+  """`--report --markdown`: docs/hilo.md's table from hilo.json's numbers (no physics): medians and
+  intervals in their units, the paired differences signed with their Holm p, a method's missing
+  comparison and a missing interval end as a dash; the committed table is this function's output
+  of the committed hilo.json."""
+  import json
+  sys.path.insert(0, str(ROOT / "studies"))
+  import metabolic_hilo
+  st = lambda m, lo, hi: {"median": m, "ci95": [lo, hi], "n": 2}
+  diff = lambda d, p: {"median_difference": d, "p_holm": p, "p": p, "n": 2}
+  r = {"subjects": 2, "converged": 1, "time_to_stop_s": st(90.0, 60.0, 120.0), "benefit": st(0.017, -0.004, 0.02),
+       "timing_benefit": st(0.015, 0.01, None), "gap_to_optimum": st(None, None, None), "share_of_optimum": st(0.5, 0.25, 0.75),
+       "vs_metabolic_bo": {"time_s": diff(-1530.0, 5.8e-43), "benefit": diff(-0.005, 0.0451), "timing_benefit": diff(0.0, 1.0)}}
+  row = metabolic_hilo.markdown_table({"bayesopt": r}).splitlines()[2]
+  assert row == ("| `bayesopt` (η) | 2 | 1/2 | 1.5 [1.0, 2.0] | 1.7 [−0.4, 2.0] | 1.5 [1.0, —] | — | 0.50 [0.25, 0.75] | — "
+                 "| −25.5 (p 5.8e-43) / −0.5 (p 0.05) / +0.0 (p 1) |"), row
+  table = metabolic_hilo.markdown_table(json.loads((ROOT / "results" / "hilo256" / "hilo.json").read_text())["methods"])
+  doc = (ROOT / "docs" / "hilo.md").read_text()
+  assert all(line in doc for line in table.splitlines()), "docs/hilo.md's table is not the committed hilo.json's"
