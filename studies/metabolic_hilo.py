@@ -255,15 +255,19 @@ def report(named: list, base, out: pathlib.Path, prior) -> dict:
 LABELS = {"bayesopt": " (η)", "lspi": " (the paper)", "oracle": " (η ceiling)"}
 
 
+def interval(d: dict, k: float = 100.0, fmt: str = ".1f") -> str:
+  """A report's median [95 % CI] (`d`), scaled by `k`; a missing value as a dash."""
+  if d["median"] is None:
+    return "—"
+  num = lambda v: f"{k * v:{fmt}}".replace("-", "−")
+  return f"{num(d['median'])} [" + ", ".join("—" if v is None else num(v) for v in d["ci95"]) + "]"
+
+
 def markdown_table(methods: dict) -> str:
   """docs/hilo.md's table of a report's `methods` (hilo.json): medians [95 % CI]; time in min,
   benefits and gap in %, share as a fraction; paired differences (method − reference) of time /
   benefit / the timing's own benefit, with their Holm p."""
-  def ci(d, k=100.0, fmt=".1f"):
-    if d["median"] is None:
-      return "—"
-    num = lambda v: f"{k * v:{fmt}}".replace("-", "−")
-    return f"{num(d['median'])} [" + ", ".join("—" if v is None else num(v) for v in d["ci95"]) + "]"
+  ci = interval
 
   def vs(r, ref):
     c = r.get(f"vs_{ref}")
@@ -324,10 +328,8 @@ def main(argv=None):
         f"hold {compare.HOLD_S:g} s" + (f"; not started: {', '.join(h['not_started'])}" if h["not_started"] else ""))
   for m, r in res["methods"].items():
     t, b, g = r["time_to_stop_s"], r["benefit"], r["share_of_optimum"]
-    f = lambda d, k=1.0, fmt=".1f": "-" if d["median"] is None else (
-        f"{k * d['median']:{fmt}} [" + ", ".join("-" if v is None else f"{k * v:{fmt}}" for v in d["ci95"]) + "]")
-    print(f"  {m:16s} n {r['subjects']:3d}  stopped {r['converged']:3d}  time {f(t, 1 / 60)} min  benefit {f(b, 100)} %  "
-          f"share of optimum {f(g, 1.0, '.2f')}")
+    print(f"  {m:16s} n {r['subjects']:3d}  stopped {r['converged']:3d}  time {interval(t, 1 / 60)} min  benefit {interval(b)} %  "
+          f"share of optimum {interval(g, 1.0, '.2f')}")
   if args.markdown:
     print(markdown_table(res["methods"]))
   print(f"wrote {out / 'hilo.json'}, {out / 'hilo.png'}")

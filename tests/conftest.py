@@ -27,7 +27,7 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
   # Each pytest-xdist worker gets its share of the cores, as a cluster worker does
   # (`cluster.worker_env`; read when XLA's backend starts, which importing the package does not):
   # 2 workers on the 2-core CI machine otherwise run 2 × 2 XLA threads, and the default suite took
-  # 208 s against 183 s with the share (2026-12-24, docs/measurements.md).
+  # 208 s against 183 s with the share (set through $XLA_FLAGS; 2026-12-24, docs/measurements.md).
   from hipexo_jax.study import cluster as _cluster
   _n = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
   for _k, _v in _cluster.worker_env(max(1, (os.cpu_count() or 1) // _n)).items():

@@ -238,8 +238,8 @@ def test_metabolic_hilo_table_is_the_reports_numbers():
   comparison and a missing interval end as a dash; the committed table is this function's output
   of the committed hilo.json."""
   import json
-  sys.path.insert(0, str(ROOT / "studies"))
-  import metabolic_hilo
+
+  import metabolic_hilo  # studies/ is on the path (the module's top)
   st = lambda m, lo, hi: {"median": m, "ci95": [lo, hi], "n": 2}
   diff = lambda d, p: {"median_difference": d, "p_holm": p, "p": p, "n": 2}
   r = {"subjects": 2, "converged": 1, "time_to_stop_s": st(90.0, 60.0, 120.0), "benefit": st(0.017, -0.004, 0.02),
