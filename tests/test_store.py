@@ -366,25 +366,31 @@ def test_two_studies_may_not_share_a_folder(tmp_path):
   assert not pathlib.Path(tmp_path / "x").exists()
 
 
-def test_per_subject_parameters_of_an_unfinished_chunk_are_computed_once(tmp_path, monkeypatch, capsys):
-  """The oracle's per-subject parameters (its measured landscapes, minutes of simulation a chunk)
-  are kept for an unfinished chunk: a second streamed run of it reads them, bit for bit, instead of
-  measuring again; a damaged file is moved aside and they are measured again; the chunk's file
-  drops them."""
+def _measured_oracle(monkeypatch, chunk=CHUNK):
+  """An oracle study whose per-subject parameters (its measured landscapes) are a stand-in: each
+  subject's its own function of its id, no physics; `calls` records each call's subject ids."""
   from hipexo_jax.experiment import trials
   from hipexo_jax.personalize.oracle import OracleConfig, OracleParams
-  from hipexo_jax.study import execute
-  from hipexo_jax.study.store import ChunkStore
-  sp = dataclasses.replace(spec(), protocol=SHORT.replace(personalizer=OracleConfig()))
   calls = []
   def measured(personalizer, subs, ids, seed, cfg):
     if not isinstance(personalizer, OracleConfig):
       return None
     calls.append(list(ids))
-    rng = np.random.default_rng(list(ids))
-    return [OracleParams(points=rng.uniform(10, 60, (OracleConfig.N_POINTS, 2)).astype(np.float32),
-                         closest=rng.uniform(10, 60, 2).astype(np.float32)) for _ in ids]
+    rng = [np.random.default_rng(int(i)) for i in ids]
+    return [OracleParams(points=r.uniform(10, 60, (OracleConfig.N_POINTS, 2)).astype(np.float32),
+                         closest=r.uniform(10, 60, 2).astype(np.float32)) for r in rng]
   monkeypatch.setattr(trials, "subject_params", measured)
+  return dataclasses.replace(spec(chunk), protocol=SHORT.replace(personalizer=OracleConfig())), calls
+
+
+def test_per_subject_parameters_of_an_unfinished_chunk_are_computed_once(tmp_path, monkeypatch, capsys):
+  """The oracle's per-subject parameters (its measured landscapes, minutes of simulation a chunk)
+  are kept for an unfinished chunk: a second streamed run of it reads them, bit for bit, instead of
+  measuring again; a damaged file is moved aside and they are measured again; the chunk's file
+  drops them."""
+  from hipexo_jax.study import execute
+  from hipexo_jax.study.store import ChunkStore
+  sp, calls = _measured_oracle(monkeypatch)
   store = ChunkStore(tmp_path)
   subs, ids, _, n = sp.chunk_subjects(0)
   first = execute.own_params(sp, subs[:n], ids[:n], store, 0)
@@ -406,6 +412,54 @@ def test_per_subject_parameters_of_an_unfinished_chunk_are_computed_once(tmp_pat
   assert len(calls) == 2 and "moved to" in capsys.readouterr().err
   store.finish(0, {"x": np.zeros(n)}, sp.fingerprint(0))
   assert not store.own_path(0).exists()
+
+
+def test_per_subject_parameters_of_several_chunks_are_computed_a_width_at_a_time(tmp_path, monkeypatch):
+  """An accelerator's way (`execute.own_params_of_chunks` with a width, as a streamed run passes its
+  lanes there): the chunks still without kept parameters are computed as many whole chunks a call
+  as the width holds, a kept chunk is not computed again, and each chunk's kept file is the one
+  the chunk-a-call way keeps, bit for bit; width 0 (a CPU's) is one chunk a call."""
+  from hipexo_jax.study import execute
+  from hipexo_jax.study.store import ChunkStore
+  sp, calls = _measured_oracle(monkeypatch, chunk=2)  # 5 subjects: chunks of 2, 2 and 1
+  chunks = [(i, *sp.chunk_subjects(i)[:2]) for i in range(3)]
+  chunks = [(i, s[:n], d[:n]) for (i, s, d), n in zip(chunks, [sp.chunk_subjects(i)[3] for i in range(3)])]
+  one = ChunkStore(tmp_path / "one")
+  execute.own_params_of_chunks(sp, chunks, one, width=0)
+  assert calls == [[0, 1], [2, 3], [4]]
+  calls.clear()
+  many = ChunkStore(tmp_path / "many")
+  many.open(sp.manifest(), sp.fingerprint)
+  execute.own_params_of_chunks(sp, chunks[1:2], many, width=0)  # chunk 1 kept already
+  calls.clear()
+  got = execute.own_params_of_chunks(sp, chunks, many, width=4)
+  assert calls == [[0, 1, 4]]  # chunks 0 and 2 in one call of 3 subjects; chunk 1 read back
+  for i in range(3):
+    a, b = np.load(one.own_path(i)), np.load(many.own_path(i))
+    for k in a.files:
+      if not k.startswith("_"):
+        np.testing.assert_array_equal(a[k], b[k], err_msg=f"chunk {i} {k}")
+    assert len(got[i]) == len(chunks[i][1])
+  calls.clear()
+  execute.own_params_of_chunks(sp, chunks, ChunkStore(tmp_path / "narrow"), width=1)  # narrower than a chunk
+  assert calls == [[0, 1], [2, 3], [4]]  # still whole chunks, one a call
+
+
+def test_a_streamed_run_computes_its_chunks_parameters_a_width_at_a_time(tmp_path, monkeypatch):
+  """`stream_chunks` hands every unfinished chunk's parameters to `own_params_of_chunks` with
+  `params_width(lanes)`: a CPU's one chunk a call, an accelerator's its lanes (stood in for here),
+  and the study it writes is the same either way (no physics: `short.fake_stream`)."""
+  from hipexo_jax.study import execute
+  sp, calls = _measured_oracle(monkeypatch, chunk=2)
+  monkeypatch.setattr(stream, "stream", fake_stream())
+  assert execute.params_width(4) == (0 if jax.default_backend() == "cpu" else 4)
+  monkeypatch.setattr(execute, "params_width", lambda lanes: 0)  # a CPU's, whatever runs the test
+  cpu = dataset.load(run(sp, tmp_path / "cpu", lanes=4))
+  assert calls == [[0, 1], [2, 3], [4]]
+  calls.clear()
+  monkeypatch.setattr(execute, "params_width", lambda lanes: lanes)  # an accelerator's
+  _same(dataset.load(run(sp, tmp_path / "gpu", lanes=4)), cpu)
+  assert calls == [[0, 1, 2, 3], [4]]
 
 
 def test_the_cluster_workers_store_answers_every_call_the_executor_makes():

@@ -23,21 +23,62 @@ def own_params(spec, subs, ids, store=None, index: int | None = None) -> list:
   until the chunk is written, so that a streamed run interrupted before the chunk's last subject
   finished does not compute them again (the oracle's measured landscapes: minutes of simulation per
   chunk); a kept file whose leaves do not fit the protocol's parameters is recomputed."""
+  return own_params_of_chunks(spec, [(index, subs, ids)], store)[index]
+
+
+def own_params_of_chunks(spec, chunks, store=None, width: int = 0) -> dict:
+  """`own_params` of several chunks of `spec` ((index, subjects, ids) each; {index: list}): the
+  chunks with no kept parameters are computed together, as many whole chunks a call as `width`
+  subjects hold (at least one chunk a call; 0: one chunk a call), and each chunk's are kept
+  (`store`) as soon as its call returns. One call for many subjects is what an accelerator wants
+  (the oracle's landscapes on one H100: 48 subjects in 97 s, 16 in 92 s; docs/measurements.md);
+  a chunk a call keeps a CPU's landscapes as they come (~10 min a chunk of 16 on 2 cores)."""
   base = spec.protocol.traced()
   leaves, treedef = jax.tree.flatten(base)
-  kept = store.own(index, spec.fingerprint(index)) if store is not None else None
-  if kept is not None and len(kept) == len(leaves) and all(
-      kept[f"leaf_{k:03d}"].shape == (len(subs),) + np.shape(x) for k, x in enumerate(leaves)):
-    return [treedef.unflatten([kept[f"leaf_{k:03d}"][j] for k in range(len(leaves))]) for j in range(len(subs))]
-  own = trials.subject_params(spec.protocol.personalizer, list(subs), [int(i) for i in ids], spec.seed, spec.protocol)
-  if own is None:
-    return [base] * len(subs)
-  out = [base.replace(personalizer=q) for q in own]
-  if store is not None:
-    per = [jax.tree.leaves(q) for q in out]
-    store.write_own(index, {f"leaf_{k:03d}": np.stack([np.asarray(q[k]) for q in per]) for k in range(len(leaves))},
-                    spec.fingerprint(index))
+  out, batch = {}, []
+
+  def kept(i, n):
+    got = store.own(i, spec.fingerprint(i)) if store is not None else None
+    if got is None or len(got) != len(leaves) or not all(
+        got[f"leaf_{k:03d}"].shape == (n,) + np.shape(x) for k, x in enumerate(leaves)):
+      return None
+    return [treedef.unflatten([got[f"leaf_{k:03d}"][j] for k in range(len(leaves))]) for j in range(n)]
+
+  def compute():
+    own = trials.subject_params(spec.protocol.personalizer, [s for _, subs, _ in batch for s in subs],
+                                [int(x) for _, _, ids in batch for x in ids], spec.seed, spec.protocol)
+    at = 0
+    for i, subs, _ in batch:
+      if own is None:
+        out[i] = [base] * len(subs)
+        continue
+      out[i] = [base.replace(personalizer=q) for q in own[at:at + len(subs)]]
+      at += len(subs)
+      if store is not None:
+        per = [jax.tree.leaves(q) for q in out[i]]
+        store.write_own(i, {f"leaf_{k:03d}": np.stack([np.asarray(q[k]) for q in per]) for k in range(len(leaves))},
+                        spec.fingerprint(i))
+    batch.clear()
+
+  for i, subs, ids in chunks:
+    have = kept(i, len(subs))
+    if have is not None:
+      out[i] = have
+      continue
+    if batch and sum(len(s) for _, s, _ in batch) + len(subs) > width:
+      compute()
+    batch.append((i, list(subs), list(ids)))
+  if batch:
+    compute()
   return out
+
+
+def params_width(lanes: int) -> int:
+  """How many subjects' per-subject parameters a streamed run computes a call
+  (`own_params_of_chunks`): its lanes on an accelerator; on a CPU a chunk a call (0), so that each
+  chunk's measured landscapes (~10 min of 2 cores for 16) are kept as they come, where a wider call
+  could not be cut short (an interrupt waits for the call to end)."""
+  return 0 if jax.default_backend() == "cpu" else int(lanes)
 
 
 def compute_chunk(spec, index: int, bar=None, compact: float | None | str = "default") -> dict:
@@ -142,19 +183,26 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -
     store.finish(i, dataset.payload(data, c["subs"], c["meta"], c["n"]), sp.fingerprint(i))
     del chunks[(s_i, i)]
 
+  order, need = [], {s_i: [] for s_i in range(len(studies))}
   for i in sorted({i for _, i in todo}):
     for s_i, ((store, sp), (subs, ids, meta, n)) in enumerate(zip(studies, lane_subjects([sp for _, sp in studies], i))):
       if (s_i, i) not in todo:
         continue
       rows = store.pending_rows(i, sp.fingerprint(i), n)
-      chunks[(s_i, i)] = {"subs": subs, "meta": meta, "n": n, "rows": rows}
-      own = own_params(sp, subs[:n], ids[:n], store, i) if any(r is None for r in rows) else []  # none left: none needed
-      for j in range(n):
-        if rows[j] is None:
-          jobs.append((subs[j], int(ids[j]), wrap(s_i, own[j])))
-          where.append((s_i, i, j))
-          keys.append(f"{sp.fingerprint(i)}:{j}")
-      write_if_complete(s_i, i)
+      chunks[(s_i, i)] = {"subs": subs, "ids": ids, "meta": meta, "n": n, "rows": rows}
+      order.append((s_i, i))
+      if any(r is None for r in rows):  # none left: no parameters needed
+        need[s_i].append((i, subs[:n], ids[:n]))
+  own = {(s_i, i): q for s_i, (store, sp) in enumerate(studies) if need[s_i]
+         for i, q in own_params_of_chunks(sp, need[s_i], store, params_width(lanes)).items()}
+  for s_i, i in order:
+    c, sp = chunks[(s_i, i)], studies[s_i][1]
+    for j in range(c["n"]):
+      if c["rows"][j] is None:
+        jobs.append((c["subs"][j], int(c["ids"][j]), wrap(s_i, own[(s_i, i)][j])))
+        where.append((s_i, i, j))
+        keys.append(f"{sp.fingerprint(i)}:{j}")
+    write_if_complete(s_i, i)
   folder = studies[0][0].chunks  # None: a store that keeps nothing on disk (a cluster worker's)
   checkpoint = None if folder is None else folder / INFLIGHT
   if not jobs:
