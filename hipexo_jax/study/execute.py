@@ -31,8 +31,9 @@ def own_params_of_chunks(spec, chunks, store=None, width: int = 0) -> dict:
   chunks with no kept parameters are computed together, as many whole chunks a call as `width`
   subjects hold (at least one chunk a call; 0: one chunk a call), and each chunk's are kept
   (`store`) as soon as its call returns. One call for many subjects is what an accelerator wants
-  (the oracle's landscapes on one H100: 48 subjects in 97 s, 16 in 92 s; docs/measurements.md);
-  a chunk a call keeps a CPU's landscapes as they come (~10 min a chunk of 16 on 2 cores)."""
+  (the oracle's landscapes on one H100: 48 subjects in one call walked in ~34 s, in three calls of
+  16 in ~72 s, after the same ~65-s compile; docs/throughput.md); a chunk a call keeps a CPU's
+  landscapes as they come (~10 min a chunk of 16 on 2 cores)."""
   base = spec.protocol.traced()
   leaves, treedef = jax.tree.flatten(base)
   out, batch = {}, []
