@@ -267,8 +267,6 @@ def markdown_table(methods: dict) -> str:
   """docs/hilo.md's table of a report's `methods` (hilo.json): medians [95 % CI]; time in min,
   benefits and gap in %, share as a fraction; paired differences (method − reference) of time /
   benefit / the timing's own benefit, with their Holm p."""
-  ci = interval
-
   def vs(r, ref):
     c = r.get(f"vs_{ref}")
     if not c:
@@ -279,8 +277,8 @@ def markdown_table(methods: dict) -> str:
   head = ("| method | n | stopped by its rule | time (min) | benefit (%) | timing's own benefit (%) | gap to optimum (%) "
           "| share of optimum | vs `bayesopt`: time (min) / benefit / timing's (points) | vs `metabolic_bo`: time / benefit / timing's |\n"
           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-  rows = [f"| `{m}`{LABELS.get(m, '')} | {r['subjects']} | {r['converged']}/{r['subjects']} | {ci(r['time_to_stop_s'], 1 / 60)} "
-          f"| {ci(r['benefit'])} | {ci(r['timing_benefit'])} | {ci(r['gap_to_optimum'])} | {ci(r['share_of_optimum'], 1.0, '.2f')} "
+  rows = [f"| `{m}`{LABELS.get(m, '')} | {r['subjects']} | {r['converged']}/{r['subjects']} | {interval(r['time_to_stop_s'], 1 / 60)} "
+          f"| {interval(r['benefit'])} | {interval(r['timing_benefit'])} | {interval(r['gap_to_optimum'])} | {interval(r['share_of_optimum'], 1.0, '.2f')} "
           f"| {vs(r, 'bayesopt')} | {vs(r, 'metabolic_bo')} |" for m, r in methods.items()]
   return "\n".join([head] + rows)
 

@@ -422,8 +422,7 @@ def test_per_subject_parameters_of_several_chunks_are_computed_a_width_at_a_time
   from hipexo_jax.study import execute
   from hipexo_jax.study.store import ChunkStore
   sp, calls = _measured_oracle(monkeypatch, chunk=2)  # 5 subjects: chunks of 2, 2 and 1
-  chunks = [(i, *sp.chunk_subjects(i)[:2]) for i in range(3)]
-  chunks = [(i, s[:n], d[:n]) for (i, s, d), n in zip(chunks, [sp.chunk_subjects(i)[3] for i in range(3)])]
+  chunks = [(i, s[:n], d[:n]) for i, (s, d, _, n) in ((i, sp.chunk_subjects(i)) for i in range(3))]
   one = ChunkStore(tmp_path / "one")
   execute.own_params_of_chunks(sp, chunks, one, width=0)
   assert calls == [[0, 1], [2, 3], [4]]
