@@ -36,17 +36,22 @@ MIN_HEAT = 1.0  # W/kg
 
 def heat_and_work(p: MuscleParams, m: LegMuscles):
   """(heat rate, mechanical work rate), each (6,) W per kg of muscle (module docstring)."""
-  a = m.activation
-  lt = m.fibers.length_norm
+  return rates(p, m.activation, m.fibers.length_norm, m.fiber_velocity_m_s, m.fiber_force_n)
+
+
+def rates(p: MuscleParams, a, lt, fiber_velocity_m_s, fiber_force_n):
+  """(heat rate, mechanical work rate) W per kg of muscle, per muscle, from the activation `a`
+  (the model's A), normalized fibre length `lt`, fibre velocity (m/s, lengthening +) and
+  contractile force (N): the arrays behind `heat_and_work`, for any set of muscles."""
   fl = jnp.where(lt > 1.0, force_length(lt), 1.0)
-  v = m.fiber_velocity_m_s / p.optimal_fiber_m  # l_opt/s, shortening negative
+  v = fiber_velocity_m_s / p.optimal_fiber_m  # l_opt/s, shortening negative
   r = p.slow_twitch
   base = 128.0 * (1.0 - r) + 25.0
   am = AEROBIC * a ** 0.6 * base * jnp.where(lt > 1.0, 0.4 + 0.6 * fl, 1.0)
   short = jnp.minimum(-ALPHA_ST * v, MAX_SLOW_SHORTENING) * r - ALPHA_FT * v * (1.0 - r)
   sl = jnp.where(v <= 0.0, AEROBIC * a ** 2 * short, AEROBIC * a * 0.3 * ALPHA_ST * v) * fl
   heat = jnp.maximum(am + sl, MIN_HEAT)
-  work = jnp.where(v <= 0.0, -m.fiber_force_n * m.fiber_velocity_m_s, 0.0) / p.mass_kg
+  work = jnp.where(v <= 0.0, -fiber_force_n * fiber_velocity_m_s, 0.0) / p.mass_kg
   return heat, work
 
 

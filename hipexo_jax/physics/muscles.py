@@ -97,11 +97,13 @@ def _rot(q):
   return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
 
-def path_lengths(hip, knee) -> np.ndarray:
-  """Muscle-tendon lengths (..., 6) of the generic right leg at hip flexion `hip` and knee flexion
-  `knee` (rad, arrays of one shape), through the source's path points (module docstring), m."""
+def path_lengths(hip, knee, ankle=0.0, names=MUSCLES) -> np.ndarray:
+  """Muscle-tendon lengths (..., len(names)) of the generic right leg at hip flexion `hip`, knee
+  flexion `knee` and ankle dorsiflexion `ankle` (rad, arrays of one shape), through the source's
+  path points (module docstring; the ankle muscles' points in calcn_r, placed through the source's
+  ankle: `source()["ankle"]`), m."""
   src = source()
-  hip, knee = np.broadcast_arrays(np.asarray(hip, float), np.asarray(knee, float))
+  hip, knee, ankle = np.broadcast_arrays(np.asarray(hip, float), np.asarray(knee, float), np.asarray(ankle, float))
   q_os = -knee  # OpenSim's knee_angle: 0 straight, negative flexed
   hip_c = np.asarray(src["hip_in_pelvis_m"])
   r_hip = _rot(hip)
@@ -117,11 +119,15 @@ def path_lengths(hip, knee) -> np.ndarray:
     if frame == "femur":
       return hip_c + np.einsum("...ij,j->...i", r_hip, np.asarray(p, float))
     local = moving[p] if frame == "tibia_moving" else np.broadcast_to(np.asarray(p, float), hip.shape + (3,))
+    if frame == "calcn":
+      ank = src["ankle"]
+      in_talus = np.asarray(ank["calcn_in_talus_m"]) + local
+      local = np.asarray(ank["ankle_in_tibia_m"]) + np.einsum("...ij,...j->...i", _rot(ankle), in_talus)
     in_femur = tib_origin + np.einsum("...ij,...j->...i", r_knee, local)
     return hip_c + np.einsum("...ij,...j->...i", r_hip, in_femur)
 
   out = []
-  for name in MUSCLES:
+  for name in names:
     pts, active = [], []
     for point in src["muscles"][name]["path"]:
       frame, p = point[0], point[1]
@@ -182,11 +188,12 @@ class MuscleParams:
   mass_kg: jax.Array  # muscle mass: F0 / σ · ρ · l_opt
 
 
-def params(body_mass_kg: float, height_m: float, **overrides) -> MuscleParams:
-  """The muscles of a body (module docstring's scaling), NumPy float32 leaves. `overrides`: a
-  field's (6,) values (e.g. for a test), checked: finite and positive (slow_twitch in [0, 1])."""
+def params(body_mass_kg: float, height_m: float, names=MUSCLES, **overrides) -> MuscleParams:
+  """The muscles `names` of a body (module docstring's scaling), NumPy float32 leaves. `overrides`:
+  a field's (len(names),) values (e.g. for a test), checked: finite and positive (slow_twitch in
+  [0, 1])."""
   src = source()["muscles"]
-  col = lambda k: np.array([src[m][k] for m in MUSCLES], float)
+  col = lambda k: np.array([src[m][k] for m in names], float)
   s = float(height_m) / GENERIC_HEIGHT_M
   force = col("max_isometric_force_n") * muscle_volume_cm3(body_mass_kg, height_m) / muscle_volume_cm3(
       GENERIC_MASS_KG, GENERIC_HEIGHT_M) / s
@@ -196,7 +203,7 @@ def params(body_mass_kg: float, height_m: float, **overrides) -> MuscleParams:
   for k, v in overrides.items():
     if k not in values or k == "scale":
       raise ValueError(f"muscle.{k} is not allowed: must be one of {', '.join(x for x in values if x != 'scale')}")
-    v = np.broadcast_to(np.asarray(v, float), (N_MUSCLES,))
+    v = np.broadcast_to(np.asarray(v, float), (len(names),))
     lo_ok = (v >= 0) if k == "fiber_width_m" else (v > 0) if k != "slow_twitch" else (v >= 0) & (v <= 1)
     if not (np.all(np.isfinite(v)) and np.all(lo_ok)):
       want = "in [0, 1]" if k == "slow_twitch" else ">= 0" if k == "fiber_width_m" else "> 0"

@@ -127,10 +127,11 @@ class StepOutputs:
   gait_phase: jax.Array  # (2,) true phase of each leg, cycles since heel strike (scoring only)
 
 
-def with_exo(m: mjx.Model, exo: ExoParams, coupled) -> mjx.Model:
-  """The subject's model with the exo's mechanics; an uncoupled cuff (free walking) has k = b = 0."""
+def with_exo(m: mjx.Model, exo: ExoParams, coupled, joints=model.EXO) -> mjx.Model:
+  """The subject's model with the exo's mechanics; an uncoupled cuff (free walking) has k = b = 0.
+  `joints`: the exo joints' dof indices (the tracked model's by default)."""
   c = jnp.asarray(coupled, jnp.float32)
-  ex = jnp.array(model.EXO)
+  ex = jnp.array(joints)
   return m.replace(
       tendon_stiffness=jnp.full((2,), exo.cuff_stiffness_nm_rad * c),
       tendon_damping=jnp.full((2,), exo.cuff_damping_nms_rad * c),
