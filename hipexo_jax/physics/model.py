@@ -65,14 +65,15 @@ def build_subject_model(body_mass_kg: float, height_m: float) -> mujoco.MjModel:
 
 
 @functools.cache
-def varying_fields() -> tuple[str, ...]:
-  """mjx.Model leaves that depend on the body, found by comparing two very different bodies.
+def varying_fields(builder=build_subject_model) -> tuple[str, ...]:
+  """mjx.Model leaves that depend on the body, found by comparing two very different bodies
+  (`builder(mass_kg, height_m)`: the tracked template's, or the walker's).
 
   Fixed for every population, so the batch's tree structure (and the compiled step) never
   depends on which subjects happen to be in it.
   """
-  a = jax.tree_util.tree_flatten_with_path(mjx.put_model(build_subject_model(45.0, 1.45)))[0]
-  b = jax.tree_util.tree_flatten_with_path(mjx.put_model(build_subject_model(120.0, 2.05)))[0]
+  a = jax.tree_util.tree_flatten_with_path(mjx.put_model(builder(45.0, 1.45)))[0]
+  b = jax.tree_util.tree_flatten_with_path(mjx.put_model(builder(120.0, 2.05)))[0]
   names = []
   for (path, x), (_, y) in zip(a, b):
     if isinstance(x, (np.ndarray, jax.Array)) and not np.array_equal(x, y):
@@ -120,14 +121,16 @@ SHARED_BODY = (80.0, 1.72)  # kg, m: the paper's subject (`subjects.Subject()`)
 
 
 @functools.cache
-def shared_template(impl: str) -> mjx.Model:
+def shared_template(impl: str, builder=build_subject_model) -> mjx.Model:
   """The mjx.Model (of SHARED_BODY) whose body-independent leaves and static metadata every
-  batch takes (`stack_models`); cached per MJX implementation."""
-  return mjx.put_model(build_subject_model(*SHARED_BODY), impl=impl)
+  batch takes (`stack_models`); cached per MJX implementation and template."""
+  return mjx.put_model(builder(*SHARED_BODY), impl=impl)
 
 
-def stack_models(models: Sequence[mujoco.MjModel], impl: str | None = None) -> tuple[mjx.Model, mjx.Model]:
-  """One mjx.Model for a batch of subject models, and its vmap `in_axes` tree.
+def stack_models(models: Sequence[mujoco.MjModel], impl: str | None = None,
+                 builder=build_subject_model) -> tuple[mjx.Model, mjx.Model]:
+  """One mjx.Model for a batch of subject models (compiled from `builder`'s template), and its
+  vmap `in_axes` tree.
 
   `impl` is MJX's implementation: "jax" or "warp" (MuJoCo Warp kernels called through XLA's
   FFI; batched model fields become its per-world arrays); None: `default_impl()`.
@@ -142,8 +145,8 @@ def stack_models(models: Sequence[mujoco.MjModel], impl: str | None = None) -> t
   if not models:
     raise ValueError("models: need at least one subject model")
   impl = resolve_impl(impl)
-  varying = set(varying_fields())
-  leaves0, treedef = jax.tree_util.tree_flatten_with_path(shared_template(impl))
+  varying = set(varying_fields(builder))
+  leaves0, treedef = jax.tree_util.tree_flatten_with_path(shared_template(impl, builder))
   leaves, axes = [], []
   for path, leaf in leaves0:
     name = jax.tree_util.keystr(path)

@@ -8,8 +8,8 @@ the three ankle muscles and the ankle added to it from the same file) and the bo
 `physics.muscles` (lengths ∝ height, F0 ∝ muscle volume / height, Handsfield et al. 2014).
 
 Geometry. Each unit's length is fitted once (least squares, degree `muscles.FIT_DEGREE`) as a
-polynomial of the two coordinates its path crosses: (hip, knee) for GLU, HFL, HAM, VAS over
-`muscles.FIT_BOX`, (knee, ankle) for GAS, SOL, TA over (`muscles.FIT_BOX` knee, `ANKLE_BOX`); moment
+polynomial of the two coordinates its path crosses: (hip, knee) for GLU, HFL, HAM, VAS, (knee,
+ankle) for GAS, SOL, TA, over `HIP_BOX`, `KNEE_BOX`, `ANKLE_BOX`; moment
 arms are r = −∂L/∂q of the same polynomial; outside the boxes the angles are clamped.
 
 Dynamics, per muscle:
@@ -49,7 +49,9 @@ N = len(MUSCLES)
 HIP_KNEE = (GLU, HFL, HAM, VAS)
 KNEE_ANKLE = (GAS, SOL, TA)
 COMPLIANT = (GAS, SOL)
-ANKLE_BOX = (-0.7, 0.5)  # rad, dorsiflexion +: the fit's range of the ankle
+# rad: the fits' ranges of hip flexion, knee flexion, ankle dorsiflexion (wider than the tracked
+# human's `muscles.FIT_BOX`: a walker's swing knee flexes past 1.35 rad)
+HIP_BOX, KNEE_BOX, ANKLE_BOX = (-0.6, 1.2), (0.0, 2.0), (-0.7, 0.5)
 TENDON = (0.2, 1.0, 0.2, 35.0)  # De Groote et al. 2016, eq. S1: c1, c2, c3, k_T
 NEWTON_STEPS = 4
 # excitation-activation (the source's)
@@ -67,7 +69,7 @@ def _cubes() -> tuple[np.ndarray, np.ndarray]:
   (4, D+1, D+1) over (hip, knee) for `HIP_KNEE`, (3, D+1, D+1) over (knee, ankle) for `KNEE_ANKLE`."""
   deg, n = M.FIT_DEGREE, 61
   ex = M._exponents(deg)
-  (h0, h1), (k0, k1) = M.FIT_BOX
+  (h0, h1), (k0, k1) = HIP_BOX, KNEE_BOX
   out = []
   for names, (x0, x1), (y0, y1), lengths in (
       ([MUSCLES[i] for i in HIP_KNEE], (h0, h1), (k0, k1),
@@ -97,7 +99,7 @@ def geometry(p: M.MuscleParams, q):
   """Lengths (7,) m and moment arms (3 joints: hip, knee, ankle; 7) m of one leg's units at joint
   angles q = (hip, knee, ankle) (flexion, flexion, dorsiflexion +), scaled to the subject."""
   hk, ka = _cubes()
-  (h0, h1), (k0, k1) = M.FIT_BOX
+  (h0, h1), (k0, k1) = HIP_BOX, KNEE_BOX
   hip, knee, ankle = jnp.clip(q[0], h0, h1), jnp.clip(q[1], k0, k1), jnp.clip(q[2], *ANKLE_BOX)
   l1, d_hip, d_knee1 = _poly2(hk, hip, knee)
   l2, d_knee2, d_ankle = _poly2(ka, knee, ankle)
@@ -123,10 +125,13 @@ def inverse_force_velocity(fv):
 
 
 def activation_step(a, u, dt):
-  """One step of Thelen's (2003) excitation-activation dynamics (module docstring), exact for τ held."""
+  """One step of Thelen's (2003) excitation-activation dynamics (module docstring): exact for a
+  held τ, with τ taken at the step's midpoint activation (one predictor step), second order."""
   u = jnp.clip(u, MIN_ACTIVATION, 1.0)
-  tau = jnp.where(u > a, TAU_ACT_S * (0.5 + 1.5 * a), TAU_DEACT_S / (0.5 + 1.5 * a))
-  return u + (a - u) * jnp.exp(-dt / tau)
+  up = u > a  # a moves towards u within the step, so the branch holds throughout
+  tau = lambda x: jnp.where(up, TAU_ACT_S * (0.5 + 1.5 * x), TAU_DEACT_S / (0.5 + 1.5 * x))
+  pred = u + (a - u) * jnp.exp(-dt / tau(a))
+  return u + (a - u) * jnp.exp(-dt / tau(0.5 * (a + pred)))
 
 
 def _compliant_velocity(p, idx, length, fiber, a):

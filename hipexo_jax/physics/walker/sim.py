@@ -35,6 +35,7 @@ ANKLE_RANGE = (-0.75, 0.5)
 HIP_RANGE = (-0.6, 1.6)
 LIMIT_NM_RAD_KG = 4.0  # per kg of body mass
 LIMIT_NMS_RAD_KG = 0.05
+START = ("pitch", "hip_l", "knee_l", "ankle_l", "hip_r", "knee_r", "ankle_r")
 
 
 @pytree
@@ -46,6 +47,7 @@ class WalkerParams:
   exo: tracked.ExoParams
   ctrl: controller.ControllerParams
   belt_mps: jax.Array  # the treadmill's speed, the subject's walking speed
+  start: jax.Array  # (7,) offsets of the start posture (`START`), rad: tuned with the reflexes
   dt: float = 0.001
 
 
@@ -106,11 +108,13 @@ def _limits(p: WalkerParams, qpos, qvel):
 
 def initial_qpos(p: WalkerParams, speed_scale=1.0):
   """A walking posture to start from: SCONE's InitStateGait10 (its 1 m/s gait: right leg in stance,
-  left in swing; coordinates converted to this model's signs), the hip set so the lowest foot point
-  touches the ground, and its velocities scaled by `speed_scale` (the walking speed / 1 m/s)."""
+  left in swing; coordinates converted to this model's signs) plus the subject's `start` offsets,
+  the hip set so the lowest foot point touches the ground, and its velocities scaled by
+  `speed_scale` (the walking speed / 1 m/s)."""
   q = jnp.zeros(B.NQ).at[B.PITCH].set(0.0336)
   q = q.at[jnp.array(B.LEG_JOINTS[1])].set(jnp.array([0.165239, 0.0888009, 0.0197104]))
   q = q.at[jnp.array(B.LEG_JOINTS[0])].set(jnp.array([0.232604, 1.22703, -0.167279]))
+  q = q.at[jnp.array((B.PITCH,) + B.LEG_JOINTS[0] + B.LEG_JOINTS[1])].add(p.start)
   v = jnp.zeros(B.NQ).at[B.PITCH].set(0.572135).at[B.ROOT_Z].set(0.0545873)
   v = v.at[jnp.array(B.LEG_JOINTS[1])].set(jnp.array([-0.576377, -0.175894, 0.988937]))
   v = v.at[jnp.array(B.LEG_JOINTS[0])].set(jnp.array([4.90666, 3.59786, 0.633253]))

@@ -1,0 +1,46 @@
+"""Walker parameters for a body, and batches of them for MJX (`model.stack_models` on the walker's
+template), from plain numbers: body mass, height, speed and a reflex parameter set."""
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hipexo_jax.physics import defaults, model
+from hipexo_jax.physics.model import mjx
+from hipexo_jax.physics.walker import body as B
+from hipexo_jax.physics.walker import contact, mtu, reflex
+from hipexo_jax.physics.walker.sim import WalkerParams
+
+
+def walker_params(body_mass_kg: float, height_m: float, speed_mps: float, reflex_params=None,
+                  start=None) -> WalkerParams:
+  """One walker's parameters (NumPy/JAX leaves), the exo and its controller as the tracked human's
+  (`defaults`); `reflex_params` default: the published gains; `start`: the start posture's offsets
+  (`sim.START` order), default none."""
+  rp = reflex.published() if reflex_params is None else reflex_params
+  return WalkerParams(
+      body=jax.tree.map(jnp.asarray, B.body_values(body_mass_kg, height_m)), contact=contact.params(body_mass_kg),
+      muscles=jax.tree.map(jnp.asarray, mtu.params(body_mass_kg, height_m)), reflex=rp,
+      exo=defaults.exo_params(), ctrl=defaults.controller_params(body_mass_kg),
+      belt_mps=jnp.float32(speed_mps), start=jnp.zeros(7, jnp.float32) if start is None else jnp.asarray(start, jnp.float32))
+
+
+def batch(bodies: Sequence[tuple[float, float, float]], reflex_params=None, start=None, impl=None):
+  """(mjx.Model batch, its in_axes, stacked WalkerParams) for bodies (mass kg, height m, speed m/s);
+  `reflex_params`, `start`: one for all, or batched along a leading axis (one per body)."""
+  m, axes = model.stack_models([B.build_walker_model(b[0], b[1]) for b in bodies], impl, B.build_walker_model)
+  ps = [walker_params(*b) for b in bodies]
+  p = jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *ps)
+  if reflex_params is not None:
+    n = len(bodies)
+    p = p.replace(reflex=jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (n,))
+                                      if jnp.ndim(x) == 0 else jnp.asarray(x, jnp.float32), reflex_params))
+  if start is not None:
+    p = p.replace(start=jnp.broadcast_to(jnp.asarray(start, jnp.float32), (len(bodies), 7)))
+  return m, axes, p
+
+
+def single(body_mass_kg: float, height_m: float) -> mjx.Model:
+  return mjx.put_model(B.build_walker_model(body_mass_kg, height_m))

@@ -1,0 +1,184 @@
+"""The walker's parts against independent references: MuJoCo's own kinematics and Jacobians, the
+source's muscle paths, SciPy's stiff integrator, the closed forms of the contact law, and the
+reflex rules as Geyer & Herr (2010) state them."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from hipexo_jax.physics import muscles as M
+from hipexo_jax.physics.walker import body as B
+from hipexo_jax.physics.walker import contact, mtu, reflex
+
+# the accepted body box's corners and the paper's subject
+BODIES = [(80.0, 1.72), (30.0, 1.2), (200.0, 1.2), (30.0, 2.2), (200.0, 2.2)]
+KIN_TOL_M = 1e-5  # float32 closed-form chain against MuJoCo's float64 (a 1 m chain's rounding ~1e-7)
+
+_points = jax.jit(B.contact_points)
+
+
+@pytest.mark.parametrize("mass,height", BODIES)
+def test_contact_points_and_their_jacobian_are_mujocos(mass, height):
+  """The heel and toe positions of the closed-form chain are MuJoCo's site positions, and the
+  generalized force of a ground force is MuJoCo's site Jacobian transposed times it."""
+  mj = B.build_walker_model(mass, height)
+  d = mujoco.MjData(mj)
+  body = B.body_values(mass, height)
+  rng = np.random.default_rng(int(mass + 100 * height))
+  for _ in range(4):
+    d.qpos[:] = rng.uniform(-0.6, 0.6, B.NQ)
+    d.qpos[B.ROOT_Z] = rng.uniform(0.5, 1.2)
+    mujoco.mj_kinematics(mj, d)
+    mujoco.mj_comPos(mj, d)
+    got = np.asarray(_points(body, jnp.asarray(d.qpos, jnp.float32)), float)
+    force = rng.normal(0, 300.0, (2, 2, 2))
+    q_ref = np.zeros(mj.nv)
+    for leg, s in enumerate(B.SIDES):
+      for k, name in enumerate(("heel", "toe")):
+        site = d.site(f"{name}_{s}")
+        np.testing.assert_allclose(got[leg, k], site.xpos[[0, 2]], atol=KIN_TOL_M)
+        jacp = np.zeros((3, mj.nv))
+        mujoco.mj_jacSite(mj, d, jacp, None, site.id)
+        q_ref += jacp[[0, 2]].T @ force[leg, k]
+    p = contact.params(mass)
+    _, tangent = jax.linearize(lambda q: B.contact_points(body, q), jnp.asarray(d.qpos, jnp.float32))
+    (q_got,) = jax.linear_transpose(tangent, jnp.asarray(d.qpos, jnp.float32))(jnp.asarray(force, jnp.float32))
+    np.testing.assert_allclose(np.asarray(q_got), q_ref, rtol=1e-4, atol=1e-3 * np.abs(q_ref).max())
+    assert p.stiffness > 0
+
+
+def test_hunt_crossley_and_friction_closed_forms():
+  """A point at rest half a body weight deep in SINK_M carries half the body weight (the stated
+  scaling, every body); pressing in adds the dissipative 3/2 c δ̇ share; pulling out never pulls;
+  friction never exceeds μ F_n and the stuck spring's force is −k_t Δx."""
+  for mass, height in BODIES:
+    body = jax.tree.map(jnp.asarray, B.body_values(mass, height))
+    p = contact.params(mass)
+    q = jnp.zeros(B.NQ)
+    z0 = -float(B.contact_points(body, q)[..., 1].min())
+    q = q.at[B.ROOT_Z].set(z0 - contact.SINK_M)  # every point SINK_M deep (upright, feet flat)
+    anchor = B.contact_points(body, q)[..., 0]
+    rest = contact.forces(p, body, q, jnp.zeros(B.NQ), anchor, 0.0, 1e-3)
+    np.testing.assert_allclose(rest.force[..., 1], 0.5 * mass * contact.GRAVITY, rtol=1e-4)
+    np.testing.assert_allclose(rest.force[..., 0], 0.0, atol=1e-6)
+    # the whole weight on the four points: the root's generalized vertical force is their sum
+    assert float(rest.qfrc[B.ROOT_Z]) == pytest.approx(2 * mass * contact.GRAVITY, rel=1e-4)
+    press = contact.forces(p, body, q, jnp.zeros(B.NQ).at[B.ROOT_Z].set(-0.1), anchor, 0.0, 1e-3)
+    np.testing.assert_allclose(press.force[..., 1], 0.5 * mass * contact.GRAVITY * (1 + 1.5 * 2.0 * 0.1), rtol=1e-4)
+    lift = contact.forces(p, body, q, jnp.zeros(B.NQ).at[B.ROOT_Z].set(5.0), anchor, 0.0, 1e-3)
+    assert float(lift.force[..., 1].min()) == 0.0
+    shifted = anchor - 0.001  # stuck 1 mm behind: the spring pulls back, within the cone
+    stick = contact.forces(p, body, q, jnp.zeros(B.NQ), shifted, 0.0, 1e-3)
+    np.testing.assert_allclose(stick.force[..., 0], -float(p.tangent_n_m) * 0.001, rtol=1e-3)
+    slide = contact.forces(p, body, q, jnp.zeros(B.NQ), anchor - 0.5, 0.0, 1e-3)
+    np.testing.assert_allclose(np.abs(slide.force[..., 0]), contact.FRICTION * slide.force[..., 1], rtol=1e-5)
+  # off the ground: no force, the anchor follows the point
+  body = jax.tree.map(jnp.asarray, B.body_values(80.0, 1.72))
+  q = jnp.zeros(B.NQ).at[B.ROOT_Z].set(2.0)
+  air = contact.forces(contact.params(80.0), body, q, jnp.zeros(B.NQ), jnp.zeros((2, 2)), 1.3, 1e-3)
+  assert float(jnp.abs(air.force).max()) == 0.0
+  np.testing.assert_allclose(air.anchor, B.contact_points(body, q)[..., 0], atol=1e-6)
+
+
+LENGTH_TOL_M = 5e-4
+# moment-arm tolerance per unit: the fit's residual; VAS and GAS cross a conditional path point in
+# the walker's knee range (at 1.42 and 0.785 rad), whose kink the polynomial smooths
+ARM_TOL_M = np.array([1.5e-3, 1.5e-3, 1.5e-3, 4e-3, 4e-3, 1.5e-3, 1.5e-3])
+
+
+def test_moment_arms_are_the_sources_paths():
+  """Each unit's length and moment arm from the fitted polynomial equal gait10dof18musc's own path
+  and −∂L/∂q of it (finite differences of `muscles.path_lengths`, ankle included) over the fit's
+  whole box; signs as anatomy has them at a walking posture."""
+  rng = np.random.default_rng(3)
+  q = np.stack([rng.uniform(*mtu.HIP_BOX, 300), rng.uniform(*mtu.KNEE_BOX, 300), rng.uniform(*mtu.ANKLE_BOX, 300)], -1)
+  p = jax.tree.map(jnp.asarray, mtu.params(M.GENERIC_MASS_KG, M.GENERIC_HEIGHT_M))
+  length, arms = jax.jit(jax.vmap(lambda x: mtu.geometry(p, x)))(jnp.asarray(q, jnp.float32))
+  src = lambda x: M.path_lengths(x[:, 0], x[:, 1], x[:, 2], mtu.MUSCLES)
+  assert np.abs(np.asarray(length) - src(q)).max() < LENGTH_TOL_M
+  e = 1e-6
+  fd = np.stack([-(src(q + e * np.eye(3)[j]) - src(q - e * np.eye(3)[j])) / (2 * e) for j in range(3)], 1)
+  assert np.all(np.abs(np.asarray(arms) - fd).max(axis=(0, 1)) < ARM_TOL_M)
+  _, r = mtu.geometry(p, jnp.deg2rad(jnp.asarray([10.0, 20.0, 5.0])))
+  assert r[2, mtu.SOL] < -0.03 and r[2, mtu.GAS] < -0.03 and r[2, mtu.TA] > 0.02
+  assert r[1, mtu.GAS] > 0 and r[1, mtu.VAS] < 0 and r[0, mtu.GLU] < 0 and r[0, mtu.HFL] > 0 and r[0, mtu.HAM] < 0
+
+
+def test_activation_dynamics_against_scipy():
+  """Thelen's (2003) excitation-activation ODE stepped at 1 kHz against SciPy's Radau on a
+  switching excitation: within 0.005 (the step holds τ for 1 ms)."""
+  u_of = lambda t: 0.8 if (t % 0.4) < 0.15 else 0.02
+  def rhs(t, a):
+    u = u_of(t)
+    tau = mtu.TAU_ACT_S * (0.5 + 1.5 * a) if u > a else mtu.TAU_DEACT_S / (0.5 + 1.5 * a)
+    return (u - a) / tau
+  ts = np.arange(0, 0.8, 1e-3)
+  ref = solve_ivp(rhs, (0, 0.8), [0.01], t_eval=ts, method="Radau", rtol=1e-9, atol=1e-12, max_step=1e-4).y[0]
+  step = jax.jit(mtu.activation_step)
+  a, got = jnp.float32(0.01), []
+  for t in ts:
+    got.append(float(a))
+    a = step(a, jnp.float32(u_of(t)), 1e-3)
+  assert np.abs(np.asarray(got) - ref).max() < 0.005
+
+
+def test_compliant_soleus_against_scipy():
+  """The soleus's fibre (compliant tendon) under a stretch-shorten cycle of the ankle at two
+  activations: the implicit 1 kHz step against SciPy's Radau on the same ODE, tendon force within
+  1 % of F0 (implicit Euler's first-order error at 1 ms)."""
+  p = jax.tree.map(jnp.asarray, mtu.params(80.0, 1.72))
+  i = mtu.COMPLIANT.index(mtu.SOL)
+  ankle = lambda t: 0.25 * np.sin(2 * np.pi * t)
+  ankle_v = lambda t: 0.25 * 2 * np.pi * np.cos(2 * np.pi * t)
+  for act in (0.05, 0.6):
+    a = jnp.full(7, act)
+    q_of = lambda t: jnp.asarray([0.0, 0.3, ankle(t)], jnp.float32)
+    vel = jax.jit(lambda f, q: mtu._compliant_velocity(p, mtu.COMPLIANT, mtu.geometry(p, q)[0][jnp.array(mtu.COMPLIANT)],
+                                                       f, a[jnp.array(mtu.COMPLIANT)]))
+    pair = lambda f: jnp.asarray([0.05, f] if i == 1 else [f, 0.05], jnp.float32)  # the other unit's value unused
+    def rhs(t, f):
+      return np.asarray(vel(pair(f[0]), q_of(t))[0])[i:i + 1].astype(float)
+    f0 = float(mtu.equilibrium_fiber(p, q_of(0.0), a)[i])
+    ts = np.arange(0, 1.0, 1e-3)
+    ref = solve_ivp(rhs, (0, 1.0), [f0], t_eval=ts, method="Radau", rtol=1e-7, atol=1e-10, max_step=5e-4).y[0]
+    step = jax.jit(lambda f, q, qd: mtu.step_leg(p, a, f, a, q, qd, 1e-3))
+    fib = mtu.equilibrium_fiber(p, q_of(0.0), a)
+    got_f, ref_f = [], []
+    for k, t in enumerate(ts[1:]):
+      _, fib, out = step(fib, q_of(t), jnp.asarray([0.0, 0.0, ankle_v(t)], jnp.float32))
+      got_f.append(float(out.force_n[mtu.SOL]))
+      ref_f.append(float(vel(pair(ref[k + 1]), q_of(t))[1][i]))
+    err = np.abs(np.asarray(got_f) - np.asarray(ref_f)).max() / float(p.max_force_n[mtu.SOL])
+    assert err < 0.01, (act, err)
+
+
+def test_reflex_ring_delays_and_the_stated_rules():
+  """The ring returns the signal of exactly 5, 10, 20 steps ago; with those signals the
+  excitations follow Geyer & Herr's rules: soleus positive force feedback only in stance, the
+  vasti only in stance with the knee flexed, swing hip flexion from the hip flexor's stretch."""
+  z = lambda: jnp.zeros((2, 7))
+  sig = lambda k: reflex.Signals(force=z() + 0.01 * k, length=z() + 1.0 + 0.001 * k, knee=jnp.full(2, 0.5),
+                                 trunk=jnp.zeros(2) + 0.0)
+  s = reflex.init(sig(0))
+  for k in range(1, 40):
+    s = reflex.push(s, sig(k))
+  for d in (reflex.DELAY_SHORT, reflex.DELAY_MID, reflex.DELAY_LONG):
+    np.testing.assert_allclose(reflex.delayed(s, d).force, 0.01 * (39 - d), rtol=1e-6)
+  p = reflex.published()
+  stance = jnp.array([True, False])
+  u = reflex.excitations(p, s, stance, jnp.array([False, False]), 0.0, 0.0)
+  f_long = 0.01 * (39 - reflex.DELAY_LONG)
+  assert float(u[0, mtu.SOL]) == pytest.approx(float(p.prestim) + float(p.g_sol) * f_long, rel=1e-5)
+  assert float(u[1, mtu.SOL]) == pytest.approx(0.01, abs=1e-6)  # swing: prestim only (clipped at 0.01)
+  f_mid = 0.01 * (39 - reflex.DELAY_MID)
+  assert float(u[0, mtu.VAS]) == pytest.approx(float(p.prestim + p.s0_vas + p.g_vas * f_mid), rel=1e-5)
+  l_short = 1.0 + 0.001 * (39 - reflex.DELAY_SHORT)
+  swing_hfl = float(p.prestim + p.g_hfl * (l_short - p.loff_hfl) - p.g_ham_hfl * (l_short - p.loff_ham)
+                    + p.k_lean * (0.0 - p.theta_ref))
+  assert float(u[1, mtu.HFL]) == pytest.approx(min(max(swing_hfl, 0.01), 1.0), rel=1e-5)
+  # a leg in stance behind a loaded other leg is in liftoff
+  st, lo = reflex.gait_states(p, jnp.array([0.5, 0.5]), jnp.array([-0.2, 0.1]))
+  assert bool(st.all()) and bool(lo[0]) and not bool(lo[1])
