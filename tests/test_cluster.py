@@ -55,6 +55,23 @@ def test_worker_threads_are_sized_to_their_share():
   assert "intra_op_parallelism_threads=3" in cluster.worker_env(3)["XLA_FLAGS"]
 
 
+def test_a_gpu_machine_of_many_cores_starts_no_second_process_by_default(monkeypatch):
+  """On an accelerator the default is this process alone (each local worker would start its own
+  JAX on the GPU and take its memory): 16 cores and a GPU give 1 worker and no cluster; the same
+  cores without a GPU give one per 2 cores; an explicit $HIPEXO_WORKERS still stands."""
+  monkeypatch.delenv("HIPEXO_WORKERS", raising=False)
+  monkeypatch.setattr(cluster, "cores", lambda: 16)
+  monkeypatch.setattr(cluster, "accelerated", lambda: True)
+  assert cluster.default_workers() == 1
+  with cluster.connect(n_tasks=8) as c:
+    assert c is None  # the in-process path: no LocalCluster, no worker process
+  monkeypatch.setattr(cluster, "accelerated", lambda: False)
+  assert cluster.default_workers() == 16 // cluster.CORES_PER_WORKER
+  monkeypatch.setattr(cluster, "accelerated", lambda: True)
+  monkeypatch.setenv("HIPEXO_WORKERS", "3")
+  assert cluster.default_workers() == 3
+
+
 @pytest.mark.slow
 def test_streamed_study_and_sweep_on_the_cluster(local_cluster, tmp_path):
   """A streamed study (its chunks in one share per worker, each streamed through 4 lanes) and a

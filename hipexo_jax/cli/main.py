@@ -67,7 +67,7 @@ def _add_cluster_args(p):
   p.add_argument("--workers", type=int, default=None,
                  help="worker processes of a local Dask cluster, each with its share of the cores, running the "
                       "chunks at once (integer >= 1; 1: this process alone; more than the chunks are not started; "
-                      "default: $HIPEXO_WORKERS, else one per 2 cores: 1 on a 2-core machine, whose one process already keeps both busy); the same dataset bit for bit")
+                      "default: $HIPEXO_WORKERS, else 1 on a GPU machine (local workers would share its GPU), else one per 2 cores: 1 on a 2-core machine, whose one process already keeps both busy); the same dataset bit for bit")
   p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                  help="run the chunks on an existing Dask cluster instead (tcp://host:8786, or tls:// with Dask's "
                       "security settings; docs/cluster.md)")
@@ -91,6 +91,12 @@ def parser():
                  help=f"t_offset with --mode assist, %% of gait cycle ({_O[0]:g}-{_O[1]:g}, greater than t_peak)")
   p.add_argument("--subjects", type=int, default=1, help="copies of the subject (integer >= 1), each with its own noise")
   p.add_argument("--cycles", type=int, default=10, help="gait cycles recorded per subject")
+  p.add_argument("--human", choices=limits.HUMANS, default="tracked",
+                 help="the wearer: legs that track a normative gait on a fixed pelvis, or the muscle-driven reflex "
+                      "walker (docs/walker.md), which can fall")
+  p.add_argument("--seconds", type=float, default=60.0,
+                 help=f"with --human walker: simulated seconds ({limits.WALK_SECONDS[0]:g}-{limits.WALK_SECONDS[1]:g}); "
+                      "the second half is measured")
   _add_subject_args(p)
   _add_velocity_arg(p)
   p.set_defaults(fn="simulate")

@@ -65,9 +65,20 @@ def cores() -> int:
 CORES_PER_WORKER = 2
 
 
+def accelerated() -> bool:
+  """Whether JAX's default backend here is an accelerator (a GPU or TPU), not the CPU."""
+  import jax  # the backend is read only when the default is asked for (keeps `--help` light)
+  return jax.default_backend() != "cpu"
+
+
 def default_workers() -> int:
-  """`--workers`' default: $HIPEXO_WORKERS if set, else one worker per `CORES_PER_WORKER` cores
-  (1, this process alone, on a machine of 2 or 3)."""
+  """`--workers`' default: $HIPEXO_WORKERS if set; on an accelerator 1, this process alone, which
+  runs on all of its devices (local CPU workers would each start a JAX of their own on the same
+  GPU and take its memory: `hipexo run` on one H100 of 16 cores ended in CUDA_ERROR_OUT_OF_MEMORY
+  with 8 of them); else one worker per `CORES_PER_WORKER` cores (1 on a machine of 2 or 3)."""
+  env = os.environ.get("HIPEXO_WORKERS")
+  if not env and accelerated():
+    return 1
   return runtime.env_count("HIPEXO_WORKERS", max(cores() // CORES_PER_WORKER, 1))
 
 
