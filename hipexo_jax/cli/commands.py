@@ -11,7 +11,7 @@ import numpy as np
 
 from hipexo_jax.core import limits, runtime, sharding, storage
 from hipexo_jax.core.validation import SEED_MAX, Integer, check_range
-from hipexo_jax.experiment import batch, bench, evaluate, landscapes, paper, profiling, stream
+from hipexo_jax.experiment import batch, bench, evaluate, landscapes, paper, profiling, stream, walker_tune
 from hipexo_jax.experiment.protocol import ProtocolConfig
 from hipexo_jax.people.subjects import Subject
 from hipexo_jax.physics import metrics, model
@@ -39,6 +39,8 @@ def cmd_simulate(args):
     raise ValueError(f"subjects={args.subjects!r} is not allowed: must be an integer >= 1")
   batch.check_size(args.subjects)
   evaluate.check_timing(args.peak, args.offset)
+  if args.human == "walker":
+    return _simulate_walker(args, subject)
   r = evaluate.simulate([subject] * args.subjects, args.mode, timing_pct=(args.peak, args.offset),
                         n_cycles=args.cycles, seed=args.seed, ctrl=_ctrl_overrides(args),
                         true_power=True)
@@ -89,6 +91,25 @@ def cmd_simulate(args):
           f"  {_fmt(c['w_neg_j'], '7.3f')}  {_fmt(c['peak_positive_power_w'], '11.1f')}  {c['human_effort']:14.2f}"
           f"  {c['metabolic_w']:13.1f}  {c['gluteus_rms']:11.3f}")
   print("  metabolic: the modelled muscles of both legs (docs/muscles.md); gluteus: the left gluteus maximus activation")
+
+
+def _simulate_walker(args, subject):
+  check_range("seconds", args.seconds, *limits.WALK_SECONDS)
+  if args.velocity_cutoff_hz is not None:
+    raise ValueError("velocity_cutoff_hz is not allowed with --human walker: the walker runs the device's defaults")
+  body = (subject.body_mass_kg, subject.height_m, subject.speed_mps)
+  r = walker_tune.simulate([body] * args.subjects, args.mode, (args.peak, args.offset), args.seconds, args.seed)
+  out = {"human": "walker", "mode": args.mode, "subjects": args.subjects, "seconds": args.seconds,
+         "t_peak_pct": args.peak if args.mode == "assist" else None,
+         "t_offset_pct": args.offset if args.mode == "assist" else None,
+         **walker_tune.summary(r, subject.body_mass_kg, worn=args.mode != "free")}
+  if args.json:
+    print(json.dumps(_json_safe(out)))
+    return
+  print(f"human=walker mode={args.mode} subjects={args.subjects} {args.seconds:g} s (second half measured)")
+  for k, v in out.items():
+    if k not in ("human", "mode", "subjects", "seconds"):
+      print(f"  {k}: {v}")
 
 
 def _ctrl_overrides(args) -> dict:

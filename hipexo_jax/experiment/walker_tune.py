@@ -23,7 +23,8 @@ import numpy as np
 
 from hipexo_jax.core.pytrees import pytree
 from hipexo_jax.physics import sim as tracked
-from hipexo_jax.physics.walker import build, contact, reflex
+from hipexo_jax.physics.walker import body as B
+from hipexo_jax.physics.walker import build, contact, reflex, tuned
 from hipexo_jax.physics.walker import sim as W
 
 SEARCH = tuple(f for f in reflex.FIELDS if f != "drift_max") + tuple(f"start_{s}" for s in W.START)
@@ -58,54 +59,78 @@ def decode(x, base) -> tuple[reflex.ReflexParams, jax.Array]:
 
 @pytree
 class WalkScore:
+  """One walk's summary; means over the walk's second half unless named (the first half settles
+  the gait from its start posture)."""
   fallen: jax.Array
-  fall_kind: jax.Array
-  fall_time_s: jax.Array
-  metabolic_w: jax.Array  # mean over the walk (second half)
-  cot: jax.Array
-  speed_error: jax.Array  # (v̄ − v) / v, second half
+  fall_kind: jax.Array  # index of `sim.FALL_KINDS`
+  fall_time_s: jax.Array  # inf: never
+  walked_s: jax.Array  # simulated time until the end or the fall
+  metabolic_w: jax.Array  # the 14 modelled muscles (Umberger 2010), W
+  cot: jax.Array  # metabolic_w / (m g v)
+  speed_error: jax.Array  # (v̄ − v) / v: the hip's mean velocity on the treadmill / belt speed
   drift_m: jax.Array  # the hip's position on the treadmill at the end
-  lean_rad: jax.Array  # RMS trunk lean
-  cost: jax.Array
+  lean_rad: jax.Array  # RMS trunk lean over the whole walk
+  eta: jax.Array  # mean η of the left side's complete cycles (the exo's measurement, eq. 4)
+  peak_power_w: jax.Array  # mean of the left side's per-cycle peak transferred power
+  stride_s: jax.Array  # mean detected cycle duration, left side
+  cycles: jax.Array  # complete left-side cycles counted
+  gluteus_rms: jax.Array  # RMS left gluteus activation
+  hip_range_rad: jax.Array  # left hip flexion range over the late half
+  grf_peak_bw: jax.Array  # largest vertical ground force of the left foot, body weights
+  cost: jax.Array  # the tuning cost (module docstring)
 
 
 def walk(m, p: W.WalkerParams, inputs: tracked.SimInputs, key, n_steps: int) -> WalkScore:
-  """One walker for `n_steps` (static) or until it falls; its score. For one subject (vmap it)."""
+  """One walker for `n_steps` (static) or until it falls, and its summary. For one subject."""
   half = n_steps // 2
   key, k0 = jax.random.split(key)
   state = W.init(m, p, inputs, k0)
-  acc = jnp.zeros(3)  # ∫ metabolic, ∫ ẋ, over the second half; ∫ θ² over all
+  # sums: metabolic, ẋ, glut a², η, peak power, stride, cycles (late); θ² (all); hip min, max, grf max
+  acc = jnp.zeros(8)
+  ext = jnp.array([jnp.inf, -jnp.inf, 0.0])
 
   def block(carry):
-    state, acc, i, key = carry
+    state, acc, ext, i, key = carry
     key, sub = jax.random.split(key)
     def body(c, k):
-      s, a, j = c
+      s, a, e, j = c
       s, out = W.step(m, p, s, inputs, k)
-      late = (j >= half).astype(jnp.float32)
-      live = (~s.fall.fallen).astype(jnp.float32)
-      a = a + jnp.stack([late * live * out.metabolic_w, late * live * out.qvel[0], live * out.qpos[2] ** 2])
-      return (s, a, j + 1), None
-    (state, acc, i), _ = jax.lax.scan(body, (state, acc, i), jax.random.split(sub, BLOCK))
-    return state, acc, i, key
+      late = (j >= half) & ~s.fall.fallen
+      lf = late.astype(jnp.float32)
+      cyc = out.cycle
+      hit = (cyc.complete[0] & late).astype(jnp.float32)
+      a = a + jnp.stack([lf * out.metabolic_w, lf * out.qvel[0], lf * out.activation[0, 0] ** 2,
+                         hit * jnp.nan_to_num(cyc.eta[0]), hit * cyc.peak_power_w[0], hit * cyc.duration_s[0], hit,
+                         (~s.fall.fallen).astype(jnp.float32) * out.qpos[2] ** 2])
+      hip = out.qpos[B.HIP[0]]
+      e = jnp.stack([jnp.where(late, jnp.minimum(e[0], hip), e[0]), jnp.where(late, jnp.maximum(e[1], hip), e[1]),
+                     jnp.where(late, jnp.maximum(e[2], out.grf_n[0, 1]), e[2])])
+      return (s, a, e, j + 1), None
+    (state, acc, ext, i), _ = jax.lax.scan(body, (state, acc, ext, i), jax.random.split(sub, BLOCK))
+    return state, acc, ext, i, key
 
   def cond(carry):
-    state, _, i, _ = carry
+    state, _, _, i, _ = carry
     return (i < n_steps) & ~state.fall.fallen
 
-  state, acc, i, _ = jax.lax.while_loop(cond, block, (state, acc, jnp.zeros((), jnp.int32), key))
+  state, acc, ext, i, _ = jax.lax.while_loop(cond, block, (state, acc, ext, jnp.zeros((), jnp.int32), key))
   t_end = n_steps * p.dt
-  late_s = jnp.maximum((jnp.minimum(i, n_steps) - half) * p.dt, p.dt)
-  met = acc[0] / (late_s / p.dt)
-  speed_err = acc[1] / (late_s / p.dt) / p.belt_mps  # the hip's mean lab velocity is the walker's error
+  n_late = jnp.maximum(jnp.minimum(i, n_steps) - half, 1)
+  met = acc[0] / n_late
+  speed_err = acc[1] / n_late / p.belt_mps
   cot = met / (p.body.mass_kg * contact.GRAVITY * p.belt_mps)
-  lean = jnp.sqrt(acc[2] / jnp.maximum(i, 1))
+  lean = jnp.sqrt(acc[7] / jnp.maximum(i, 1))
   drift = state.d.qpos[0]
+  cycles = acc[6]
+  per = lambda x: jnp.where(cycles > 0, x / jnp.maximum(cycles, 1.0), jnp.nan)
   fallen = state.fall.fallen
   fall_cost = jnp.where(fallen, 10.0 + 100.0 * (1.0 - jnp.minimum(state.fall.time_s, t_end) / t_end), 0.0)
   walk_cost = jnp.where(fallen, 0.0, cot + 5.0 * speed_err ** 2 + 2.0 * drift ** 2 + 2.0 * lean ** 2)
-  return WalkScore(fallen=fallen, fall_kind=state.fall.kind, fall_time_s=state.fall.time_s, metabolic_w=met,
-                   cot=cot, speed_error=speed_err, drift_m=drift, lean_rad=lean, cost=fall_cost + walk_cost)
+  return WalkScore(fallen=fallen, fall_kind=state.fall.kind, fall_time_s=state.fall.time_s,
+                   walked_s=jnp.minimum(i, n_steps) * p.dt, metabolic_w=met, cot=cot, speed_error=speed_err,
+                   drift_m=drift, lean_rad=lean, eta=per(acc[3]), peak_power_w=per(acc[4]), stride_s=per(acc[5]),
+                   cycles=cycles, gluteus_rms=jnp.sqrt(acc[2] / n_late), hip_range_rad=ext[1] - ext[0],
+                   grf_peak_bw=ext[2] / (p.body.mass_kg * contact.GRAVITY), cost=fall_cost + walk_cost)
 
 
 def make_evaluator(bodies, n_steps: int, mode: str = "zero-torque", timing_pct=(25.0, 35.0)):
@@ -167,3 +192,43 @@ def tune(bodies, seconds: float, generations: int, popsize: int = 32, sigma: flo
         f"fall t {np.asarray(score.fall_time_s)[i].round(2)} cot {np.asarray(score.cot)[i].round(3)} "
         f"({time.time() - t0:.0f} s)")
   return TuneResult(x=best, base=base, cost=best_cost, history=history)
+
+
+def simulate(bodies, mode: str = "zero-torque", timing_pct=(25.0, 35.0), seconds: float = 60.0, seed: int = 0,
+             assist_sides=(True, False), params=None) -> WalkScore:
+  """Walkers of bodies (mass kg, height m, speed m/s) in one fixed mode for `seconds` each (one
+  compiled loop; each stops where it falls), with the shipped reflex gains of each body's class
+  (`tuned.for_body`), or `params` = (ReflexParams, start) for all. Returns the WalkScore arrays,
+  one entry per body."""
+  classes = [tuned.for_body(*b) for b in bodies] if params is None else [params] * len(bodies)
+  rp = jax.tree.map(lambda *x: jnp.stack(x), *[c[0] for c in classes])
+  start = jnp.stack([c[1] for c in classes])
+  m, axes, p = build.batch(bodies, rp, start)
+  inputs = tracked.inputs(mode, timing_pct, assist_sides)
+  keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(len(bodies)))
+  n = int(round(seconds / 1e-3))
+  f = jax.jit(jax.vmap(lambda mb, pb, k: walk(mb, pb, inputs, k, n), in_axes=(axes, 0, 0)))
+  return jax.tree.map(np.asarray, f(m, p, keys))
+
+
+def summary(r: WalkScore, body_mass_kg: float, worn: bool = True) -> dict:
+  """Plain numbers of a batch of walks (means over the walkers that did not fall, the falls
+  counted and named): what `hipexo simulate --human walker` reports."""
+  fell = np.asarray(r.fallen, bool)
+  ok = ~fell
+  mean = lambda x: float(np.nanmean(np.asarray(x, float)[ok])) if ok.any() else float("nan")
+  kinds = [W.FALL_KINDS[int(k)] for k in np.asarray(r.fall_kind)[fell]]
+  return {
+      "fell": bool(fell.any()), "falls": int(fell.sum()),
+      "fall_kinds": {k: kinds.count(k) for k in sorted(set(kinds))},
+      "fall_time_s": [float(t) for t in np.asarray(r.fall_time_s)[fell]],
+      "metabolic_w_kg": mean(r.metabolic_w) / body_mass_kg,
+      "metabolic_w": mean(r.metabolic_w), "cost_of_transport": mean(r.cot),
+      "eta_mean": mean(r.eta) if worn else None,
+      "peak_positive_power_w": mean(r.peak_power_w) if worn else None,
+      "stride_s": mean(r.stride_s), "cycles": mean(r.cycles), "gluteus_rms": mean(r.gluteus_rms),
+      "hip_range_deg": float(np.rad2deg(mean(r.hip_range_rad))), "grf_peak_bw": mean(r.grf_peak_bw),
+      "speed_error": mean(r.speed_error), "drift_m": mean(r.drift_m), "lean_rms_rad": mean(r.lean_rad),
+      "units": ("metabolic: the walker's 14 muscles (Umberger 2010), second half of the walk; eta, power, stride: "
+                "the exo's left side (its detected cycles); gluteus: left gluteus maximus activation RMS"),
+  }

@@ -1,0 +1,50 @@
+"""The reflex gains and start postures that ship with the package (`assets/walker_reflex.json`,
+written by `sims/tune_walker.py` with its provenance): one set per class of body and speed; a body
+takes its class's (the class whose box holds it, else the one whose centre is nearest)."""
+
+import functools
+import json
+from importlib import resources
+
+import jax.numpy as jnp
+import numpy as np
+
+from hipexo_jax.physics.walker import reflex
+from hipexo_jax.physics.walker.sim import START
+
+ASSET = resources.files("hipexo_jax.physics") / "assets" / "walker_reflex.json"
+AXES = ("mass_kg", "height_m", "speed_mps")
+
+
+@functools.cache
+def classes() -> tuple[dict, ...]:
+  """The shipped classes ([] without the asset: the published gains, zero start offsets)."""
+  if not ASSET.is_file():
+    return ()
+  return tuple(json.loads(ASSET.read_text())["classes"])
+
+
+def _distance(c: dict, body) -> float:
+  d = 0.0
+  for ax, v in zip(AXES, body):
+    lo, hi = c["box"][ax]
+    centre, half = 0.5 * (lo + hi), max(0.5 * (hi - lo), 1e-9)
+    d = max(d, abs(v - centre) / half)
+  return d  # <= 1: inside the box
+
+
+def class_of(body_mass_kg: float, height_m: float, speed_mps: float) -> dict | None:
+  cs = classes()
+  if not cs:
+    return None
+  return min(cs, key=lambda c: _distance(c, (body_mass_kg, height_m, speed_mps)))
+
+
+def for_body(body_mass_kg: float, height_m: float, speed_mps: float):
+  """(ReflexParams, start offsets (7,)) for one body."""
+  c = class_of(body_mass_kg, height_m, speed_mps)
+  if c is None:
+    return reflex.published(), jnp.zeros(len(START), jnp.float32)
+  values = {**reflex.PUBLISHED, **c["reflex"]}
+  return (reflex.ReflexParams(**{k: jnp.float32(values[k]) for k in reflex.FIELDS}),
+          jnp.asarray(np.asarray([c["start"][k] for k in START]), jnp.float32))
