@@ -19,6 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from hipexo_jax.physics import defaults, model, muscles, sim
+from hipexo_jax.physics.walker import build as walker_build
+from hipexo_jax.physics.walker import tuned as walker_tuned
 from hipexo_jax.core import sharding
 from hipexo_jax.people import subjects as subjects_lib
 from hipexo_jax.physics.model import mjx
@@ -94,13 +96,15 @@ def check_size(n: int, what: str = "subjects"):
 
 
 def build(subjects: Sequence[subjects_lib.Subject], seed: int = 0, exo=None, ctrl=None,
-          subject_ids=None, protocol: Sequence | None = None, built=None) -> SubjectBatch:
+          subject_ids=None, protocol: Sequence | None = None, built=None, human: str = "tracked") -> SubjectBatch:
   """The batch of `subjects`, padded to the device count and placed on the devices.
 
   `exo`, `ctrl`: override dicts of `defaults.exo_params` / `defaults.controller_params`, one for
   all or a list with one per subject. `subject_ids` (default 0..N-1) name the PRNG streams.
   `protocol`: one traced protocol parameter set per subject (a list), or None. `built`: the
-  result of `subjects.build(subjects)` if the caller already has it.
+  result of `subjects.build(subjects)` if the caller already has it. `human`: "tracked", or
+  "walker" (its `sim` is then a `walker.sim.WalkerParams`, each body with its class's shipped
+  reflex gains, `walker.tuned`; the tracked human's stride variability and adaptation do not apply).
   """
   n = len(subjects)
   if n < 1:
@@ -121,11 +125,17 @@ def build(subjects: Sequence[subjects_lib.Subject], seed: int = 0, exo=None, ctr
     protocol = pad(protocol, n_pad) if protocol is not None else None
     ids = np.concatenate([ids, ids.max() + 1 + np.arange(n_pad - n)])
     built = None  # the caller's models lack the padding subjects
-  m, in_axes, hp = built if built is not None else subjects_lib.build(subjects)
-  params = sim.SimParams(
-      human=hp, exo=stack([defaults.exo_params(**e) for e in exo]),
-      ctrl=stack([defaults.controller_params(s.body_mass_kg, **c) for s, c in zip(subjects, ctrl)]),
-      muscles=stack([muscles.params(s.body_mass_kg, s.height_m) for s in subjects]))
+  if human == "walker":
+    bodies = [(s.body_mass_kg, s.height_m, s.speed_mps) for s in subjects]
+    gains = [walker_tuned.for_body(*b) for b in bodies]
+    m, in_axes, params = walker_build.batch(bodies, stack([g[0] for g in gains]), stack([g[1] for g in gains]),
+                                            exo=exo, ctrl=ctrl)
+  else:
+    m, in_axes, hp = built if built is not None else subjects_lib.build(subjects)
+    params = sim.SimParams(
+        human=hp, exo=stack([defaults.exo_params(**e) for e in exo]),
+        ctrl=stack([defaults.controller_params(s.body_mass_kg, **c) for s, c in zip(subjects, ctrl)]),
+        muscles=stack([muscles.params(s.body_mass_kg, s.height_m) for s in subjects]))
   keys = subject_keys(seed, ids)
   pp = stack(protocol) if protocol is not None else ()
   if jax.device_count() > 1:

@@ -42,9 +42,11 @@ import numpy as np
 
 from hipexo_jax.personalize import lspi, registry as personalizers
 from hipexo_jax.physics import metrics, profile, respirometry, sim
+from hipexo_jax.physics.walker import sim as walker_sim
 from hipexo_jax.core.pytrees import pytree
 from hipexo_jax.personalize.base import Problem, Window, random_timing
-from hipexo_jax.core.validation import Bounds, Integer, Range, check_fields, field
+from hipexo_jax.core import limits
+from hipexo_jax.core.validation import Bounds, Integer, OneOf, Range, check_fields, field
 
 ZERO_TORQUE, ASSIST, DONE, HOLD = 1, 2, 3, 4
 
@@ -92,6 +94,7 @@ class ProtocolConfig:
   personalizer: object = field(lspi.LSPIConfig(), _method)  # what drives the timing
   final_hold_s: float = field(0.0, Range(0.0, 600.0))  # after the stop, the final timing walked this long, s
   respirometry: object = field(respirometry.RespirometryParams(), _respirometry)  # the lab's metabolic measurement
+  human: str = field("tracked", OneOf(limits.HUMANS))  # the wearer: torque-tracked legs, or the reflex walker (can fall)
 
   def __post_init__(self):
     if isinstance(self.personalizer, str):  # a method's name: its default config
@@ -164,7 +167,8 @@ class ProtocolConfig:
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(ProtocolConfig))
-_LATER_FIELDS = {"stop_after_s": 0.0, "final_hold_s": 0.0, "respirometry": respirometry.RespirometryParams()}  # field: its default (see `as_dict`)
+_LATER_FIELDS = {"stop_after_s": 0.0, "final_hold_s": 0.0, "respirometry": respirometry.RespirometryParams(),
+                 "human": "tracked"}  # field: its default (see `as_dict`)
 TRACED_FIELDS = ("alpha", "eta_target", "window_cycles", "stop_tol", "stop_count", "stop_after_s", "max_assist_s", "zero_torque_s",
                  "peak_bounds_pct", "offset_bounds_pct", "min_gap_pct")
 
@@ -397,6 +401,7 @@ class TrialResult:
   hold_metabolic_w: jax.Array  # mean metabolic power of the final hold's cycles, W (NaN: no hold)
   t_assist_start_s: jax.Array  # trial time at which assisted walking began, s
   personalizer: dict  # the personalizer's own diagnostics (`Personalizer.report`)
+  human: dict  # the wearer model's own outputs (`_human_report`; empty for the tracked human)
 
 
 def inputs(cfg: ProtocolConfig, s: ProtocolState) -> sim.SimInputs:
@@ -419,6 +424,17 @@ class Loop:
   initial: jax.Array  # (2,) the starting timing, % of cycle
 
 
+def plant(cfg: ProtocolConfig):
+  """The simulation the protocol steps: the tracked human's (`physics.sim`) or the walker's
+  (`physics.walker.sim`); both have `init(m, params, inputs, key)` and `step(...) -> (state,
+  outputs)` with the outputs' `cycle`, `effort_rms_nm` and `muscle` alike."""
+  return walker_sim if cfg.human == "walker" else sim
+
+
+def _fallen(cfg: ProtocolConfig, ss) -> jax.Array:
+  return ss.fall.fallen if cfg.human == "walker" else jnp.zeros((), bool)
+
+
 def max_blocks(max_time_s: float, dt: float) -> int:
   """The protocol's bound in blocks of `sim.BLOCK_STEPS` steps of `dt` s."""
   return int(math.ceil(max_time_s / (sim.BLOCK_STEPS * dt)))
@@ -428,7 +444,7 @@ def start(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams, 
   """A subject's protocol at its first step."""
   k_sim, k_proto, k_loop = jax.random.split(key, 3)
   ps = init(cfg, p, k_proto)
-  ss = sim.init(m, sim_params, inputs(cfg, ps), k_sim)
+  ss = plant(cfg).init(m, sim_params, inputs(cfg, ps), k_sim)
   return Loop(ss=ss, ps=ps, blocks=jnp.zeros((), jnp.int32), key=k_loop, initial=ps.timing)
 
 
@@ -439,6 +455,7 @@ def advance(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams
   call (each block is the same computation on the same carry): the host can report progress and
   take a Ctrl-C between calls."""
   side = cfg.learner_side
+  step = plant(cfg).step
 
   def block(carry):
     ss, ps, i, key = carry
@@ -449,7 +466,7 @@ def advance(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams
     # earlier layout, where the timing was carried in the controller's state).
     def body(c, k):
       ss, ev, u = c
-      ss, out = sim.step(m, sim_params, ss, u, k)
+      ss, out = step(m, sim_params, ss, u, k)
       cyc = out.cycle
       hit = cyc.complete[side]
       new_ev = (ev[0] | hit,
@@ -462,6 +479,9 @@ def advance(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams
     (ss, ev, _), _ = jax.lax.scan(body, (ss, ev0, inputs(cfg, ps)), jax.random.split(k_steps, sim.BLOCK_STEPS),
                                   unroll=sim.scan_unroll())
     ps = on_cycle(cfg, p, ps, ev[0] & (ps.phase != DONE), metrics.CycleMetrics(*ev[1:]), ss.time_s, k_learn)
+    if cfg.human == "walker":  # a walker that fell ends its protocol there (its fall is in the results)
+      fell = _fallen(cfg, ss) & (ps.phase != DONE)
+      ps = ps.replace(phase=jnp.where(fell, DONE, ps.phase), t_stop=jnp.where(fell, ss.time_s, ps.t_stop))
     return ss, ps, i + 1, key
 
   def cond(carry):
@@ -496,4 +516,12 @@ def finish(cfg: ProtocolConfig, loop: Loop) -> TrialResult:
       assisted=mean(ps.ring_as), zero_torque=mean(ps.ring_zt), sim_time_s=ss.time_s,
       hold_metabolic_w=jnp.where(ps.hold_n > 0, ps.hold_sum / jnp.maximum(ps.hold_n, 1), jnp.nan),
       t_assist_start_s=ps.t_assist_start,
-      personalizer=pz.report(ps.personalizer))
+      personalizer=pz.report(ps.personalizer), human=_human_report(cfg, ss))
+
+
+def _human_report(cfg: ProtocolConfig, ss) -> dict:
+  """What the wearer model adds to a subject's results: the walker's fall (whether, which kind,
+  when; `walker.sim.FALL_KINDS`); nothing for the tracked human."""
+  if cfg.human != "walker":
+    return {}
+  return {"fell": ss.fall.fallen, "fall_kind": ss.fall.kind, "fall_time_s": ss.fall.time_s}

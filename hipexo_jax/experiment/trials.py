@@ -109,10 +109,10 @@ def prepare(subjects, cfg: ProtocolConfig, seed: int = 0, exo=None, ctrl=None,
   for all)."""
   check_devices(cfg)
   pp = list(protocol_params or [cfg.traced()] * len(subjects))
-  return batch_lib.build(subjects, seed, exo, ctrl, subject_ids, protocol=pp, built=built)
+  return batch_lib.build(subjects, seed, exo, ctrl, subject_ids, protocol=pp, built=built, human=cfg.human)
 
 
-_NESTED = ("records", "assisted", "zero_torque", "personalizer")
+_NESTED = ("records", "assisted", "zero_torque", "personalizer", "human")
 
 
 def flatten_fields() -> tuple:
@@ -133,6 +133,7 @@ def flatten(out: protocol.TrialResult, n: int) -> dict:
   if clash:
     raise ValueError(f"personalizer report: names {sorted(clash)} are the protocol's own")
   flat.update(out.personalizer)
+  flat.update(out.human)
   return {k: sharding.to_host(v)[:n] for k, v in flat.items()}
 
 

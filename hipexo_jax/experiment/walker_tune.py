@@ -22,6 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from hipexo_jax.core.pytrees import pytree
+from hipexo_jax.experiment import batch as batch_lib
+from hipexo_jax.people import subjects as subjects_lib
+from hipexo_jax.physics import model
 from hipexo_jax.physics import sim as tracked
 from hipexo_jax.physics.walker import body as B
 from hipexo_jax.physics.walker import build, contact, reflex, tuned
@@ -232,3 +235,46 @@ def summary(r: WalkScore, body_mass_kg: float, worn: bool = True) -> dict:
       "units": ("metabolic: the walker's 14 muscles (Umberger 2010), second half of the walk; eta, power, stride: "
                 "the exo's left side (its detected cycles); gluteus: left gluteus maximus activation RMS"),
   }
+
+
+def bench_steps(lanes: int, seconds: float = 2.0, repeats: int = 2) -> dict:
+  """Subject-steps per second of the walker's 1 kHz step beside the tracked human's, both in
+  zero-torque mode over `lanes` bodies (a spread of the accepted box) in one vmapped scan of
+  `seconds`; compile apart (the ahead-of-time compile's wall time), the best of `repeats` calls."""
+  k = np.arange(lanes)
+  bodies = [(55 + 50 * ((i * 0.618) % 1), 1.55 + 0.4 * ((i * 0.382) % 1), 1.1 + 0.4 * ((i * 0.7548) % 1)) for i in k]
+  n = int(round(seconds / 1e-3))
+  inputs = tracked.inputs("zero-torque", (25.0, 35.0))
+  keys = jax.random.split(jax.random.PRNGKey(0), lanes)
+  m, axes, p = build.batch(bodies)
+
+  def walker_run(m, p, keys):
+    def one(mb, pb, key):
+      s = W.init(mb, pb, inputs, key)
+      s, _ = jax.lax.scan(lambda s, kk: (W.step(mb, pb, s, inputs, kk)[0], None), s, jax.random.split(key, n))
+      return s.d.qpos
+    return jax.vmap(one, in_axes=(axes, 0, 0))(m, p, keys)
+
+  subj = [subjects_lib.Subject(body_mass_kg=b[0], height_m=b[1], speed_mps=b[2]) for b in bodies]
+  tb = batch_lib.build(subj)
+
+  def tracked_run(m, p, keys):
+    def one(mb, pb, key):
+      s = tracked.init(mb, pb, inputs, key)
+      s, _ = jax.lax.scan(lambda s, kk: (tracked.step(mb, pb, s, inputs, kk)[0], None), s, jax.random.split(key, n))
+      return s.d.qpos
+    return jax.vmap(one, in_axes=(model.unflatten_axes(tb.model, tb.axes), 0, 0))(m, p, keys[:tb.size])
+
+  out = {"lanes": lanes, "seconds": seconds, "backend": jax.default_backend()}
+  for name, fn, args in (("walker", walker_run, (m, p, keys)), ("tracked", tracked_run, (tb.model, tb.sim, keys[:tb.size]))):
+    t0 = time.time()
+    compiled = jax.jit(fn).lower(*args).compile()
+    out[f"{name}_compile_s"] = time.time() - t0
+    best = np.inf
+    for _ in range(repeats):
+      t0 = time.time()
+      jax.block_until_ready(compiled(*args))
+      best = min(best, time.time() - t0)
+    out[f"{name}_steps_per_s"] = lanes * n / best
+  out["walker_over_tracked"] = out["walker_steps_per_s"] / out["tracked_steps_per_s"]
+  return out

@@ -15,23 +15,30 @@ from hipexo_jax.physics.walker.sim import WalkerParams
 
 
 def walker_params(body_mass_kg: float, height_m: float, speed_mps: float, reflex_params=None,
-                  start=None) -> WalkerParams:
+                  start=None, exo=None, ctrl=None) -> WalkerParams:
   """One walker's parameters (NumPy/JAX leaves), the exo and its controller as the tracked human's
-  (`defaults`); `reflex_params` default: the published gains; `start`: the start posture's offsets
-  (`sim.START` order), default none."""
+  (`defaults`, with the override dicts `exo`, `ctrl`); `reflex_params` default: the published
+  gains; `start`: the start posture's offsets (`sim.START` order), default none."""
   rp = reflex.published() if reflex_params is None else reflex_params
   return WalkerParams(
       body=jax.tree.map(jnp.asarray, B.body_values(body_mass_kg, height_m)), contact=contact.params(body_mass_kg),
       muscles=jax.tree.map(jnp.asarray, mtu.params(body_mass_kg, height_m)), reflex=rp,
-      exo=defaults.exo_params(), ctrl=defaults.controller_params(body_mass_kg),
+      exo=defaults.exo_params(**(exo or {})), ctrl=defaults.controller_params(body_mass_kg, **(ctrl or {})),
       belt_mps=jnp.float32(speed_mps), start=jnp.zeros(7, jnp.float32) if start is None else jnp.asarray(start, jnp.float32))
 
 
-def batch(bodies: Sequence[tuple[float, float, float]], reflex_params=None, start=None, impl=None):
+def batch(bodies: Sequence[tuple[float, float, float]], reflex_params=None, start=None, impl=None, exo=None,
+          ctrl=None):
   """(mjx.Model batch, its in_axes, stacked WalkerParams) for bodies (mass kg, height m, speed m/s);
-  `reflex_params`, `start`: one for all, or batched along a leading axis (one per body)."""
-  m, axes = model.stack_models([B.build_walker_model(b[0], b[1]) for b in bodies], impl, B.build_walker_model)
-  ps = [walker_params(*b) for b in bodies]
+  `reflex_params`, `start`: one for all, or batched along a leading axis (one per body); `exo`,
+  `ctrl`: override dicts, one per body (default none). Each distinct body is compiled once."""
+  models = {}
+  for b in bodies:
+    if (b[0], b[1]) not in models:
+      models[(b[0], b[1])] = B.build_walker_model(b[0], b[1])
+  m, axes = model.stack_models([models[(b[0], b[1])] for b in bodies], impl, B.build_walker_model)
+  exo, ctrl = exo or [None] * len(bodies), ctrl or [None] * len(bodies)
+  ps = [walker_params(*b, exo=e, ctrl=c) for b, e, c in zip(bodies, exo, ctrl)]
   p = jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *ps)
   if reflex_params is not None:
     n = len(bodies)

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hipexo_jax.core.pytrees import pytree
+from hipexo_jax.core.pytrees import pytree, static
 from hipexo_jax.physics import controller, metabolics, sensors
 from hipexo_jax.physics import sim as tracked
 from hipexo_jax.physics.model import mjx
@@ -48,7 +48,7 @@ class WalkerParams:
   ctrl: controller.ControllerParams
   belt_mps: jax.Array  # the treadmill's speed, the subject's walking speed
   start: jax.Array  # (7,) offsets of the start posture (`START`), rad: tuned with the reflexes
-  dt: float = 0.001
+  dt: float = static(0.001)
 
 
 @pytree
@@ -59,19 +59,37 @@ class Fall:
 
 
 @pytree
+class CycleSums:
+  """What the muscles did over the current cycle of each side (the exo's detected cycles), (2,)
+  each: integrals over the cycle (the side's leg, or both legs where named), its running peak."""
+  metabolic_j: jax.Array  # ∫ metabolic power of both legs' muscles dt, J
+  glut_sq: jax.Array  # ∫ a_GLU² dt of the side's leg, s
+  glut_peak: jax.Array
+  activation_sq: jax.Array  # ∫ Σ a² dt over both legs, s
+  flexor_sq: jax.Array  # ∫ max(τ_hip, 0)² dt of the side's leg (the muscles' hip moment), N²m²s
+  extensor_sq: jax.Array  # ∫ max(−τ_hip, 0)² dt of the side's leg, N²m²s
+  t: jax.Array  # ∫ dt
+
+
+@pytree
 class WalkerState:
   d: mjx.Data
   muscle: mtu.MuscleState
   reflex: reflex.ReflexState
   anchor: jax.Array  # (2 legs, 2 points) the contact's stuck points, m
   ctrl: controller.ControllerState  # batched over the two sides
+  sums: CycleSums
   fall: Fall
   time_s: jax.Array
 
 
 @pytree
 class WalkerOutputs:
+  """A step's outputs; `cycle`, `effort_rms_nm` and `muscle` are the tracked human's
+  (`physics.sim.StepOutputs`), so the protocol reads either the same way."""
   cycle: controller.CycleRecord  # (2,) per side
+  effort_rms_nm: jax.Array  # (2,) RMS of the side's muscles' hip extensor moment over the cycle that closes
+  muscle: tracked.MuscleCycle  # (2,) each: the muscles over that cycle (reserve_rms_nm 0: the walker has none)
   metabolic_w: jax.Array  # metabolic power of the 14 muscles, W (Umberger 2010, `metabolics`)
   activation: jax.Array  # (2 legs, 7)
   grf_n: jax.Array  # (2 legs, 2): each foot's ground force (x, z), N
@@ -144,8 +162,10 @@ def init(m: mjx.Model, p: WalkerParams, inputs: tracked.SimInputs, key) -> Walke
   sens = sensors.read(m_exo, d, jnp.zeros(()), p.exo.angle_noise_rad, p.exo.torque_noise_nm,
                       jax.random.normal(key, (4,)), worn=worn, exo=B.EXO, hip=B.HIP)
   ctrl = jax.vmap(lambda an, t: controller.init(p.ctrl, an, t, 0.0))(sens.angle_rad, sens.torque_nm)
+  z = jnp.zeros(2)
   return WalkerState(d=d, muscle=mtu.MuscleState(activation=a, fiber_m=fiber),
                      reflex=reflex.init(signals(p, qpos, qvel, legs)), anchor=pts[..., 0], ctrl=ctrl,
+                     sums=CycleSums(z, z, z, z, z, z, z),
                      fall=Fall(fallen=jnp.zeros((), bool), kind=jnp.zeros((), jnp.int32), time_s=jnp.full((), jnp.inf)),
                      time_s=jnp.zeros(()))
 
@@ -158,6 +178,25 @@ def _fall(p: WalkerParams, state: WalkerState, qpos) -> Fall:
   new = now & ~state.fall.fallen
   return Fall(fallen=state.fall.fallen | now, kind=jnp.where(new, 1 + jnp.argmax(kinds), state.fall.kind),
               time_s=jnp.where(new, state.time_s, state.fall.time_s))
+
+
+def _cycles(p: WalkerParams, sums: CycleSums, a, hip_nm, metabolic_w, event):
+  """Each side's cycle that closes at its `event` (`tracked.MuscleCycle`, and the extensor RMS),
+  and the sums with this step added (reset where a cycle closed)."""
+  t = jnp.maximum(sums.t, 1e-6)
+  cycle = tracked.MuscleCycle(metabolic_w=sums.metabolic_j / t, gluteus_rms=jnp.sqrt(sums.glut_sq / t),
+                              gluteus_peak=sums.glut_peak, activation_sq=sums.activation_sq / t,
+                              flexor_rms_nm=jnp.sqrt(sums.flexor_sq / t), reserve_rms_nm=jnp.zeros(2))
+  extensor = jnp.sqrt(sums.extensor_sq / t)
+  dt = p.dt
+  keep = lambda acc, x: jnp.where(event, 0.0, acc) + x
+  glut = a[:, mtu.GLU]
+  new = CycleSums(metabolic_j=keep(sums.metabolic_j, metabolic_w * dt), glut_sq=keep(sums.glut_sq, glut ** 2 * dt),
+                  glut_peak=jnp.maximum(jnp.where(event, 0.0, sums.glut_peak), glut),
+                  activation_sq=keep(sums.activation_sq, jnp.sum(a * a) * dt),
+                  flexor_sq=keep(sums.flexor_sq, jnp.maximum(hip_nm, 0.0) ** 2 * dt),
+                  extensor_sq=keep(sums.extensor_sq, jnp.maximum(-hip_nm, 0.0) ** 2 * dt), t=keep(sums.t, dt))
+  return new, cycle, extensor
 
 
 def step(m: mjx.Model, p: WalkerParams, state: WalkerState, inputs: tracked.SimInputs, key):
@@ -201,10 +240,11 @@ def step(m: mjx.Model, p: WalkerParams, state: WalkerState, inputs: tracked.SimI
   qfrc = qfrc.at[ex].add(-p.exo.coulomb_friction_nm * jnp.tanh(qvel[ex] / p.exo.friction_eps_rad_s))
   d = mjx.step(m, d.replace(ctrl=tau_motor, qfrc_applied=qfrc))
 
+  sums, muscle_cycle, extensor = _cycles(p, state.sums, a, legs.torque_nm[:, 0], metabolic, cycle.event)
   new = WalkerState(d=d, muscle=mtu.MuscleState(activation=a, fiber_m=fiber),
                     reflex=reflex.push(state.reflex, signals(p, qpos, qvel, legs)), anchor=ground.anchor,
-                    ctrl=ctrl, fall=_fall(p, state, qpos), time_s=state.time_s + p.dt)
-  out = WalkerOutputs(cycle=cycle, metabolic_w=metabolic, activation=a, grf_n=jnp.sum(ground.force, 1),
+                    ctrl=ctrl, sums=sums, fall=_fall(p, state, qpos), time_s=state.time_s + p.dt)
+  out = WalkerOutputs(cycle=cycle, effort_rms_nm=extensor, muscle=muscle_cycle, metabolic_w=metabolic, activation=a, grf_n=jnp.sum(ground.force, 1),
                       tau_int_nm=tau_int, tau_motor_nm=tau_motor, muscle_torque_nm=legs.torque_nm, qpos=qpos,
                       qvel=qvel, stance=stance, fall=new.fall)
   return new, out
