@@ -61,3 +61,22 @@ def test_tail_must_be_positive(bad):
   with pytest.raises(ValueError, match="tail"):
     failures.classify_one(np.full(5, 0.2), np.full(5, 25.0), np.full(5, 40.0), False, T, TOL, COUNT, BOUNDS,
                           **bad)
+
+
+def test_a_walker_that_fell_is_classed_fell_and_counted():
+  """A walker study (its dataset has `fell`): a subject that fell before converging is `fell`
+  whatever its records; one that converged stays `converged`; the table has the row, a tracked
+  study's does not; the summary counts the falls by kind."""
+  import xarray as xr
+  from hipexo_jax.report import summary
+  eta = np.full((3, 4), 0.2)
+  ds = xr.Dataset({"eta": (("subject", "update"), eta), "t_peak": (("subject", "update"), np.full((3, 4), 25.0)),
+                   "t_offset": (("subject", "update"), np.full((3, 4), 40.0)),
+                   "converged": (("subject",), np.array([0, 1, 0])), "fell": (("subject",), np.array([1, 0, 0])),
+                   "fall_kind": (("subject",), np.array([3, 0, 0])), "fall_time_s": (("subject",), np.array([4.5, np.inf, np.inf]))})
+  classes = failures.classify(ds, T, TOL, COUNT, BOUNDS)
+  assert list(classes) == ["fell", "converged", "learner_stuck"]
+  models = np.array(["none"] * 3)
+  assert failures.table(classes, models, walker=True)["all"]["fell"] == 1
+  assert "fell" not in failures.table(classes[1:], models[1:])["all"]
+  assert summary.falls(ds) == {"fell": 1, "subjects": 3, "kinds": {"off_back": 1}, "median_fall_time_s": 4.5}

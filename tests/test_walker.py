@@ -182,3 +182,10 @@ def test_reflex_ring_delays_and_the_stated_rules():
   # a leg in stance behind a loaded other leg is in liftoff
   st, lo = reflex.gait_states(p, jnp.array([0.5, 0.5]), jnp.array([-0.2, 0.1]))
   assert bool(st.all()) and bool(lo[0]) and not bool(lo[1])
+
+
+def test_the_reports_fall_kinds_are_the_walkers():
+  """report/ names the walker's fall kinds without importing physics/: the two lists agree."""
+  from hipexo_jax.physics.walker import sim as W
+  from hipexo_jax.report import summary
+  assert summary.FALL_KINDS == W.FALL_KINDS

@@ -1,6 +1,7 @@
 """The `hipexo` commands, one function each (`cmd_<name>`): a thin layer over the library. This
 module imports JAX and MuJoCo; `main.py` imports it only once the arguments are parsed."""
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -376,8 +377,10 @@ def _where(args) -> dict:
 def _study_spec(args, personalizer=None, **defaults):
   """The StudySpec of --config and the command-line overrides (`personalizer`: the method where
   the config names none)."""
-  return config.study_spec(args.config, defaults,
+  spec = config.study_spec(args.config, defaults,
                            {k: getattr(args, k, None) for k in ("subjects", "seed", "chunk_size")}, personalizer)
+  human = getattr(args, "human", None)
+  return spec if human is None else dataclasses.replace(spec, protocol=spec.protocol.replace(human=human))
 
 
 def _fmt(v, spec: str) -> str:
@@ -457,6 +460,11 @@ def cmd_run(args):
           f"{_fmt(st['success_rate'], '5.2f')} [{lo:.2f}, {hi:.2f}] {_fmt(st['median_action_updates'], '14.1f')} "
           f"{_fmt(st['median_assisted_time_s'], '15.1f')} {_fmt(_pct(st['median_effort_reduction']), '15.1f')}")
   print(f"  {_table_note(spec.protocol)}; updates: action updates to converge, median of the converged")
+  if "falls" in summary:
+    f = summary["falls"]
+    kinds = ", ".join(f"{k} {v}" for k, v in f["kinds"].items())
+    print(f"  the walker fell: {f['fell']} of {f['subjects']}" + (f" ({kinds}; median at {f['median_fall_time_s']:.1f} s)"
+                                                                  if f["fell"] else ""))
   print(f"wrote {', '.join(str(x) for x in [path, pathlib.Path(args.out) / 'summary.json', *figures])}")
 
 

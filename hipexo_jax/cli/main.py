@@ -49,6 +49,9 @@ def _add_study_args(p, out: str, chunk: int):
                  help=f"subjects per compiled chunk, each written atomically (default: the config's, else "
                       f"min({chunk}, subjects))")
   p.add_argument("--out", default=out, help="folder of the study (resumable: finished chunks are kept)")
+  p.add_argument("--human", choices=limits.HUMANS, default=None,
+                 help="the wearer (overrides the config's [protocol] human; default tracked): legs that track a "
+                      "normative gait, or the muscle-driven reflex walker (docs/walker.md), whose falls are counted")
   p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout (no progress)")
   _add_quiet_arg(p)
 

@@ -16,12 +16,15 @@ this order (the first that fits):
    with in-tolerance runs too short for the rule: the window noise broke the run;
 5. `far_at_cap`: none of these: still far from the target at the cap.
 
-Converged subjects are `converged`. The thresholds are ours; they are fields of `classify`.
+Converged subjects are `converged`. A walker (`human = "walker"`) that fell before it converged is
+`fell`, whatever its records show (its protocol ended at the fall); the tracked human cannot fall
+and its tables have no such row. The thresholds are ours; they are fields of `classify`.
 """
 
 import numpy as np
 
 CLASSES = ("converged", "pinned_at_bound", "learner_stuck", "target_moved", "noise_broke_run", "far_at_cap")
+FELL = "fell"  # a walker's class on top of these (module docstring)
 
 
 def _runs(mask):
@@ -89,14 +92,18 @@ def classify(ds, eta_target: float, tol: float, stop_count: int, bounds, tail: i
     bad = ds["rejected_policy_updates"].values + ds["unstable_policy_updates"].values
     tot = bad + ds["policy_updates"].values
     rej = np.where(tot > 0, bad / np.maximum(tot, 1), 0.0)
-  return np.array([classify_one(ds["eta"].values[s], ds["t_peak"].values[s], ds["t_offset"].values[s],
+  fell = ds["fell"].values.astype(bool) if "fell" in ds else np.zeros(n, bool)
+  return np.array([FELL if fell[s] and not bool(ds["converged"].values[s]) else
+                   classify_one(ds["eta"].values[s], ds["t_peak"].values[s], ds["t_offset"].values[s],
                                 bool(ds["converged"].values[s]), eta_target, tol, stop_count, bounds,
                                 float(rej[s]), tail) for s in range(n)])
 
 
-def table(classes, models) -> dict:
-  """{model or "all": {class: count}} with every class listed (zeros included)."""
-  out = {"all": {c: int(np.sum(classes == c)) for c in CLASSES}}
+def table(classes, models, walker: bool = False) -> dict:
+  """{model or "all": {class: count}} with every class listed (zeros included; `fell` for a walker
+  study)."""
+  names = CLASSES + ((FELL,) if walker else ())
+  out = {"all": {c: int(np.sum(classes == c)) for c in names}}
   for m in np.unique(models):
-    out[str(m)] = {c: int(np.sum((classes == c) & (models == m))) for c in CLASSES}
+    out[str(m)] = {c: int(np.sum((classes == c) & (models == m))) for c in names}
   return out

@@ -6,6 +6,10 @@ import numpy as np
 
 from hipexo_jax.report import failures
 
+# the walker's fall kinds, in the order of its `fall_kind` index (`physics.walker.sim.FALL_KINDS`;
+# report/ sits beside physics/ and does not import it: tests/test_walker.py checks the two agree)
+FALL_KINDS = ("none", "collapse", "trunk", "off_back", "off_front")
+
 
 def _reduction(ds, name: str, mask):
   """Median over subjects of 1 − assisted / zero-torque `name` (None where the dataset has none)."""
@@ -51,11 +55,22 @@ def summarize(ds) -> dict:
   out = stats(everyone)
   out["by_adaptation_model"] = {str(m): stats(models == m) for m in np.unique(models)}
   if "failure_class" in ds:  # why the others did not converge (`failures.py`), overall and per model
-    out["failure_classes"] = failures.table(ds["failure_class"].values, models)
+    out["failure_classes"] = failures.table(ds["failure_class"].values, models, walker="fell" in ds)
+  if "fell" in ds:  # the walker: who fell, how and when (`walker.sim.FALL_KINDS`), never dropped
+    out["falls"] = falls(ds)
   out["seed"] = int(ds.attrs["seed"])
   out["config"] = json.loads(ds.attrs["config"])
   out["git_commit"] = ds.attrs["git_commit"]
   return out
+
+
+def falls(ds) -> dict:
+  """A walker study's falls: how many of the subjects, of which kind, and when (simulated s)."""
+  fell = ds["fell"].values.astype(bool)
+  kinds = [FALL_KINDS[int(k)] for k in ds["fall_kind"].values[fell]]
+  t = ds["fall_time_s"].values[fell]
+  return {"fell": int(fell.sum()), "subjects": int(len(fell)), "kinds": {k: kinds.count(k) for k in sorted(set(kinds))},
+          "median_fall_time_s": float(np.median(t)) if len(t) else None}
 
 
 def title(ds) -> str:
