@@ -220,18 +220,27 @@ def figure(res: dict, path: pathlib.Path):
   return plots.save(fig, path)
 
 
+def _finished(spec, folder: pathlib.Path) -> int:
+  """A method's finished leading chunks; a committed result keeps only its sealed study.nc (the
+  chunk files are not in git: results/README.md), which counts as all of them once trusted."""
+  if (folder / "study.nc").is_file() and not (folder / "chunks").is_dir():
+    runner.stored(spec, folder)  # refused in one line unless intact and this spec's
+    return spec.n_chunks
+  return runner.finished_chunks(spec, folder)
+
+
 def report(named: list, base, out: pathlib.Path, prior) -> dict:
   """Every method on the leading chunks it has finished (its own n), the gap and share of the
   optimum on those of them whose landscapes are finished, paired tests on the subjects both have."""
   import xarray as xr
-  have = {n: runner.finished_chunks(sp, out / "test" / n) for n, sp in named}
+  have = {n: _finished(sp, out / "test" / n) for n, sp in named}
   land_parts = 0
   while land_parts < named[0][1].n_chunks and land_spec_path(out, land_parts).exists():
     land_parts += 1
   if max(have.values()) == 0 or land_parts == 0:
     raise ValueError(f"out={str(out)!r} is not allowed with --report: no part is finished by a method and its landscapes yet")
   studies = {n: runner.partial_dataset(sp, out / "test" / n, have[n]) if have[n] < sp.n_chunks
-             else dataset.load(out / "test" / n / "study.nc") for n, sp in named if have[n]}
+             else runner.stored(sp, out / "test" / n) for n, sp in named if have[n]}
   land = xr.concat([xr.load_dataset(land_spec_path(out, k)) for k in range(land_parts)], "subject")
   for ds in studies.values():
     k = min(ds.sizes["subject"], land.sizes["subject"])

@@ -94,3 +94,17 @@ def test_the_checker_sees_an_upward_import(tmp_path, monkeypatch):
     assert "core.bad imports hipexo_jax.study.spec" in str(e)
   else:
     raise AssertionError("an upward import passed")
+
+
+TREE_LIMIT_BYTES = 48 * 2 ** 20  # the checkout a device call carries (its limit 64 MiB), with room
+
+
+def test_the_tracked_tree_travels():
+  """Every file git tracks, together, under 48 MiB: a device call sends the working tree (limit
+  64 MiB), and every clone carries it; studies keep their sealed study.nc, not their chunk files
+  (results/README.md)."""
+  import subprocess
+  root = PKG.parent
+  files = subprocess.run(["git", "ls-files", "-z"], cwd=root, capture_output=True, check=True).stdout.split(b"\0")
+  total = sum((root / f.decode()).stat().st_size for f in files if f and (root / f.decode()).is_file())
+  assert total < TREE_LIMIT_BYTES, f"{total / 2 ** 20:.1f} MiB tracked"

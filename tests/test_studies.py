@@ -3,6 +3,7 @@
 `slow`."""
 
 import importlib
+import json
 import os
 import pathlib
 import subprocess
@@ -251,3 +252,18 @@ def test_metabolic_hilo_table_is_the_reports_numbers():
   table = metabolic_hilo.markdown_table(json.loads((ROOT / "results" / "hilo256" / "hilo.json").read_text())["methods"])
   doc = (ROOT / "docs" / "hilo.md").read_text()
   assert all(line in doc for line in table.splitlines()), "docs/hilo.md's table is not the committed hilo.json's"
+
+
+@pytest.mark.slow
+def test_the_hilo_report_from_what_is_kept(tmp_path):
+  """results/hilo256 keeps each method's sealed study.nc, not its chunk files: `--report` on a copy
+  of what is committed gives the committed hilo.json's methods and subjects exactly."""
+  import shutil
+  src = ROOT / "results" / "hilo256"
+  out = tmp_path / "hilo256"
+  shutil.copytree(src, out)
+  assert not list(out.glob("test/*/chunks"))
+  subprocess.run([sys.executable, str(ROOT / "studies" / "metabolic_hilo.py"), "--subjects", "256", "--chunk-size", "16",
+                  "--report", "--out", str(out)], check=True, capture_output=True)
+  got, want = (json.loads((d / "hilo.json").read_text()) for d in (out, src))
+  assert got["methods"] == want["methods"] and got["held_out"] == want["held_out"]
