@@ -40,6 +40,8 @@ def main(argv=None):
   ap.add_argument("--checkpoint", default="out/walker/x.npy")
   ap.add_argument("--write", action="store_true", help="check the best and write the package's asset")
   ap.add_argument("--check-seconds", type=float, default=60.0)
+  ap.add_argument("--budget-s", type=float, default=None, help="stop after the generation that passes this wall time")
+  ap.add_argument("--history", help="write the per-generation history (JSON) here")
   args = ap.parse_args(argv)
   import hipexo_jax  # noqa: F401  (quiet mjx import)
   from hipexo_jax.experiment import walker_tune as T
@@ -50,9 +52,17 @@ def main(argv=None):
   x0 = np.load(args.x0) if args.x0 else None
   t0 = time.time()
   if args.generations > 0:
+    def keep(x, cost):  # atomic: a run stopped mid-write leaves the last whole checkpoint
+      tmp = ckpt.with_name(ckpt.stem + ".tmp.npy")
+      np.save(tmp, x)
+      tmp.replace(ckpt)
     r = T.tune([tuple(b) for b in NOMINAL["bodies"]], args.seconds, args.generations, args.popsize, args.sigma,
-               args.seed, x0=x0, on_best=lambda x, c: np.save(ckpt, x), log=lambda s: print(s, flush=True))
+               args.seed, x0=x0, on_best=keep, log=lambda s: print(s, flush=True), budget_s=args.budget_s)
     x = r.x
+    if args.history:
+      pathlib.Path(args.history).write_text(json.dumps({"command": "python " + " ".join(sys.argv), "history": r.history,
+                                                         "best_cost": r.cost}) + "
+")
     print(f"best cost {r.cost:.4f} after {args.generations} generations, {time.time() - t0:.0f} s", flush=True)
   else:
     x = x0

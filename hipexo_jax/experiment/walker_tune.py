@@ -5,13 +5,18 @@ drift clip) and the start posture's offsets (`sim.START`), in units scaled per e
 one step size fits all. Each candidate walks every body of a class at once (one vmapped, compiled
 loop over candidates × bodies), and scores (`walk_cost`)
 
-    J = [fell] (10 + 100 (1 − t_fall / T)) + CoT + 5 ((v̄ − v) / v)² + 2 x_T² + 2 mean θ²
+    J = [fell] (10 + 100 (1 − t_fall / T)) + [walked] (CoT + 5 ((v̄ − v) / v)² + 2 x_T² + 2 mean θ²)
+        + 5 slip + 10 [1 − strides / (MIN_STRIDE_HZ · t_w)]⁺²
 
-averaged over the bodies: any fall costs more than any walk; then the cost of transport of the
-modelled muscles (metabolic energy / (m g · distance), the belt's distance), the speed error over
-the second half (v̄ the walking speed relative to the belt), the drift on the treadmill at the end
-(m), and the trunk's lean (rad). SCONE's gait measure (Geijtenbeek 2019) has the same parts. The
-search is Hansen's CMA-ES (`cma`, pycma; Hansen 2016, arXiv:1604.00772).
+averaged over the bodies: any fall costs more than any walk; for the walks that did not fall, the
+cost of transport of the modelled muscles (metabolic energy / (m g · distance), the belt's
+distance), the speed error over the second half (v̄ the walking speed relative to the belt), the
+drift on the treadmill at the end (m) and the trunk's lean (rad); for every walk, fallen or not,
+over its time t_w from 1 s on, the feet's friction work per distance and weight (a foot that
+slides instead of stepping: the searches found skating on one stance foot without it) and too few
+strides of either leg (a heel strike is a stance onset). SCONE's gait measure (Geijtenbeek 2019)
+has the same kind of parts. The search is Hansen's CMA-ES (`cma`, pycma; Hansen 2016,
+arXiv:1604.00772).
 """
 
 import dataclasses
@@ -32,6 +37,8 @@ from hipexo_jax.physics.walker import sim as W
 
 SEARCH = tuple(f for f in reflex.FIELDS if f != "drift_max") + tuple(f"start_{s}" for s in W.START)
 BLOCK = 100  # steps per scan block of the walk loop
+MIN_STRIDE_HZ = 0.6  # strides per second below which a walk is penalized (people walk ~0.8-1 Hz)
+SETTLE_STEPS = 1000  # the slip and the strides count from 1 s on (the start posture settles)
 
 
 def _scale(name: str, value: float) -> float:
@@ -80,6 +87,8 @@ class WalkScore:
   gluteus_rms: jax.Array  # RMS left gluteus activation
   hip_range_rad: jax.Array  # left hip flexion range over the late half
   grf_peak_bw: jax.Array  # largest vertical ground force of the left foot, body weights
+  slip: jax.Array  # friction work of the feet / (m g · distance), from 1 s on
+  strides: jax.Array  # heel strikes (stance onsets) of the leg with fewer, from 1 s on
   cost: jax.Array  # the tuning cost (module docstring)
 
 
@@ -88,9 +97,10 @@ def walk(m, p: W.WalkerParams, inputs: tracked.SimInputs, key, n_steps: int) -> 
   half = n_steps // 2
   key, k0 = jax.random.split(key)
   state = W.init(m, p, inputs, k0)
-  # sums: metabolic, ẋ, glut a², η, peak power, stride, cycles (late); θ² (all); hip min, max, grf max
-  acc = jnp.zeros(8)
-  ext = jnp.array([jnp.inf, -jnp.inf, 0.0])
+  # sums: metabolic, ẋ, glut a², η, peak power, stride, cycles (late); θ² (all); slip (late); heel
+  # strikes of each leg (late); hip min, max, grf max; last step's stance of each leg
+  acc = jnp.zeros(11)
+  ext = jnp.array([jnp.inf, -jnp.inf, 0.0, 1.0, 1.0])
 
   def block(carry):
     state, acc, ext, i, key = carry
@@ -98,16 +108,21 @@ def walk(m, p: W.WalkerParams, inputs: tracked.SimInputs, key, n_steps: int) -> 
     def body(c, k):
       s, a, e, j = c
       s, out = W.step(m, p, s, inputs, k)
+      settled = ((j >= SETTLE_STEPS) & ~s.fall.fallen).astype(jnp.float32)
+      strike = (out.stance & (e[3:] < 0.5)).astype(jnp.float32) * settled
       late = (j >= half) & ~s.fall.fallen
       lf = late.astype(jnp.float32)
       cyc = out.cycle
       hit = (cyc.complete[0] & late).astype(jnp.float32)
       a = a + jnp.stack([lf * out.metabolic_w, lf * out.qvel[0], lf * out.activation[0, 0] ** 2,
                          hit * jnp.nan_to_num(cyc.eta[0]), hit * cyc.peak_power_w[0], hit * cyc.duration_s[0], hit,
-                         (~s.fall.fallen).astype(jnp.float32) * out.qpos[2] ** 2])
+                         (~s.fall.fallen).astype(jnp.float32) * out.qpos[2] ** 2, settled * out.slip_w,
+                         strike[0], strike[1]])
       hip = out.qpos[B.HIP[0]]
-      e = jnp.stack([jnp.where(late, jnp.minimum(e[0], hip), e[0]), jnp.where(late, jnp.maximum(e[1], hip), e[1]),
-                     jnp.where(late, jnp.maximum(e[2], out.grf_n[0, 1]), e[2])])
+      e = jnp.concatenate([jnp.stack([jnp.where(late, jnp.minimum(e[0], hip), e[0]),
+                                      jnp.where(late, jnp.maximum(e[1], hip), e[1]),
+                                      jnp.where(late, jnp.maximum(e[2], out.grf_n[0, 1]), e[2])]),
+                           out.stance.astype(jnp.float32)])
       return (s, a, e, j + 1), None
     (state, acc, ext, i), _ = jax.lax.scan(body, (state, acc, ext, i), jax.random.split(sub, BLOCK))
     return state, acc, ext, i, key
@@ -128,12 +143,19 @@ def walk(m, p: W.WalkerParams, inputs: tracked.SimInputs, key, n_steps: int) -> 
   per = lambda x: jnp.where(cycles > 0, x / jnp.maximum(cycles, 1.0), jnp.nan)
   fallen = state.fall.fallen
   fall_cost = jnp.where(fallen, 10.0 + 100.0 * (1.0 - jnp.minimum(state.fall.time_s, t_end) / t_end), 0.0)
+  weight_distance = p.body.mass_kg * contact.GRAVITY * p.belt_mps
+  n_settled = jnp.maximum(jnp.minimum(i, n_steps) - SETTLE_STEPS, 1)
+  slip = acc[8] / n_settled / weight_distance
+  strides = jnp.minimum(acc[9], acc[10])
+  few = jnp.maximum(1.0 - strides / (MIN_STRIDE_HZ * n_settled * p.dt), 0.0)
   walk_cost = jnp.where(fallen, 0.0, cot + 5.0 * speed_err ** 2 + 2.0 * drift ** 2 + 2.0 * lean ** 2)
+  gait_cost = 5.0 * slip + 10.0 * few ** 2  # walked or fallen: stepping, not skating
   return WalkScore(fallen=fallen, fall_kind=state.fall.kind, fall_time_s=state.fall.time_s,
                    walked_s=jnp.minimum(i, n_steps) * p.dt, metabolic_w=met, cot=cot, speed_error=speed_err,
                    drift_m=drift, lean_rad=lean, eta=per(acc[3]), peak_power_w=per(acc[4]), stride_s=per(acc[5]),
                    cycles=cycles, gluteus_rms=jnp.sqrt(acc[2] / n_late), hip_range_rad=ext[1] - ext[0],
-                   grf_peak_bw=ext[2] / (p.body.mass_kg * contact.GRAVITY), cost=fall_cost + walk_cost)
+                   grf_peak_bw=ext[2] / (p.body.mass_kg * contact.GRAVITY), slip=slip, strides=strides,
+                   cost=fall_cost + walk_cost + gait_cost)
 
 
 def make_evaluator(bodies, n_steps: int, mode: str = "zero-torque", timing_pct=(25.0, 35.0)):
@@ -166,10 +188,11 @@ class TuneResult:
 
 
 def tune(bodies, seconds: float, generations: int, popsize: int = 32, sigma: float = 1.0, seed: int = 0,
-         base=None, x0=None, mode: str = "zero-torque", log=print, on_best=None) -> TuneResult:
+         base=None, x0=None, mode: str = "zero-torque", log=print, on_best=None,
+         budget_s: float | None = None) -> TuneResult:
   """CMA-ES over `SEARCH` for the bodies of one class: each generation `popsize` candidates, each
   walking every body for `seconds` at its speed. `on_best(x, cost)` is called at each improvement
-  (a checkpoint)."""
+  (a checkpoint). `budget_s`: stop after the generation that passes this much wall time."""
   import cma  # deferred: only the tuning needs it
   base = base_vector() if base is None else np.asarray(base, np.float32)
   evaluate = make_evaluator(bodies, int(round(seconds / 1e-3)), mode)
@@ -194,6 +217,8 @@ def tune(bodies, seconds: float, generations: int, popsize: int = 32, sigma: flo
     log(f"gen {g + 1}: best {best_cost:.3f} median {np.median(cost):.3f} walked {walked:.2f} "
         f"fall t {np.asarray(score.fall_time_s)[i].round(2)} cot {np.asarray(score.cot)[i].round(3)} "
         f"({time.time() - t0:.0f} s)")
+    if budget_s is not None and time.time() - t0 > budget_s:
+      break
   return TuneResult(x=best, base=base, cost=best_cost, history=history)
 
 
@@ -232,6 +257,7 @@ def summary(r: WalkScore, body_mass_kg: float, worn: bool = True) -> dict:
       "stride_s": mean(r.stride_s), "cycles": mean(r.cycles), "gluteus_rms": mean(r.gluteus_rms),
       "hip_range_deg": float(np.rad2deg(mean(r.hip_range_rad))), "grf_peak_bw": mean(r.grf_peak_bw),
       "speed_error": mean(r.speed_error), "drift_m": mean(r.drift_m), "lean_rms_rad": mean(r.lean_rad),
+      "slip": mean(r.slip), "strides": mean(r.strides),
       "units": ("metabolic: the walker's 14 muscles (Umberger 2010), second half of the walk; eta, power, stride: "
                 "the exo's left side (its detected cycles); gluteus: left gluteus maximus activation RMS"),
   }

@@ -57,6 +57,7 @@ class ContactOut:
   force: jax.Array  # (2 legs, 2 points, 2) ground force on each point (x, z), N
   qfrc: jax.Array  # (nq,) the generalized forces of those forces
   anchor: jax.Array  # (2, 2) the stuck points' x, m (the next step's state)
+  slip_w: jax.Array  # power the tangential forces dissipate, Σ |F_t v|, W (≈ 0 for a foot that sticks)
 
 
 def forces(p: ContactParams, body: B.WalkerBody, qpos, qvel, anchor, belt_mps, dt) -> ContactOut:
@@ -81,4 +82,4 @@ def forces(p: ContactParams, body: B.WalkerBody, qpos, qvel, anchor, belt_mps, d
   ft = jnp.where(on, ft_c, 0.0)
   force = jnp.stack([ft, fn], -1)
   (qfrc,) = jax.linear_transpose(tangent, qpos)(force)
-  return ContactOut(force=force, qfrc=qfrc, anchor=anchor)
+  return ContactOut(force=force, qfrc=qfrc, anchor=anchor, slip_w=jnp.sum(jnp.abs(ft * vx)))

@@ -99,6 +99,7 @@ class WalkerOutputs:
   qpos: jax.Array
   qvel: jax.Array
   stance: jax.Array  # (2,) bool
+  slip_w: jax.Array  # power the feet's friction dissipates, W (`contact.ContactOut.slip_w`)
   fall: Fall
 
 
@@ -246,7 +247,7 @@ def step(m: mjx.Model, p: WalkerParams, state: WalkerState, inputs: tracked.SimI
                     ctrl=ctrl, sums=sums, fall=_fall(p, state, qpos), time_s=state.time_s + p.dt)
   out = WalkerOutputs(cycle=cycle, effort_rms_nm=extensor, muscle=muscle_cycle, metabolic_w=metabolic, activation=a, grf_n=jnp.sum(ground.force, 1),
                       tau_int_nm=tau_int, tau_motor_nm=tau_motor, muscle_torque_nm=legs.torque_nm, qpos=qpos,
-                      qvel=qvel, stance=stance, fall=new.fall)
+                      qvel=qvel, stance=stance, slip_w=ground.slip_w, fall=new.fall)
   return new, out
 
 
