@@ -75,6 +75,18 @@ def test_hunt_crossley_and_friction_closed_forms():
     np.testing.assert_allclose(stick.force[..., 0], -float(p.tangent_n_m) * 0.001, rtol=1e-3)
     slide = contact.forces(p, body, q, jnp.zeros(B.NQ), anchor - 0.5, 0.0, 1e-3)
     np.testing.assert_allclose(np.abs(slide.force[..., 0]), contact.FRICTION * slide.force[..., 1], rtol=1e-5)
+  # a slide that stops leaves the spring holding at most μ F_n against the slide, never along it
+  for mass, height in BODIES:
+    body = jax.tree.map(jnp.asarray, B.body_values(mass, height))
+    p = contact.params(mass)
+    q = jnp.zeros(B.NQ)
+    q = q.at[B.ROOT_Z].set(-float(B.contact_points(body, q)[..., 1].min()) - contact.SINK_M)
+    anchor = B.contact_points(body, q)[..., 0]
+    fast = contact.forces(p, body, q, jnp.zeros(B.NQ).at[B.ROOT_X].set(3.0), anchor, 0.0, 1e-3)
+    assert bool(jnp.all(fast.force[..., 0] < 0))  # sliding forward: friction backward
+    stopped = contact.forces(p, body, q, jnp.zeros(B.NQ), fast.anchor, 0.0, 1e-3)
+    assert bool(jnp.all(stopped.force[..., 0] <= 0))
+    np.testing.assert_allclose(-stopped.force[..., 0], contact.FRICTION * stopped.force[..., 1], rtol=1e-4)
   # off the ground: no force, the anchor follows the point
   body = jax.tree.map(jnp.asarray, B.body_values(80.0, 1.72))
   q = jnp.zeros(B.NQ).at[B.ROOT_Z].set(2.0)

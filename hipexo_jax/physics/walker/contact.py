@@ -76,8 +76,10 @@ def forces(p: ContactParams, body: B.WalkerBody, qpos, qvel, anchor, belt_mps, d
   limit = p.friction * fn
   slide = jnp.abs(ft) > limit
   ft_c = jnp.clip(ft, -limit, limit)
-  # sliding: move the anchor so the spring alone holds the friction force
-  anchor_slide = x + (ft_c + p.tangent_ns_m * vx) / p.tangent_n_m
+  # sliding: move the anchor so the spring alone holds the friction force (the damper's share left
+  # out: with it the spring would be stretched by b v / k and, once the slide stops, push the point
+  # on in the direction it slid)
+  anchor_slide = x + ft_c / p.tangent_n_m
   anchor = jnp.where(on, jnp.where(slide, anchor_slide, anchor), x)
   ft = jnp.where(on, ft_c, 0.0)
   force = jnp.stack([ft, fn], -1)
