@@ -61,8 +61,7 @@ def main(argv=None):
     x = r.x
     if args.history:
       pathlib.Path(args.history).write_text(json.dumps({"command": "python " + " ".join(sys.argv), "history": r.history,
-                                                         "best_cost": r.cost}) + "
-")
+                                                         "best_cost": r.cost}) + "\n")
     print(f"best cost {r.cost:.4f} after {args.generations} generations, {time.time() - t0:.0f} s", flush=True)
   else:
     x = x0
