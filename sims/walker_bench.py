@@ -17,12 +17,13 @@ def main(argv=None):
   ap.add_argument("--lanes", type=int, nargs="+", default=[1, 4, 16, 64])
   ap.add_argument("--seconds", type=float, default=2.0)
   ap.add_argument("--out")
+  ap.add_argument("--walker-only", action="store_true", help="skip the tracked human's loop")
   args = ap.parse_args(argv)
   import hipexo_jax  # noqa: F401
   from hipexo_jax.experiment import walker_tune
   rows = []
   for n in args.lanes:
-    r = walker_tune.bench_steps(n, args.seconds)
+    r = walker_tune.bench_steps(n, args.seconds, tracked_too=not args.walker_only)
     rows.append(r)
     print(json.dumps({k: (round(v, 1) if isinstance(v, float) else v) for k, v in r.items()}), flush=True)
   if args.out:

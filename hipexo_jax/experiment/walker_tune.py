@@ -3,15 +3,17 @@
 A candidate is a vector of the reflex gains (`SEARCH`, every field of `reflex.ReflexParams` but the
 drift clip) and the start posture's offsets (`sim.START`), in units scaled per entry (`SCALE`), so
 one step size fits all. Each candidate walks every body of a class at once (one vmapped, compiled
-loop over candidates × bodies), and scores (`walk_cost`)
+loop over candidates × bodies × conditions: zero torque and three assisted timings, `CONDITIONS`),
+and scores
 
-    J = [fell] (10 + 100 (1 − t_fall / T)) + [walked] (CoT + 5 ((v̄ − v) / v)² + 2 x_T² + 2 mean θ²)
-        + 5 slip + 10 [1 − strides / (MIN_STRIDE_HZ · t_w)]⁺²
+    J = [fell] (10 + 100 (1 − t_fall / T)) + [walked] (CoT + 5 ((v̄ − v) / v)² + 2 x_T² + 2 mean θ²
+        + 0.5 [GRF_peak / BW − 1.5]⁺) + 5 slip + 10 [1 − strides / (MIN_STRIDE_HZ · t_w)]⁺²
 
-averaged over the bodies: any fall costs more than any walk; for the walks that did not fall, the
+averaged over the bodies and conditions: any fall costs more than any walk; for the walks that did not fall, the
 cost of transport of the modelled muscles (metabolic energy / (m g · distance), the belt's
 distance), the speed error over the second half (v̄ the walking speed relative to the belt), the
-drift on the treadmill at the end (m) and the trunk's lean (rad); for every walk, fallen or not,
+drift on the treadmill at the end (m), the trunk's lean (rad) and a heel strike's vertical force
+past 1.5 body weights (walking's first peak is 1.1-1.3); for every walk, fallen or not,
 over its time t_w from 1 s on, the feet's friction work per distance and weight (a foot that
 slides instead of stepping: the searches found skating on one stance foot without it) and too few
 strides of either leg (a heel strike is a stance onset). SCONE's gait measure (Geijtenbeek 2019)
@@ -39,6 +41,7 @@ SEARCH = tuple(f for f in reflex.FIELDS if f != "drift_max") + tuple(f"start_{s}
 BLOCK = 100  # steps per scan block of the walk loop
 MIN_STRIDE_HZ = 0.6  # strides per second below which a walk is penalized (people walk ~0.8-1 Hz)
 SETTLE_STEPS = 1000  # the slip and the strides count from 1 s on (the start posture settles)
+GRF_MAX_BW = 1.5  # a vertical ground force peak above this many body weights costs (walking: 1.1-1.3)
 
 
 def _scale(name: str, value: float) -> float:
@@ -86,7 +89,7 @@ class WalkScore:
   cycles: jax.Array  # complete left-side cycles counted
   gluteus_rms: jax.Array  # RMS left gluteus activation
   hip_range_rad: jax.Array  # left hip flexion range over the late half
-  grf_peak_bw: jax.Array  # largest vertical ground force of the left foot, body weights
+  grf_peak_bw: jax.Array  # largest vertical ground force of either foot, body weights
   slip: jax.Array  # friction work of the feet / (m g · distance), from 1 s on
   strides: jax.Array  # heel strikes (stance onsets) of the leg with fewer, from 1 s on
   cost: jax.Array  # the tuning cost (module docstring)
@@ -121,7 +124,7 @@ def walk(m, p: W.WalkerParams, inputs: tracked.SimInputs, key, n_steps: int) -> 
       hip = out.qpos[B.HIP[0]]
       e = jnp.concatenate([jnp.stack([jnp.where(late, jnp.minimum(e[0], hip), e[0]),
                                       jnp.where(late, jnp.maximum(e[1], hip), e[1]),
-                                      jnp.where(late, jnp.maximum(e[2], out.grf_n[0, 1]), e[2])]),
+                                      jnp.where(late, jnp.maximum(e[2], jnp.max(out.grf_n[:, 1])), e[2])]),
                            out.stance.astype(jnp.float32)])
       return (s, a, e, j + 1), None
     (state, acc, ext, i), _ = jax.lax.scan(body, (state, acc, ext, i), jax.random.split(sub, BLOCK))
@@ -148,33 +151,43 @@ def walk(m, p: W.WalkerParams, inputs: tracked.SimInputs, key, n_steps: int) -> 
   slip = acc[8] / n_settled / weight_distance
   strides = jnp.minimum(acc[9], acc[10])
   few = jnp.maximum(1.0 - strides / (MIN_STRIDE_HZ * n_settled * p.dt), 0.0)
-  walk_cost = jnp.where(fallen, 0.0, cot + 5.0 * speed_err ** 2 + 2.0 * drift ** 2 + 2.0 * lean ** 2)
+  grf_bw = ext[2] / (p.body.mass_kg * contact.GRAVITY)
+  walk_cost = jnp.where(fallen, 0.0, cot + 5.0 * speed_err ** 2 + 2.0 * drift ** 2 + 2.0 * lean ** 2
+                        + 0.5 * jnp.maximum(grf_bw - GRF_MAX_BW, 0.0))
   gait_cost = 5.0 * slip + 10.0 * few ** 2  # walked or fallen: stepping, not skating
   return WalkScore(fallen=fallen, fall_kind=state.fall.kind, fall_time_s=state.fall.time_s,
                    walked_s=jnp.minimum(i, n_steps) * p.dt, metabolic_w=met, cot=cot, speed_error=speed_err,
                    drift_m=drift, lean_rad=lean, eta=per(acc[3]), peak_power_w=per(acc[4]), stride_s=per(acc[5]),
                    cycles=cycles, gluteus_rms=jnp.sqrt(acc[2] / n_late), hip_range_rad=ext[1] - ext[0],
-                   grf_peak_bw=ext[2] / (p.body.mass_kg * contact.GRAVITY), slip=slip, strides=strides,
+                   grf_peak_bw=grf_bw, slip=slip, strides=strides,
                    cost=fall_cost + walk_cost + gait_cost)
 
 
-def make_evaluator(bodies, n_steps: int, mode: str = "zero-torque", timing_pct=(25.0, 35.0)):
-  """f(xs (pop, dim), base (dim,), key) -> WalkScore (pop, n_bodies): every candidate on every body
-  (mass kg, height m, speed m/s), one compiled call."""
-  m, axes, p = build.batch(bodies)
-  inputs = tracked.inputs(mode, timing_pct)
-  n_b = len(bodies)
+# The conditions a candidate walks: zero torque, and assistance at the paper's timing and at two
+# corners of the timing box (the earliest and the latest profile), ramped in over 3 detected cycles.
+CONDITIONS = (("zero-torque", (25.0, 35.0)), ("assist", (25.0, 35.0)), ("assist", (15.0, 30.0)),
+              ("assist", (40.0, 55.0)))
 
-  def one(x, base, pb, mb, key):
+
+def make_evaluator(bodies, n_steps: int, conditions=CONDITIONS):
+  """f(xs (pop, dim), base (dim,), key) -> WalkScore (pop, n_bodies · n_conditions): every candidate
+  on every body (mass kg, height m, speed m/s) in every condition (mode, (t_peak, t_offset)), one
+  compiled call."""
+  pairs = [(b, c) for b in bodies for c in conditions]
+  m, axes, p = build.batch([b for b, _ in pairs])
+  inputs = jax.tree.map(lambda *x: jnp.stack(x), *[tracked.inputs(mode, t) for _, (mode, t) in pairs])
+  n = len(pairs)
+
+  def one(x, base, pb, mb, u, key):
     rp, start = decode(x, base)
-    return walk(mb, pb.replace(reflex=rp, start=start), inputs, key, n_steps)
+    return walk(mb, pb.replace(reflex=rp, start=start), u, key, n_steps)
 
-  per_body = jax.vmap(one, in_axes=(None, None, 0, axes, 0))
+  per_lane = jax.vmap(one, in_axes=(None, None, 0, axes, 0, 0))
 
   @jax.jit
   def evaluate(xs, base, key):
-    keys = jax.random.split(key, n_b)
-    return jax.vmap(lambda x: per_body(x, base, p, m, keys))(xs)
+    keys = jax.random.split(key, n)
+    return jax.vmap(lambda x: per_lane(x, base, p, m, inputs, keys))(xs)
 
   return evaluate
 
@@ -188,14 +201,16 @@ class TuneResult:
 
 
 def tune(bodies, seconds: float, generations: int, popsize: int = 32, sigma: float = 1.0, seed: int = 0,
-         base=None, x0=None, mode: str = "zero-torque", log=print, on_best=None,
+         base=None, x0=None, conditions=CONDITIONS, log=print, on_best=None,
          budget_s: float | None = None) -> TuneResult:
   """CMA-ES over `SEARCH` for the bodies of one class: each generation `popsize` candidates, each
-  walking every body for `seconds` at its speed. `on_best(x, cost)` is called at each improvement
-  (a checkpoint). `budget_s`: stop after the generation that passes this much wall time."""
+  walking every body in every condition (`CONDITIONS`: zero torque and three assisted timings) for
+  `seconds` at its speed; a candidate's cost is the mean over them. `on_best(x, cost)` is called at
+  each improvement (a checkpoint). `budget_s`: stop after the generation that passes this much wall
+  time."""
   import cma  # deferred: only the tuning needs it
   base = base_vector() if base is None else np.asarray(base, np.float32)
-  evaluate = make_evaluator(bodies, int(round(seconds / 1e-3)), mode)
+  evaluate = make_evaluator(bodies, int(round(seconds / 1e-3)), conditions)
   es = cma.CMAEvolutionStrategy(np.zeros(len(SEARCH)) if x0 is None else x0, sigma,
                                 {"popsize": popsize, "seed": seed + 1, "verbose": -9})
   key = jax.random.PRNGKey(seed)
@@ -263,7 +278,7 @@ def summary(r: WalkScore, body_mass_kg: float, worn: bool = True) -> dict:
   }
 
 
-def bench_steps(lanes: int, seconds: float = 2.0, repeats: int = 2) -> dict:
+def bench_steps(lanes: int, seconds: float = 2.0, repeats: int = 2, tracked_too: bool = True) -> dict:
   """Subject-steps per second of the walker's 1 kHz step beside the tracked human's, both in
   zero-torque mode over `lanes` bodies (a spread of the accepted box) in one vmapped scan of
   `seconds`; compile apart (the ahead-of-time compile's wall time), the best of `repeats` calls."""
@@ -282,7 +297,7 @@ def bench_steps(lanes: int, seconds: float = 2.0, repeats: int = 2) -> dict:
     return jax.vmap(one, in_axes=(axes, 0, 0))(m, p, keys)
 
   subj = [subjects_lib.Subject(body_mass_kg=b[0], height_m=b[1], speed_mps=b[2]) for b in bodies]
-  tb = batch_lib.build(subj)
+  tb = batch_lib.build(subj) if tracked_too else None
 
   def tracked_run(m, p, keys):
     def one(mb, pb, key):
@@ -292,7 +307,10 @@ def bench_steps(lanes: int, seconds: float = 2.0, repeats: int = 2) -> dict:
     return jax.vmap(one, in_axes=(model.unflatten_axes(tb.model, tb.axes), 0, 0))(m, p, keys[:tb.size])
 
   out = {"lanes": lanes, "seconds": seconds, "backend": jax.default_backend()}
-  for name, fn, args in (("walker", walker_run, (m, p, keys)), ("tracked", tracked_run, (tb.model, tb.sim, keys[:tb.size]))):
+  runs = [("walker", walker_run, (m, p, keys))]
+  if tracked_too:
+    runs.append(("tracked", tracked_run, (tb.model, tb.sim, keys[:tb.size])))
+  for name, fn, args in runs:
     t0 = time.time()
     compiled = jax.jit(fn).lower(*args).compile()
     out[f"{name}_compile_s"] = time.time() - t0
@@ -302,5 +320,6 @@ def bench_steps(lanes: int, seconds: float = 2.0, repeats: int = 2) -> dict:
       jax.block_until_ready(compiled(*args))
       best = min(best, time.time() - t0)
     out[f"{name}_steps_per_s"] = lanes * n / best
-  out["walker_over_tracked"] = out["walker_steps_per_s"] / out["tracked_steps_per_s"]
+  if tracked_too:
+    out["walker_over_tracked"] = out["walker_steps_per_s"] / out["tracked_steps_per_s"]
   return out
