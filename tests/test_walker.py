@@ -201,3 +201,60 @@ def test_the_reports_fall_kinds_are_the_walkers():
   from hipexo_jax.physics.walker import sim as W
   from hipexo_jax.report import summary
   assert summary.FALL_KINDS == W.FALL_KINDS
+
+
+def test_a_body_takes_its_class_gains(monkeypatch):
+  """The shipped classes: a body inside a class's box takes that class's gains, one outside every
+  box the nearest (in half-widths of the boxes); without an asset, the published gains."""
+  from hipexo_jax.physics.walker import tuned
+  box = lambda m, h, v: {"mass_kg": m, "height_m": h, "speed_mps": v}
+  light = {"name": "light", "box": box([30, 70], [1.2, 2.2], [0.4, 2.0]), "reflex": {"g_sol": 1.0},
+           "start": {k: 0.0 for k in tuned.START}}
+  heavy = {"name": "heavy", "box": box([70, 200], [1.2, 2.2], [0.4, 2.0]), "reflex": {"g_sol": 1.5},
+           "start": {k: 0.01 for k in tuned.START}}
+  monkeypatch.setattr(tuned, "classes", lambda: (light, heavy))
+  assert tuned.class_of(50, 1.7, 1.3)["name"] == "light" and tuned.class_of(120, 1.7, 1.3)["name"] == "heavy"
+  assert tuned.class_of(250, 1.7, 1.3)["name"] == "heavy"  # outside: the nearest box
+  rp, start = tuned.for_body(150, 1.9, 1.0)
+  assert float(rp.g_sol) == pytest.approx(1.5) and float(rp.g_gas) == pytest.approx(reflex.PUBLISHED["g_gas"])
+  np.testing.assert_allclose(start, 0.01)
+  monkeypatch.setattr(tuned, "classes", lambda: ())
+  rp, start = tuned.for_body(80, 1.72, 1.3)
+  assert float(rp.g_sol) == pytest.approx(reflex.PUBLISHED["g_sol"]) and float(jnp.abs(start).max()) == 0.0
+
+
+def test_a_walker_without_muscle_drive_collapses_and_the_fall_is_recorded():
+  """Every reflex gain and prestimulation at zero (excitations at their 0.01 floor): nothing holds
+  the body up, it falls within 2 s, as a collapse, and the walk says when; the exo's sensors never
+  see it (the fall is the simulator's truth)."""
+  from hipexo_jax.experiment import walker_tune as T
+  from hipexo_jax.physics import sim as tracked
+  from hipexo_jax.physics.walker import build
+  from hipexo_jax.physics.walker import sim as W
+  limp = reflex.ReflexParams(**{k: jnp.float32(0.0) for k in reflex.FIELDS}).replace(stance_load=jnp.float32(0.1))
+  p = build.walker_params(80.0, 1.72, 1.3, limp)
+  m = build.single(80.0, 1.72)
+  r = jax.jit(lambda k: T.walk(m, p, tracked.inputs("zero-torque", (25.0, 35.0)), k, 2000))(jax.random.PRNGKey(0))
+  assert bool(r.fallen) and W.FALL_KINDS[int(r.fall_kind)] == "collapse"
+  assert 0.0 < float(r.fall_time_s) < 2.0 and float(r.walked_s) == pytest.approx(float(r.fall_time_s), abs=0.11)
+
+
+@pytest.mark.slow
+def test_a_walker_protocol_ends_at_its_fall(monkeypatch):
+  """The protocol on the walker (human = "walker"): a limp walker falls in the zero-torque phase;
+  its protocol ends there, unconverged, and its results say it fell, how and when; a study's
+  failure class for it is `fell`."""
+  from hipexo_jax.experiment import trials
+  from hipexo_jax.experiment.protocol import ProtocolConfig
+  from hipexo_jax.people.subjects import Subject
+  from hipexo_jax.physics.walker import sim as W
+  from hipexo_jax.physics.walker import tuned
+  limp = reflex.ReflexParams(**{k: jnp.float32(0.0) for k in reflex.FIELDS}).replace(stance_load=jnp.float32(0.1))
+  cfg = ProtocolConfig(zero_torque_s=3.0, ramp_cycles=1, window_cycles=2, stop_count=3, max_assist_s=5.0, capacity=8,
+                       metrics_cycles=2, human="walker")
+  monkeypatch.setattr(tuned, "for_body", lambda *b: (limp, jnp.zeros(len(W.START), jnp.float32)))
+  r = trials.run([Subject(), Subject(body_mass_kg=120.0, height_m=1.9)], cfg)
+  assert r["fell"].all() and not r["converged"].any()
+  assert all(W.FALL_KINDS[int(k)] == "collapse" for k in r["fall_kind"])
+  np.testing.assert_allclose(r["sim_time_s"], r["fall_time_s"], atol=0.06)  # the loop stopped at the fall's block
+  assert (r["fall_time_s"] < 3.0).all()
