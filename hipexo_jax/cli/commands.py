@@ -284,6 +284,15 @@ def cmd_bench(args):
     if "same_results" in r:
       print(f"  same per-subject results in every mode: {r['same_results']}")
     return
+  if args.walker:
+    check_range("seconds", args.seconds, 0.01, 60.0)
+    Integer(1)("subjects", args.subjects)
+    r = walker_tune.bench_steps(args.subjects, args.seconds)
+    print(json.dumps(r) if args.json else
+          f"{r['lanes']} lanes on {r['backend']}: walker {r['walker_steps_per_s']:.3e} subject-steps/s (compile "
+          f"{r['walker_compile_s']:.1f} s), tracked {r['tracked_steps_per_s']:.3e} (compile {r['tracked_compile_s']:.1f} s): "
+          f"the walker at {r['walker_over_tracked']:.2f}x")
+    return
   if args.protocol:
     r = bench.protocol_walltime(args.subjects, args.impl)
     print(json.dumps(r) if args.json else

@@ -158,6 +158,9 @@ def parser():
                     help="instead: kernels (fusions, copies, custom calls) per loop iteration of the compiled bare and full loops")
   mode.add_argument("--profile", action="store_true",
                     help="instead: where the full stack's time goes, by source file and line (one traced call of --seconds)")
+  mode.add_argument("--walker", action="store_true",
+                    help="instead: the reflex walker's 1 kHz step (zero torque) beside the tracked human's, "
+                         "--subjects lanes of distinct bodies, compile apart (docs/walker.md)")
   mode.add_argument("--population", type=int, default=None, metavar="N",
                     help="instead: the real job (the whole protocol for N adults, seed 0) in each of --modes "
                          "through --lanes lanes: wall, start-up, subjects/min, subject-steps/s, work efficiency")
