@@ -86,7 +86,8 @@ def main(argv=None):
   old = json.loads(ASSET.read_text()) if ASSET.is_file() else {"classes": []}
   classes = [c for c in old["classes"] if c["name"] != entry["name"]] + [entry]
   tmp = ASSET.with_suffix(".json.tmp")
-  tmp.write_text(json.dumps({"note": "written by sims/tune_walker.py; docs/walker.md", "classes": classes}, indent=1) + "\n")
+  note = "written by sims/tune_walker.py; docs/walker.md"
+  tmp.write_text(json.dumps({"note": note, "classes": classes}, indent=1) + "\n")
   tmp.replace(ASSET)
   print(f"wrote {ASSET}")
   return 0

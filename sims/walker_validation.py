@@ -55,7 +55,8 @@ def walk(args, mode):
   p = build.walker_params(*body, rp, start)
   m = build.single(args.mass, args.height)
   n = int(round(args.seconds / 1e-3))
-  state, out = jax.jit(lambda k: W.rollout(m, p, tracked.inputs(mode, (25.0, 35.0)), k, n))(jax.random.PRNGKey(args.seed))
+  inputs = tracked.inputs(mode, (25.0, 35.0))
+  state, out = jax.jit(lambda k: W.rollout(m, p, inputs, k, n))(jax.random.PRNGKey(args.seed))
   keep = slice(n // 2, n)
   tr = {k: np.asarray(v)[keep] for k, v in (("qpos", out.qpos), ("grf", out.grf_n), ("a", out.activation),
                                            ("stance", out.stance), ("met", out.metabolic_w))}
@@ -91,10 +92,12 @@ def summarize(tr, cyc, mass, speed):
   peaks = {m: float(ph[np.argmax(act[:, :, i].mean(0))]) for m, i in (("GLU", mtu.GLU), ("HFL", mtu.HFL),
                                                                         ("SOL", mtu.SOL), ("TA", mtu.TA))}
   done = cyc["complete"].astype(bool)
-  return {"cycles": int(len(strikes) - 1), "stride_s": float(stride.mean()), "stride_cv": float(stride.std() / stride.mean()),
+  return {"cycles": int(len(strikes) - 1), "stride_s": float(stride.mean()),
+          "stride_cv": float(stride.std() / stride.mean()),
           "stride_length_m": float(stride.mean() * speed), "stance_fraction": float(stance_end / N_PHASE),
-          "kinematics": kin, "mean_cycle_deg": {"hip": mean_j[:, 0].round(1).tolist(), "knee": mean_j[:, 1].round(1).tolist(),
-                                                 "ankle": mean_j[:, 2].round(1).tolist()},
+          "kinematics": kin,
+          "mean_cycle_deg": {"hip": mean_j[:, 0].round(1).tolist(), "knee": mean_j[:, 1].round(1).tolist(),
+                             "ankle": mean_j[:, 2].round(1).tolist()},
           "grf_first_peak_bw": float(first.max()), "grf_second_peak_bw": float(second.max()),
           "grf_mean_cycle_bw": g.round(3).tolist(),
           "metabolic_w_kg": float(tr["met"].mean() / mass), "activation_peak_phase": peaks,
@@ -129,7 +132,8 @@ def main(argv=None):
                        "stride_change_s": asst["stride_s"] - zt["stride_s"]}
   commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
   res["provenance"] = {"command": "python " + " ".join(sys.argv), "git_commit": commit,
-                       "body": [args.mass, args.height, args.speed], "seconds": args.seconds, "gains": args.x0 or "shipped"}
+                       "body": [args.mass, args.height, args.speed], "seconds": args.seconds,
+                       "gains": args.x0 or "shipped"}
   text = json.dumps(res, indent=1)
   if args.out:
     pathlib.Path(args.out).write_text(text + "\n")

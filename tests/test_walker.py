@@ -148,8 +148,8 @@ def test_compliant_soleus_against_scipy():
   for act in (0.05, 0.6):
     a = jnp.full(7, act)
     q_of = lambda t: jnp.asarray([0.0, 0.3, ankle(t)], jnp.float32)
-    vel = jax.jit(lambda f, q: mtu._compliant_velocity(p, mtu.COMPLIANT, mtu.geometry(p, q)[0][jnp.array(mtu.COMPLIANT)],
-                                                       f, a[jnp.array(mtu.COMPLIANT)]))
+    idx = jnp.array(mtu.COMPLIANT)
+    vel = jax.jit(lambda f, q: mtu._compliant_velocity(p, mtu.COMPLIANT, mtu.geometry(p, q)[0][idx], f, a[idx]))
     pair = lambda f: jnp.asarray([0.05, f] if i == 1 else [f, 0.05], jnp.float32)  # the other unit's value unused
     def rhs(t, f):
       return np.asarray(vel(pair(f[0]), q_of(t))[0])[i:i + 1].astype(float)

@@ -55,7 +55,8 @@ def _scale(name: str, value: float) -> float:
 def base_vector(p: reflex.ReflexParams | None = None, start=None) -> np.ndarray:
   p = reflex.published() if p is None else p
   start = np.zeros(len(W.START)) if start is None else np.asarray(start)
-  return np.concatenate([[float(getattr(p, f)) for f in SEARCH if not f.startswith("start_")], start]).astype(np.float32)
+  gains = [float(getattr(p, f)) for f in SEARCH if not f.startswith("start_")]
+  return np.concatenate([gains, start]).astype(np.float32)
 
 
 SCALE = np.array([_scale(n, v) for n, v in zip(SEARCH, base_vector())], np.float32)

@@ -5,7 +5,6 @@ from typing import Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from hipexo_jax.physics import defaults, model
 from hipexo_jax.physics.model import mjx
@@ -24,7 +23,8 @@ def walker_params(body_mass_kg: float, height_m: float, speed_mps: float, reflex
       body=jax.tree.map(jnp.asarray, B.body_values(body_mass_kg, height_m)), contact=contact.params(body_mass_kg),
       muscles=jax.tree.map(jnp.asarray, mtu.params(body_mass_kg, height_m)), reflex=rp,
       exo=defaults.exo_params(**(exo or {})), ctrl=defaults.controller_params(body_mass_kg, **(ctrl or {})),
-      belt_mps=jnp.float32(speed_mps), start=jnp.zeros(7, jnp.float32) if start is None else jnp.asarray(start, jnp.float32))
+      belt_mps=jnp.float32(speed_mps),
+      start=jnp.zeros(7, jnp.float32) if start is None else jnp.asarray(start, jnp.float32))
 
 
 def batch(bodies: Sequence[tuple[float, float, float]], reflex_params=None, start=None, impl=None, exo=None,

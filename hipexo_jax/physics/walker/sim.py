@@ -245,7 +245,8 @@ def step(m: mjx.Model, p: WalkerParams, state: WalkerState, inputs: tracked.SimI
   new = WalkerState(d=d, muscle=mtu.MuscleState(activation=a, fiber_m=fiber),
                     reflex=reflex.push(state.reflex, signals(p, qpos, qvel, legs)), anchor=ground.anchor,
                     ctrl=ctrl, sums=sums, fall=_fall(p, state, qpos), time_s=state.time_s + p.dt)
-  out = WalkerOutputs(cycle=cycle, effort_rms_nm=extensor, muscle=muscle_cycle, metabolic_w=metabolic, activation=a, grf_n=jnp.sum(ground.force, 1),
+  out = WalkerOutputs(cycle=cycle, effort_rms_nm=extensor, muscle=muscle_cycle, metabolic_w=metabolic, activation=a,
+                      grf_n=jnp.sum(ground.force, 1),
                       tau_int_nm=tau_int, tau_motor_nm=tau_motor, muscle_torque_nm=legs.torque_nm, qpos=qpos,
                       qvel=qvel, stance=stance, slip_w=ground.slip_w, fall=new.fall)
   return new, out
