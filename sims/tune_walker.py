@@ -81,8 +81,11 @@ def main(argv=None):
            "provenance": {"commit": commit, "machine": f"{platform.node()}, {os.cpu_count()} cores, CPU",
                           "command": "python " + " ".join(sys.argv),
                           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                          "stage_seconds": args.seconds, "generations": args.generations, "popsize": args.popsize,
-                          "wall_s": round(time.time() - t0, 1)}}
+                          "wall_s": round(time.time() - t0, 1),
+                          **({"stage_seconds": args.seconds, "generations": args.generations, "popsize": args.popsize}
+                             if args.generations > 0 else {}),
+                          **({"from": args.x0} if args.x0 else {}),
+                          "stages": "results/walker_tuning/README.md"}}
   old = json.loads(ASSET.read_text()) if ASSET.is_file() else {"classes": []}
   classes = [c for c in old["classes"] if c["name"] != entry["name"]] + [entry]
   tmp = ASSET.with_suffix(".json.tmp")

@@ -1,0 +1,61 @@
+"""How many of a population the shipped walker carries (docs/walker.md): every subject of the
+`adults` preset walks `--seconds` at zero torque and at each `--timing`, with its class's gains;
+the share that did not fall, and every fall counted and classified (kind, time, body), never dropped:
+
+    python sims/walker_population.py --subjects 256 --seconds 60 --out results/walker_population_256.json
+
+Subjects are the population sampler's (seed `--seed`), so subject i is the same person as in the
+studies; the walker uses their body and speed (not their stride variability or adaptation model)."""
+
+import argparse
+import json
+import pathlib
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("--subjects", type=int, default=64)
+  ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--seconds", type=float, default=60.0)
+  ap.add_argument("--timing", type=float, nargs=2, action="append", metavar=("PEAK", "OFFSET"),
+                  help="assisted timings (%%; default the paper's 25 35)")
+  ap.add_argument("--out")
+  args = ap.parse_args(argv)
+  import hipexo_jax  # noqa: F401
+  from hipexo_jax.experiment import walker_tune as T
+  from hipexo_jax.people import population
+  from hipexo_jax.physics.walker import sim as W
+  subs = population.sample("adults", args.subjects, seed=args.seed)[0]
+  bodies = [(s.body_mass_kg, s.height_m, s.speed_mps) for s in subs]
+  conditions = [("zero-torque", (25.0, 35.0))] + [("assist", tuple(t)) for t in (args.timing or [(25.0, 35.0)])]
+  res = {"subjects": args.subjects, "seed": args.seed, "seconds": args.seconds, "conditions": {}}
+  for mode, timing in conditions:
+    t0 = time.time()
+    r = T.simulate(bodies, mode, timing, args.seconds, args.seed)
+    fell = np.asarray(r.fallen, bool)
+    name = mode if mode == "zero-torque" else f"assist {timing[0]:g}/{timing[1]:g}"
+    falls = [{"subject": i, "kind": W.FALL_KINDS[int(r.fall_kind[i])], "time_s": float(r.fall_time_s[i]),
+              "body_mass_kg": bodies[i][0], "height_m": bodies[i][1], "speed_mps": bodies[i][2]}
+             for i in np.flatnonzero(fell)]
+    kinds = [f["kind"] for f in falls]
+    ok = ~fell
+    res["conditions"][name] = {
+        "walked": int(ok.sum()), "share_walked": float(ok.mean()), "falls": len(falls),
+        "fall_kinds": {k: kinds.count(k) for k in sorted(set(kinds))}, "fall_list": falls,
+        "median_metabolic_w_kg": float(np.median(np.asarray(r.metabolic_w)[ok] / np.array([b[0] for b in bodies])[ok]))
+        if ok.any() else None, "wall_s": round(time.time() - t0, 1)}
+    print(name, json.dumps({k: v for k, v in res["conditions"][name].items() if k != "fall_list"}), flush=True)
+  commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+  res["provenance"] = {"command": "python " + " ".join(sys.argv), "git_commit": commit}
+  if args.out:
+    pathlib.Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
