@@ -193,6 +193,93 @@ def make_evaluator(bodies, n_steps: int, conditions=CONDITIONS):
   return evaluate
 
 
+def make_class_evaluator(class_bodies, popsize: int, n_steps: int, conditions=CONDITIONS):
+  """Many classes in one compiled call: f(xs (K, pop, dim), bases (K, dim), key) -> (WalkScore per
+  lane, lane's class, lane's candidate). Class k's candidates walk only its own bodies
+  (`class_bodies[k]`, any number each) in every condition; its lanes take the keys
+  `split(fold_in(key, k), n_pairs_k)`, as `make_evaluator` with `fold_in(key, k)` does, so one class
+  alone scores as there. A generation of every class fills one batch (the GPU's width)."""
+  lane_body, lane_input, lane_class, lane_cand, lane_pair = [], [], [], [], []
+  for k, bodies in enumerate(class_bodies):
+    pairs = [(b, c) for b in bodies for c in conditions]
+    for j in range(popsize):
+      for q, (b, (mode, t)) in enumerate(pairs):
+        lane_body.append(tuple(b))
+        lane_input.append((mode, tuple(t)))
+        lane_class.append(k)
+        lane_cand.append(j)
+        lane_pair.append(q)
+  m, axes, p = build.batch(lane_body)
+  uniq = {u: tracked.inputs(*u) for u in set(lane_input)}
+  inputs = jax.tree.map(lambda *x: jnp.stack(x), *[uniq[u] for u in lane_input])
+  lane_class, lane_cand, lane_pair = (np.asarray(a, np.int32) for a in (lane_class, lane_cand, lane_pair))
+  n_pairs = max(len(b) for b in class_bodies) * len(conditions)
+
+  def one(x, base, pb, mb, u, key):
+    rp, start = decode(x, base)
+    return walk(mb, pb.replace(reflex=rp, start=start), u, key, n_steps)
+
+  @jax.jit
+  def evaluate(xs, bases, key):
+    keys = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(key, k), n_pairs))(jnp.arange(len(class_bodies)))
+    return jax.vmap(one, in_axes=(0, 0, 0, axes, 0, 0))(
+        xs[lane_class, lane_cand], bases[lane_class], p, m, inputs, keys[lane_class, lane_pair])
+
+  return evaluate, lane_class, lane_cand
+
+
+def lane_means(values, lane_class, lane_cand, shape) -> np.ndarray:
+  """The mean of per-lane `values` over each (class, candidate): (K, pop)."""
+  flat = lane_class * shape[1] + lane_cand
+  n = np.bincount(flat, minlength=shape[0] * shape[1])
+  return (np.bincount(flat, np.asarray(values, float), minlength=shape[0] * shape[1]) / n).reshape(shape)
+
+
+def tune_classes(class_bodies, seconds: float, generations: int, popsize: int = 32, sigma: float = 0.5,
+                 seed: int = 0, x0s=None, strategies=None, conditions=CONDITIONS, log=print, on_generation=None,
+                 budget_s: float | None = None):
+  """One CMA-ES per class (`tune`'s search and cost), every class's generation walked in one
+  batch (`make_class_evaluator`). `x0s` (K, dim): each class's start (default: the published
+  gains); `strategies`: pycma objects to continue (a resumed run). `on_generation(g, strategies,
+  bests, best_costs, walked)` after each generation (a checkpoint). Returns (strategies, bests
+  (K, dim), best costs (K,), history: per generation (seconds, best costs, share walked per
+  class))."""
+  import cma
+  K, dim = len(class_bodies), len(SEARCH)
+  base = base_vector()
+  evaluate, lc, lj = make_class_evaluator(class_bodies, popsize, int(round(seconds / 1e-3)), conditions)
+  if strategies is None:
+    x0s = np.zeros((K, dim)) if x0s is None else np.asarray(x0s)
+    strategies = [cma.CMAEvolutionStrategy(x0s[k], sigma, {"popsize": popsize, "seed": seed + 1 + k, "verbose": -9})
+                  for k in range(K)]
+  bests = np.array([np.asarray(es.result.xbest if es.result.xbest is not None else es.mean) for es in strategies],
+                   np.float32)
+  best_costs = np.array([es.result.fbest if es.result.fbest is not None else np.inf for es in strategies])
+  key = jax.random.PRNGKey(seed + sum(es.countiter for es in strategies))
+  history, t0 = [], time.time()
+  bases = jnp.asarray(np.tile(base, (K, 1)))
+  for g in range(generations):
+    xs = np.stack([np.asarray(es.ask(), np.float32) for es in strategies])
+    key, sub = jax.random.split(key)
+    score = evaluate(jnp.asarray(xs), bases, sub)
+    cost = lane_means(score.cost, lc, lj, (K, popsize))
+    walked = lane_means(~np.asarray(score.fallen), lc, lj, (K, popsize))
+    for k, es in enumerate(strategies):
+      es.tell(list(xs[k].astype(float)), list(cost[k]))
+      i = int(np.argmin(cost[k]))
+      if cost[k, i] < best_costs[k]:
+        bests[k], best_costs[k] = xs[k, i], cost[k, i]
+    best_walked = walked[np.arange(K), np.argmin(cost, 1)]
+    history.append((time.time() - t0, best_costs.tolist(), best_walked.tolist()))
+    log(f"gen {g + 1}: best {np.round(best_costs, 3).tolist()} walked {np.round(best_walked, 2).tolist()} "
+        f"({time.time() - t0:.0f} s)")
+    if on_generation is not None:
+      on_generation(g, strategies, bests, best_costs, best_walked)
+    if budget_s is not None and time.time() - t0 > budget_s:
+      break
+  return strategies, bests, best_costs, history
+
+
 @dataclasses.dataclass
 class TuneResult:
   x: np.ndarray  # the best search vector (scaled units around `base`)
