@@ -106,7 +106,7 @@ def main():
   result = {
       "about": "Written by sims/calibrate.py; read by hipexo_jax.defaults as the package defaults.",
       "date": datetime.date.today().isoformat(),
-      "method": "batched grid search (stage 1: zero-torque over seeds %s; stage 2: assisted landscape)" % (SEEDS,),
+      "method": f"batched grid search (stage 1: zero-torque over seeds {SEEDS}; stage 2: assisted landscape)",
       "grid": GRID,
       "exo": exo,
       "controller": ctrl,

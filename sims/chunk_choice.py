@@ -45,7 +45,7 @@ def main(argv=None):
     for compact in (None, 0.5):
       sched = progress.Schedule(width_of=stream.compacted_width, relative_cost=stream.relative_cost,
                                 threshold=compact, compile_s=a.compile_s)
-      walls, work = [], []
+      walls = []
       for pick in picks:
         compiled, wall = {c}, a.compile_s
         for i in range(0, a.subjects, c):
@@ -65,7 +65,7 @@ def main(argv=None):
         walls.append(wall)
       rows[f"{c}{'_compacted' if compact else ''}"] = {"chunk": c, "compacted": compact is not None,
                                                        "wall_s_median": float(np.median(walls))}
-  for k, r in rows.items():
+  for r in rows.values():
     print(f"chunk {r['chunk']:3d} {'compacted' if r['compacted'] else 'chunked  '}: {r['wall_s_median']:6.0f} s")
   best = min((r for r in rows.values() if r["compacted"]), key=lambda r: r["wall_s_median"])
   print(f"best compacted chunk for {a.subjects} subjects: {best['chunk']}")

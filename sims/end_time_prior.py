@@ -36,11 +36,23 @@ def main(argv=None):
       print(f"{path}: {len(t)} subjects from id {a.first}: too few, left out", file=sys.stderr)
       continue
     q = np.quantile(t, np.linspace(0, 1, 65))
-    entries.append({"protocol": cfg["protocol"], "source": f"{path}, subjects {a.first}-{int(ds['subject'].max())} "
-                    f"({cfg['preset']}, seed {cfg['seed']}; {len(t)} subjects)", "quantiles_s": [round(float(x), 2) for x in q]})
+    entries.append(
+      {
+        "protocol": cfg["protocol"],
+        "source": f"{path}, subjects {a.first}-{int(ds['subject'].max())} "
+        f"({cfg['preset']}, seed {cfg['seed']}; {len(t)} subjects)",
+        "quantiles_s": [round(float(x), 2) for x in q],
+      }
+    )
     print(f"{path}: {len(t)} subjects, median {np.median(t):.0f} s, at the bound {np.mean(t >= t.max() - 1):.2f}")
-  storage.write_json(pathlib.Path(a.out), {"about": "the ETA's prior of subjects' simulated end times (sims/end_time_prior.py)",
-                                           "git_commit": runtime.git_commit(), "entries": entries})
+  storage.write_json(
+    pathlib.Path(a.out),
+    {
+      "about": "the ETA's prior of subjects' simulated end times (sims/end_time_prior.py)",
+      "git_commit": runtime.git_commit(),
+      "entries": entries,
+    },
+  )
   print(f"wrote {a.out}")
 
 

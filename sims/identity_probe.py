@@ -5,7 +5,8 @@ the fastest with an error-effort human), the nominal subject and 4 sampled adult
 to 20 s + 90 s; the same LSPI run streamed through 3 lanes; two settings as lanes of one loop;
 and fixed-mode walking (free, zero-torque, assisted) of the same bodies. Writes every output
 array to OUT.npz. Against an earlier file it names the arrays that differ or are gone, and counts
-the new ones (outputs added since, which the earlier code did not have). Run it on the code before the change and after it, then compare the two files:
+the new ones (outputs added since, which the earlier code did not have). Run it on the code before the change and
+after it, then compare the two files:
 
   git worktree add /tmp/old REV
   (cd /tmp/old && PYTHONPATH=/tmp/old python /path/to/sims/identity_probe.py /tmp/old.npz)
@@ -38,15 +39,24 @@ def main(argv=None):
   ap.add_argument("--against", help="an earlier run's .npz: compare every array (NaNs equal)")
   args = ap.parse_args(argv)
   m, h, v = RANGES["body_mass_kg"], RANGES["height_m"], RANGES["speed_mps"]
-  subs = [Subject(body_mass_kg=m[0], height_m=h[0], speed_mps=v[1]), Subject(body_mass_kg=m[1], height_m=h[1], speed_mps=v[0]),
-          Subject(body_mass_kg=m[1], height_m=h[0], speed_mps=v[1], adaptation="error_effort"), Subject()]
+  subs = [
+    Subject(body_mass_kg=m[0], height_m=h[0], speed_mps=v[1]),
+    Subject(body_mass_kg=m[1], height_m=h[1], speed_mps=v[0]),
+    Subject(body_mass_kg=m[1], height_m=h[0], speed_mps=v[1], adaptation="error_effort"),
+    Subject(),
+  ]
   subs += population.sample("adults", 4, seed=0)[0]
   cfg = protocol.ProtocolConfig(zero_torque_s=20.0, ramp_cycles=5, max_assist_s=90.0, capacity=64, metrics_cycles=10,
                                 stop_count=3, personalizer=lspi.LSPIConfig(update_period=3))
   out = {}
-  for name, c in (("lspi", cfg), ("cmaes", cfg.replace(personalizer="cmaes")), ("bayesopt", cfg.replace(personalizer="bayesopt")),
-                  ("bayesopt_fit", cfg.replace(personalizer=bayesopt.BOConfig(fit_hypers=True))),
-                  ("fixed", cfg.replace(personalizer="fixed")), ("oracle", cfg.replace(personalizer="oracle"))):
+  for name, c in (
+    ("lspi", cfg),
+    ("cmaes", cfg.replace(personalizer="cmaes")),
+    ("bayesopt", cfg.replace(personalizer="bayesopt")),
+    ("bayesopt_fit", cfg.replace(personalizer=bayesopt.BOConfig(fit_hypers=True))),
+    ("fixed", cfg.replace(personalizer="fixed")),
+    ("oracle", cfg.replace(personalizer="oracle")),
+  ):
     out.update({f"{name}/{k}": np.asarray(x) for k, x in trials.run(subs, c, seed=3).items()})
   rows = {}
   stream_fn([(s, i, None) for i, s in enumerate(subs)], cfg, 3, seed=3,
@@ -66,8 +76,12 @@ def main(argv=None):
     gone = sorted(set(old.files) - set(out))
     added = sorted(set(out) - set(old.files))
     differ = gone + [k for k in old.files if k in out and not np.array_equal(old[k], out[k], equal_nan=True)]
-    print(f"against {args.against}: {len(differ)} of {len(old.files)} arrays differ or are gone"
-          + (f": {', '.join(differ)}" if differ else "") + f"; {len(added)} new arrays" + (f" ({', '.join(added)})" if added else ""))
+    print(
+      f"against {args.against}: {len(differ)} of {len(old.files)} arrays differ or are gone"
+      + (f": {', '.join(differ)}" if differ else "")
+      + f"; {len(added)} new arrays"
+      + (f" ({', '.join(added)})" if added else "")
+    )
     return 1 if differ else 0
   return 0
 

@@ -15,7 +15,6 @@
 """
 
 import argparse
-import json
 import sys
 
 import jax
@@ -76,8 +75,10 @@ def zero_torque_walk(seconds: float = 16.0, start_s: float = 4.0) -> dict:
   total_left = per_muscle.sum(-1).mean()
   out["left_leg_metabolic_w"] = float(total_left)
   out["metabolic_share"] = {m: float(per_muscle[:, i].mean() / total_left) for i, m in enumerate(muscles.MUSCLES)}
-  out["fiber_length_norm_range"] = {m: [float(np.percentile(np.asarray(one.fibers.length_norm)[:, i], q)) for q in (1, 99)]
-                                    for i, m in enumerate(muscles.MUSCLES)}
+  out["fiber_length_norm_range"] = {
+    m: [float(np.percentile(np.asarray(one.fibers.length_norm)[:, i], q)) for q in (1, 99)]
+    for i, m in enumerate(muscles.MUSCLES)
+  }
   out["peak_activation"] = {m: float(act[:, i].max()) for i, m in enumerate(muscles.MUSCLES)}
   out["hip_moment_nm_range"] = [float(tau[:, 0, 0].min()), float(tau[:, 0, 0].max())]
   out["reserve_rms_nm"] = float(np.sqrt(np.mean(np.asarray(one.reserve_nm) ** 2)))

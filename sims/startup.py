@@ -57,7 +57,9 @@ def start_once(cache: str, out: str, extra: list, timeout_s: float) -> dict:
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   ap.add_argument("--warm", type=int, default=1, help="warm starts after the cold one (default 1)")
-  ap.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for the first progress line (default 600)")
+  ap.add_argument(
+    "--timeout", type=float, default=600.0, help="seconds to wait for the first progress line (default 600)"
+  )
   ap.add_argument("--json", help="also write the result to this JSON file")
   ap.add_argument("extra", nargs="*", help="arguments passed on to `hipexo run` (after --)")
   args = ap.parse_args(argv)

@@ -73,19 +73,31 @@ def main(argv=None):
   summary = T.summary(check, NOMINAL["bodies"][0][0])
   print(json.dumps(summary), flush=True)
   commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-  entry = {**{k: v for k, v in NOMINAL.items()},
-           "reflex": {f: float(getattr(rp, f)) for f in T.SEARCH if not f.startswith("start_")},
-           "start": {k: float(v) for k, v in zip(W.START, np.asarray(start))},
-           "walk_check": {"seconds": args.check_seconds, **{k: summary[k] for k in
-                          ("fell", "fall_kinds", "metabolic_w_kg", "cost_of_transport", "speed_error", "stride_s")}},
-           "provenance": {"commit": commit, "machine": f"{platform.node()}, {os.cpu_count()} cores, CPU",
-                          "command": "python " + " ".join(sys.argv),
-                          "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                          "wall_s": round(time.time() - t0, 1),
-                          **({"stage_seconds": args.seconds, "generations": args.generations, "popsize": args.popsize}
-                             if args.generations > 0 else {}),
-                          **({"from": args.x0} if args.x0 else {}),
-                          "stages": "results/walker_tuning/README.md"}}
+  entry = {
+    **{k: v for k, v in NOMINAL.items()},
+    "reflex": {f: float(getattr(rp, f)) for f in T.SEARCH if not f.startswith("start_")},
+    "start": {k: float(v) for k, v in zip(W.START, np.asarray(start))},
+    "walk_check": {
+      "seconds": args.check_seconds,
+      **{
+        k: summary[k] for k in ("fell", "fall_kinds", "metabolic_w_kg", "cost_of_transport", "speed_error", "stride_s")
+      },
+    },
+    "provenance": {
+      "commit": commit,
+      "machine": f"{platform.node()}, {os.cpu_count()} cores, CPU",
+      "command": "python " + " ".join(sys.argv),
+      "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+      "wall_s": round(time.time() - t0, 1),
+      **(
+        {"stage_seconds": args.seconds, "generations": args.generations, "popsize": args.popsize}
+        if args.generations > 0
+        else {}
+      ),
+      **({"from": args.x0} if args.x0 else {}),
+      "stages": "results/walker_tuning/README.md",
+    },
+  }
   old = json.loads(ASSET.read_text()) if ASSET.is_file() else {"classes": []}
   classes = [c for c in old["classes"] if c["name"] != entry["name"]] + [entry]
   tmp = ASSET.with_suffix(".json.tmp")

@@ -85,6 +85,15 @@ def main(argv=None):
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--from", dest="x0", default=str(NOMINAL_X), help="every class's start (.npy)")
   ap.add_argument("--state", default="out/walker_classes.pkl", help="the run's state: resumed if it exists")
+  ap.add_argument(
+    "--conditions",
+    type=int,
+    default=4,
+    choices=(1, 2, 3, 4),
+    help="walk the first N of walker_tune.CONDITIONS (zero torque, then the paper's timing, ...)",
+  )
+  ap.add_argument("--lane-batch", type=int, default=None,
+                  help="walk a generation in calls of this many lanes (default: 256 on a CPU, all in one elsewhere)")
   ap.add_argument("--only", nargs="*", help="tune only these classes (names; default all)")
   ap.add_argument("--budget-s", type=float, default=None, help="stop after the generation that passes this wall time")
   ap.add_argument("--write", action="store_true", help="check every class's best and write the package's asset")
@@ -109,17 +118,39 @@ def main(argv=None):
   if args.generations > 0:
     def keep(g, strategies, bests, costs, walked):
       prev = state["history"] if state else []
-      _save(state_path, {"names": [c["name"] for c in classes], "strategies": strategies, "bests": bests,
-                         "best_costs": costs, "history": prev + hist, "seconds": args.seconds,
-                         "popsize": args.popsize, "backend": jax.default_backend(),
-                         "wall_s": (state["wall_s"] if state else 0.0) + time.time() - t0})
+      _save(
+        state_path,
+        {
+          "names": [c["name"] for c in classes],
+          "strategies": strategies,
+          "bests": bests,
+          "best_costs": costs,
+          "history": prev + hist,
+          "seconds": args.seconds,
+          "popsize": args.popsize,
+          "conditions": args.conditions,
+          "backend": jax.default_backend(),
+          "wall_s": (state["wall_s"] if state else 0.0) + time.time() - t0,
+        },
+      )
     hist = []
     log = lambda s: (hist.append(s), print(s, flush=True))
     x0 = np.load(args.x0)
-    T.tune_classes([[tuple(b) for b in c["bodies"]] for c in classes], args.seconds, args.generations,
-                   args.popsize, args.sigma, args.seed, x0s=np.tile(x0, (len(classes), 1)),
-                   strategies=state["strategies"] if state else None, log=log, on_generation=keep,
-                   budget_s=args.budget_s)
+    T.tune_classes(
+      [[tuple(b) for b in c["bodies"]] for c in classes],
+      args.seconds,
+      args.generations,
+      args.popsize,
+      args.sigma,
+      args.seed,
+      x0s=np.tile(x0, (len(classes), 1)),
+      conditions=T.CONDITIONS[: args.conditions],
+      strategies=state["strategies"] if state else None,
+      log=log,
+      on_generation=keep,
+      budget_s=args.budget_s,
+      lane_batch=args.lane_batch if args.lane_batch else (256 if jax.default_backend() == "cpu" else None),
+    )
     state = pickle.loads(state_path.read_bytes())
     print(f"{len(state['history'])} generations in all, {state['wall_s']:.0f} s", flush=True)
   if not args.write:
@@ -139,17 +170,26 @@ def main(argv=None):
       check[mode] = {k2: s[k2] for k2 in ("falls", "fall_kinds", "metabolic_w_kg", "cost_of_transport",
                                           "speed_error", "stride_s")}
     print(c["name"], json.dumps(check), flush=True)
-    written[c["name"]] = {**c, "reflex": {f: float(getattr(rp, f)) for f in T.SEARCH if not f.startswith("start_")},
-                          "start": {n: float(v) for n, v in zip(W.START, np.asarray(start))},
-                          "walk_check": {"seconds": args.check_seconds, "bodies": len(bodies), **check},
-                          "provenance": {"commit": commit, "command": "python " + " ".join(sys.argv),
-                                         "date": datetime.datetime.now(datetime.timezone.utc).isoformat("seconds"),
-                                         "machine_check": f"{platform.node()}, {os.cpu_count()} cores, "
-                                                          f"{jax.default_backend()}",
-                                         "tuning_backend": state.get("backend"), "tuning_wall_s": round(state["wall_s"]),
-                                         "generations": len(state["history"]), "stage_seconds": state["seconds"],
-                                         "popsize": state["popsize"], "from": os.path.relpath(args.x0, ROOT),
-                                         "stages": "results/walker_tuning/README.md"}}
+    written[c["name"]] = {
+      **c,
+      "reflex": {f: float(getattr(rp, f)) for f in T.SEARCH if not f.startswith("start_")},
+      "start": {n: float(v) for n, v in zip(W.START, np.asarray(start))},
+      "walk_check": {"seconds": args.check_seconds, "bodies": len(bodies), **check},
+      "provenance": {
+        "commit": commit,
+        "command": "python " + " ".join(sys.argv),
+        "date": datetime.datetime.now(datetime.UTC).isoformat("seconds"),
+        "machine_check": f"{platform.node()}, {os.cpu_count()} cores, {jax.default_backend()}",
+        "tuning_backend": state.get("backend"),
+        "tuning_wall_s": round(state["wall_s"]),
+        "generations": len(state["history"]),
+        "stage_seconds": state["seconds"],
+        "popsize": state["popsize"],
+        "conditions": state.get("conditions"),
+        "from": os.path.relpath(args.x0, ROOT),
+        "stages": "results/walker_tuning/README.md",
+      },
+    }
   merged = [c for c in old if c["name"] not in written] + list(written.values())
   tmp = ASSET.with_suffix(".json.tmp")
   tmp.write_text(json.dumps({"note": "written by sims/tune_walker.py and sims/tune_walker_classes.py; docs/walker.md",

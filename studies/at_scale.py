@@ -82,7 +82,9 @@ def main(argv=None):
   h, s = out / "heldout", out / "sensitivity"
   h.mkdir(parents=True, exist_ok=True)
   if args.partial and not (h / "prior.json").exists():
-    raise ValueError(f"out={args.out!r} is not allowed with --partial: no heldout/prior.json there yet (the run fits it first)")
+    raise ValueError(
+      f"out={args.out!r} is not allowed with --partial: no heldout/prior.json there yet (the run fits it first)"
+    )
   sens = dict(sensitivity.settings(base))
   prior = heldout.train_prior(args, h)  # the training population's landscapes, then the prior
   named = dict(heldout.settings(base, dict(heldout.DEFAULT_LEVELS), prior))

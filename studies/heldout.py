@@ -82,15 +82,22 @@ def train_prior(args, out: pathlib.Path):
 
 def tune(base: StudySpec, out: pathlib.Path, progress: bool) -> dict:
   """The (explore_floor, forget) of the highest success, then shortest median, on `base`."""
-  settings = [(f"floor={f:g},forget={l:g}", _common.vary(base, explore_floor=f, forget=l)) for f in FLOORS for l in FORGETS]
+  settings = [
+    (f"floor={f:g},forget={g:g}", _common.vary(base, explore_floor=f, forget=g)) for f in FLOORS for g in FORGETS
+  ]
   _, studies = runner.run_sweep(settings, out, progress=progress)
   score = {}
-  for (name, _), (f, l) in zip(settings, [(f, l) for f in FLOORS for l in FORGETS]):
+  for (name, _), (f, g) in zip(settings, [(f, g) for f in FLOORS for g in FORGETS]):
     s = summary.summarize(studies[name])
-    score[(f, l)] = (s["success_rate"], -(s["median_assisted_time_s"] or np.inf))
-  f, l = max(score, key=score.get)
-  return {"explore_floor": f, "forget": l,
-          "scores": {f"floor={a:g},forget={b:g}": {"success_rate": v[0], "median_time_s": -v[1]} for (a, b), v in score.items()}}
+    score[(f, g)] = (s["success_rate"], -(s["median_assisted_time_s"] or np.inf))
+  f, g = max(score, key=score.get)
+  return {
+    "explore_floor": f,
+    "forget": g,
+    "scores": {
+      f"floor={a:g},forget={b:g}": {"success_rate": v[0], "median_time_s": -v[1]} for (a, b), v in score.items()
+    },
+  }
 
 
 def settings(base: StudySpec, levels: dict, prior) -> list:
@@ -116,9 +123,15 @@ def row(ds, ceiling=None) -> dict:
   conv = ds["converged"].values.astype(bool)
   def pick(d, mask):
     k = int(conv[mask].sum())
-    return {"subjects": d["subjects"], "success_rate": d["success_rate"], "success_ci95": stats.wilson(k, int(mask.sum())),
-            "median_time_to_converge_s": d["median_assisted_time_s"], "p90_time_to_converge_s": d["p90_assisted_time_s"],
-            "effort_reduction": d["median_effort_reduction"]}
+    return {
+      "subjects": d["subjects"],
+      "success_rate": d["success_rate"],
+      "success_ci95": stats.wilson(k, int(mask.sum())),
+      "median_time_to_converge_s": d["median_assisted_time_s"],
+      "p90_time_to_converge_s": d["p90_assisted_time_s"],
+      "effort_reduction": d["median_effort_reduction"],
+    }
+
   models = ds["adaptation_model"].values
   out = pick(s, np.ones_like(conv))
   out["share_of_ceiling"] = None if not ceiling else s["success_rate"] / ceiling
@@ -175,21 +188,30 @@ def changes(base: StudySpec, methods: list, named: dict, args, out: pathlib.Path
       after = stats.hold_time(ds["time_s"].values, ds["eta"].values, p.eta_target, p.stop_tol, count,
                                after_s=t_event) - t_event
       ok = np.isfinite(after)
-      res[kind][m] = {"subjects": int(len(after)), "re_held": float(ok.mean()), "re_held_ci95": stats.wilson(int(ok.sum()), len(ok)),
-                      "median_time_to_re_hold_s": float(np.median(after[ok])) if ok.any() else None}
+      res[kind][m] = {
+        "subjects": int(len(after)),
+        "re_held": float(ok.mean()),
+        "re_held_ci95": stats.wilson(int(ok.sum()), len(ok)),
+        "median_time_to_re_hold_s": float(np.median(after[ok])) if ok.any() else None,
+      }
   return res
 
 
 def main(argv=None):
   ap = _common.parser(__doc__, subjects=16, out="out/studies/heldout", partial=True)
-  ap.add_argument("--train-seed", type=int, default=1, help="the tuning population's seed (default 1; --seed is the held-out one)")
+  ap.add_argument(
+    "--train-seed", type=int, default=1, help="the tuning population's seed (default 1; --seed is the held-out one)"
+  )
   ap.add_argument("--train-subjects", type=int, default=32)
   ap.add_argument("--tune", action="store_true", help="choose the LSPI variants' levels on the training population")
   ap.add_argument("--only", nargs="*", help=f"run and report only these methods (default: all of {', '.join(NAMES)})")
   ap.add_argument("--changes", action="store_true", help="also the speed- and load-change comparison")
-  ap.add_argument("--stored", action="store_true",
-                  help="compute nothing: report from each method's stored OUT/test/<method>/study.nc (a committed result, "
-                       "its chunk files gone), each checked to be that method's study")
+  ap.add_argument(
+    "--stored",
+    action="store_true",
+    help="compute nothing: report from each method's stored OUT/test/<method>/study.nc (a committed result, "
+    "its chunk files gone), each checked to be that method's study",
+  )
   ap.add_argument("--change-methods", nargs="*", default=["lspi", "lspi_all", "bayesopt", "cmaes"])
   ap.add_argument("--change-after", type=float, default=240.0, help="s of assisted walking before the change")
   ap.add_argument("--speed-factor", type=float, default=1.2)
@@ -216,7 +238,9 @@ def main(argv=None):
   out.mkdir(parents=True, exist_ok=True)
   for flag in ("partial", "stored"):
     if getattr(args, flag) and not (out / "prior.json").exists():
-      raise ValueError(f"out={args.out!r} is not allowed with --{flag}: no prior.json there yet (the run fits it first)")
+      raise ValueError(
+        f"out={args.out!r} is not allowed with --{flag}: no prior.json there yet (the run fits it first)"
+      )
   p = train_prior(args, out)
   levels = dict(DEFAULT_LEVELS, chosen="a priori")
   if args.tune:

@@ -14,7 +14,8 @@ bought. Per subject:
 - time to stop: assisted walking until the method's stop (converged) or the cap, s;
 - benefit against zero torque: 1 − hold / the trial's own zero-torque walking (its last cycles);
 - the timing's own benefit: 1 − the subject's landscape (adaptation off) at the final timing
-  (`effort.at`, bilinear over the valid cells) / its zero torque: what the timing buys a wearer who does not adapt, apart from the minutes of
+  (`effort.at`, bilinear over the valid cells) / its zero torque: what the timing buys a wearer who does not adapt,
+  apart from the minutes of
   adaptation a longer protocol gives an adapting one (the hold's benefit includes them);
 - against the subject's own optimum: hold / the lowest metabolic power of the subject's landscape
   (`landscapes.population`, the 6 × 6 grid of the bounds, adaptation off, 20 cycles a cell) − 1,
@@ -32,10 +33,12 @@ methods, or of "landscapes"). `--report` computes nothing: every method on the l
 finished (its own n; the gap to the optimum on those whose landscapes are finished too), the paired
 tests on the subjects both methods have.
 
-  python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --parts 2 --out out/hilo256   # 2 parts, ~1 h each here
+  # 2 parts, ~1 h each here
+  python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --parts 2 --out out/hilo256
   python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --parts 16 --only landscapes --out out/hilo256
   python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --report --out out/hilo256
-  python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --only metabolic_bo --lanes 256 --out out/hilo256  # a GPU
+  # a GPU
+  python studies/metabolic_hilo.py --subjects 256 --chunk-size 16 --only metabolic_bo --lanes 256 --out out/hilo256
 
 With `--lanes L` (a GPU: a step costs about the same at 16 lanes as at 256) the methods of `--only`
 run whole, their subjects streamed through L lanes into the same chunk files the parts would write
@@ -154,13 +157,23 @@ def analyze(rows: dict) -> dict:
   res = {}
   for m, r in rows.items():
     models = r["adaptation_model"]
-    res[m] = {"subjects": int(len(r["time_s"])), "converged": int(r["converged"].sum()),
-              "time_to_stop_s": _ci(r["time_s"]), "benefit": _ci(r["benefit"]), "timing_benefit": _ci(r["timing_benefit"]),
-              "gap_to_optimum": _ci(r["gap_to_optimum"]), "share_of_optimum": _ci(r["share_of_optimum"]),
-              "by_adaptation_model": {str(g): {"benefit": _ci(r["benefit"][models == g]),
-                                               "timing_benefit": _ci(r["timing_benefit"][models == g]),
-                                               "time_to_stop_s": _ci(r["time_s"][models == g])}
-                                      for g in np.unique(models)}}
+    res[m] = {
+      "subjects": int(len(r["time_s"])),
+      "converged": int(r["converged"].sum()),
+      "time_to_stop_s": _ci(r["time_s"]),
+      "benefit": _ci(r["benefit"]),
+      "timing_benefit": _ci(r["timing_benefit"]),
+      "gap_to_optimum": _ci(r["gap_to_optimum"]),
+      "share_of_optimum": _ci(r["share_of_optimum"]),
+      "by_adaptation_model": {
+        str(g): {
+          "benefit": _ci(r["benefit"][models == g]),
+          "timing_benefit": _ci(r["timing_benefit"][models == g]),
+          "time_to_stop_s": _ci(r["time_s"][models == g]),
+        }
+        for g in np.unique(models)
+      },
+    }
   for ref in ANCHORS:
     if ref not in rows:
       continue
@@ -180,8 +193,11 @@ def analyze(rows: dict) -> dict:
         for t, p in zip(tests, stats.holm([t["p"] for t in tests])):
           t["p_holm"] = p
         res[m][f"vs_{ref}"][f"{key}_by_adaptation_model"] = dict(zip(groups, tests))
-      res[m][f"vs_{ref}"]["benefit_spearman"] = {b: _spearman(rows[m]["benefit"][:k] - rows[ref]["benefit"][:k], rows[ref][b][:k])
-                                                 for b in BODY if b in rows[ref]}
+      res[m][f"vs_{ref}"]["benefit_spearman"] = {
+        b: _spearman(rows[m]["benefit"][:k] - rows[ref]["benefit"][:k], rows[ref][b][:k])
+        for b in BODY
+        if b in rows[ref]
+      }
   return res
 
 
@@ -238,14 +254,18 @@ def report(named: list, base, out: pathlib.Path, prior) -> dict:
   while land_parts < named[0][1].n_chunks and land_spec_path(out, land_parts).exists():
     land_parts += 1
   if max(have.values()) == 0 or land_parts == 0:
-    raise ValueError(f"out={str(out)!r} is not allowed with --report: no part is finished by a method and its landscapes yet")
+    raise ValueError(
+      f"out={str(out)!r} is not allowed with --report: no part is finished by a method and its landscapes yet"
+    )
   studies = {n: runner.partial_dataset(sp, out / "test" / n, have[n]) if have[n] < sp.n_chunks
              else runner.stored(sp, out / "test" / n) for n, sp in named if have[n]}
   land = xr.concat([xr.load_dataset(land_spec_path(out, k)) for k in range(land_parts)], "subject")
   for ds in studies.values():
     k = min(ds.sizes["subject"], land.sizes["subject"])
     if not np.array_equal(land["subject"].values[:k], ds["subject"].values[:k]):
-      raise ValueError("landscapes: their subjects are not the studies' (a part's landscapes belong to another population)")
+      raise ValueError(
+        "landscapes: their subjects are not the studies' (a part's landscapes belong to another population)"
+      )
   rows = {m: per_subject(ds, land) for m, ds in studies.items()}
   res = {"held_out": {"preset": base.preset, "seed": base.seed, "of": base.subjects,
                       "subjects": {m: int(ds.sizes["subject"]) for m, ds in studies.items()},
@@ -283,12 +303,21 @@ def markdown_table(methods: dict) -> str:
     pv = lambda p: f"{p:.2f}".rstrip("0").rstrip(".") if p >= 0.01 else f"{p:.2g}"
     one = lambda d, k: f"{k * d['median_difference']:+.1f}".replace("-", "−") + f" (p {pv(d['p_holm'])})"
     return f"{one(c['time_s'], 1 / 60)} / {one(c['benefit'], 100)} / {one(c['timing_benefit'], 100)}"
-  head = ("| method | n | stopped by its rule | time (min) | benefit (%) | timing's own benefit (%) | gap to optimum (%) "
-          "| share of optimum | vs `bayesopt`: time (min) / benefit / timing's (points) | vs `metabolic_bo`: time / benefit / timing's |\n"
-          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-  rows = [f"| `{m}`{LABELS.get(m, '')} | {r['subjects']} | {r['converged']}/{r['subjects']} | {interval(r['time_to_stop_s'], 1 / 60)} "
-          f"| {interval(r['benefit'])} | {interval(r['timing_benefit'])} | {interval(r['gap_to_optimum'])} | {interval(r['share_of_optimum'], 1.0, '.2f')} "
-          f"| {vs(r, 'bayesopt')} | {vs(r, 'metabolic_bo')} |" for m, r in methods.items()]
+
+  head = (
+    "| method | n | stopped by its rule | time (min) | benefit (%) | timing's own benefit (%) | gap to optimum (%) "
+    "| share of optimum | vs `bayesopt`: time (min) / benefit / timing's (points) | vs `metabolic_bo`: time / "
+    "benefit / timing's |\n"
+    "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"
+  )
+  rows = [
+    f"| `{m}`{LABELS.get(m, '')} | {r['subjects']} | {r['converged']}/{r['subjects']} | "
+    f"{interval(r['time_to_stop_s'], 1 / 60)} "
+    f"| {interval(r['benefit'])} | {interval(r['timing_benefit'])} | {interval(r['gap_to_optimum'])} | "
+    f"{interval(r['share_of_optimum'], 1.0, '.2f')} "
+    f"| {vs(r, 'bayesopt')} | {vs(r, 'metabolic_bo')} |"
+    for m, r in methods.items()
+  ]
   return "\n".join([head] + rows)
 
 
@@ -335,8 +364,11 @@ def main(argv=None):
         f"hold {compare.HOLD_S:g} s" + (f"; not started: {', '.join(h['not_started'])}" if h["not_started"] else ""))
   for m, r in res["methods"].items():
     t, b, g = r["time_to_stop_s"], r["benefit"], r["share_of_optimum"]
-    print(f"  {m:16s} n {r['subjects']:3d}  stopped {r['converged']:3d}  time {interval(t, 1 / 60)} min  benefit {interval(b)} %  "
-          f"share of optimum {interval(g, 1.0, '.2f')}")
+    print(
+      f"  {m:16s} n {r['subjects']:3d}  stopped {r['converged']:3d}  time {interval(t, 1 / 60)} min  benefit "
+      f"{interval(b)} %  "
+      f"share of optimum {interval(g, 1.0, '.2f')}"
+    )
   if args.markdown:
     print(markdown_table(res["methods"]))
   print(f"wrote {out / 'hilo.json'}, {out / 'hilo.png'}")

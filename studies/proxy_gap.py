@@ -18,7 +18,8 @@ against stride time, body mass, height and η₀, 10-fold cross-validated R²).
 
 Writes OUT/proxy_gap.json, OUT/proxy_gap.png and OUT/target_sweep.png:
 
-  python studies/proxy_gap.py results/proxy_gap256/landscapes.nc --studies results/heldout256/test --out results/proxy_gap256
+  python studies/proxy_gap.py results/proxy_gap256/landscapes.nc --studies results/heldout256/test --out
+  results/proxy_gap256
 """
 
 import argparse
@@ -58,7 +59,9 @@ def _studies(folder, ds) -> dict:
     if not all(int(s) in pos for s in ids):
       raise ValueError(f"studies={str(folder)!r} is not allowed: {d.name} lacks some of the landscapes' subjects")
     sel = np.array([pos[int(s)] for s in ids])
-    if not np.allclose(st["body_mass_kg"].values[sel], ds["body_mass_kg"].values) or st.attrs["seed"] != ds.attrs["seed"]:
+    if (
+      not np.allclose(st["body_mass_kg"].values[sel], ds["body_mass_kg"].values) or st.attrs["seed"] != ds.attrs["seed"]
+    ):
       raise ValueError(f"studies={str(folder)!r} is not allowed: {d.name} is not on the landscapes' subjects "
                        "(seed or bodies differ)")
     t = np.stack([st["final_t_peak"].values[sel], st["final_t_offset"].values[sel]], -1).astype(float)
@@ -68,7 +71,7 @@ def _studies(folder, ds) -> dict:
 
 def _by_group(ds, y) -> dict:
   out = {}
-  for key, label in GROUPS.items():
+  for key in GROUPS:
     x = ds[key].values
     edges = np.unique(np.quantile(x, np.linspace(0, 1, 5)))
     idx = np.clip(np.digitize(x, edges[1:-1]), 0, len(edges) - 2)
@@ -105,18 +108,25 @@ def analyze(ds, methods: dict) -> dict:
     if measure == "metabolic":
       m["zero_w_kg"] = _ci(zero / mass)
       m["optimum_w_kg"] = _ci(gap["optimum"] / mass)
-    for name, (t, conv) in methods.items():
+    for name, (_, conv) in methods.items():
       m["personalizers"][name] = {"share_all": _ci(gap[f"share_{name}"]), "reduction_all": _ci(red[name]),
                                   "share_converged": _ci(gap[f"share_{name}"][conv]),
                                   "reduction_converged": _ci(red[name][conv]), "converged": int(conv.sum())}
     sw = effort.target_sweep(land, key, zero, TARGETS)
-    m["target_sweep"] = {"targets": sw["targets"].tolist(), "median_share": sw["median_share"].tolist(),
-                         "reachable_fraction": sw["reachable_fraction"].tolist(), "best_target": sw["best_target"],
-                         "median_share_at_best": float(np.nanmax(sw["median_share"])),
-                         "best_reachable_target": sw["best_reachable_target"],
-                         "median_share_at_best_reachable": float(sw["median_share"][int(np.argmin(np.abs(
-                             TARGETS - sw["best_reachable_target"])))]) if np.isfinite(sw["best_reachable_target"]) else None,
-                         "median_share_at_0.16": float(sw["median_share"][int(np.argmin(np.abs(TARGETS - 0.16)))])}
+    m["target_sweep"] = {
+      "targets": sw["targets"].tolist(),
+      "median_share": sw["median_share"].tolist(),
+      "reachable_fraction": sw["reachable_fraction"].tolist(),
+      "best_target": sw["best_target"],
+      "median_share_at_best": float(np.nanmax(sw["median_share"])),
+      "best_reachable_target": sw["best_reachable_target"],
+      "median_share_at_best_reachable": float(
+        sw["median_share"][int(np.argmin(np.abs(TARGETS - sw["best_reachable_target"])))]
+      )
+      if np.isfinite(sw["best_reachable_target"])
+      else None,
+      "median_share_at_0.16": float(sw["median_share"][int(np.argmin(np.abs(TARGETS - 0.16)))]),
+    }
     e = effort.eta_at_optimum(land, key)
     feats = {"stride_s": ds["stride_s"].values, "body_mass_kg": mass, "height_m": ds["height_m"].values,
              "eta0": ds["zero_eta"].values}
@@ -148,7 +158,9 @@ def join(paths):
   same = lambda ds: {k: v for k, v in json.loads(ds.attrs["config"]).items() if k not in ("subjects", "first")}
   for p, ds in zip(paths[1:], parts[1:]):
     if same(ds) != same(parts[0]):
-      raise ValueError(f"landscapes={p!r} is not allowed: its settings differ from {paths[0]!r}'s (only the subjects may)")
+      raise ValueError(
+        f"landscapes={p!r} is not allowed: its settings differ from {paths[0]!r}'s (only the subjects may)"
+      )
   if len(parts) == 1:
     return parts[0]
   ds = xr.concat(parts, "subject").sortby("subject")
@@ -169,7 +181,6 @@ def main(argv=None):
   ap.add_argument("--studies", help="a folder of stored studies (<method>/study.nc) of the same subjects")
   ap.add_argument("--out", default="out/proxy_gap")
   args = ap.parse_args(argv)
-  import xarray as xr
   ds = join(args.landscapes)
   methods = _studies(args.studies, ds) if args.studies else {}
   storage.check_out_dir(args.out)
@@ -186,14 +197,17 @@ def main(argv=None):
                      f"{'on' if result['adapted'] else 'off'}): which η target serves them")
   for measure, m in result["measures"].items():
     f = lambda d: f"{d['median']:.2f} [{d['ci95'][0]:.2f}, {d['ci95'][1]:.2f}]"
-    print(f"{measure}: optimum saves {f(m['optimum_reduction'])} (median, 95 % CI) against zero torque; "
-          f"the eta_t point nearest (25, 35) % captures {f(m['share_contour'])} of it (n={m['share_contour']['n']}); "
-          f"optimum on a bound for {m['optimum_at_bound_fraction']:.0%}; best single target "
-          f"{m['target_sweep']['best_target']:.2f} ({m['target_sweep']['median_share_at_best']:.2f} vs "
-          f"{m['target_sweep']['median_share_at_0.16']:.2f} at 0.16; among targets half can reach: "
-          f"{m['target_sweep']['best_reachable_target']:.2f}, {m['target_sweep']['median_share_at_best_reachable'] or float('nan'):.2f}); "
-          f"eta at the optimum from sensed features: "
-          f"CV R² {m['eta_at_optimum_predictable']['cv_r2']:.2f}")
+    print(
+      f"{measure}: optimum saves {f(m['optimum_reduction'])} (median, 95 % CI) against zero torque; "
+      f"the eta_t point nearest (25, 35) % captures {f(m['share_contour'])} of it (n={m['share_contour']['n']}); "
+      f"optimum on a bound for {m['optimum_at_bound_fraction']:.0%}; best single target "
+      f"{m['target_sweep']['best_target']:.2f} ({m['target_sweep']['median_share_at_best']:.2f} vs "
+      f"{m['target_sweep']['median_share_at_0.16']:.2f} at 0.16; among targets half can reach: "
+      f"{m['target_sweep']['best_reachable_target']:.2f}, "
+      f"{m['target_sweep']['median_share_at_best_reachable'] or float('nan'):.2f}); "
+      f"eta at the optimum from sensed features: "
+      f"CV R² {m['eta_at_optimum_predictable']['cv_r2']:.2f}"
+    )
     for name, p in m["personalizers"].items():
       print(f"  {name}: share where it stopped {f(p['share_all'])} (all), {f(p['share_converged'])} "
             f"({p['converged']} converged)")

@@ -87,7 +87,9 @@ def summarize(sweep, studies) -> dict:
       rows[name]["vs_default"] = stats.paired_studies(base, ds)
   others = [n for n in rows if n not in ("default", "oracle")]
   stats.adjust_family([rows[n]["vs_default"] for n in others])
-  effects = sorted(((n, rows[n]["vs_default"]) for n in others), key=lambda t: (-abs(t[1]["difference"]), t[1]["p_mcnemar"]))
+  effects = sorted(
+    ((n, rows[n]["vs_default"]) for n in others), key=lambda t: (-abs(t[1]["difference"]), t[1]["p_mcnemar"])
+  )
   return {"settings": rows, "ceiling_oracle": rows.get("oracle"),
           "effects_on_success_largest_first": [{"setting": n, "minus_default": v["difference"], "gained": v["gained"],
                                                 "lost": v["lost"], "p_mcnemar": v["p_mcnemar"], "p_holm": v["p_holm"],
@@ -107,8 +109,11 @@ def plot(summary, path):
                            squeeze=False)
   d = rows["default"]
   for ax, name in zip(axes.flat, names):
-    pts = [("default", d)] + [(k, v) for k, v in rows.items() if k.startswith(("init_gain" if name == "init_gain" else
-                                                                                "explore" if name == "explore_std_pct" else name) + "=")]
+    pts = [("default", d)] + [
+      (k, v)
+      for k, v in rows.items()
+      if k.startswith(("init_gain" if name == "init_gain" else "explore" if name == "explore_std_pct" else name) + "=")
+    ]
     xs = np.arange(len(pts))
     y = [v["success_rate"] for _, v in pts]
     lo = [v["success_rate"] - v["success_ci95"][0] for _, v in pts]
@@ -125,7 +130,9 @@ def plot(summary, path):
     ax.axis("off")
   axes.flat[0].legend(fontsize=8)
   n = rows["default"]["subjects"]
-  fig.suptitle(f"LSPI success by setting, one at a time, {n} subjects each (grey: default; green: the oracle's ceiling)")
+  fig.suptitle(
+    f"LSPI success by setting, one at a time, {n} subjects each (grey: default; green: the oracle's ceiling)"
+  )
   return plots.save(fig, path)
 
 
@@ -150,9 +157,17 @@ def main(argv=None):
     lo, hi = r["success_ci95"]
     t = "-" if r["median_time_s"] is None else f"{r['median_time_s']:.0f} s"
     v = r.get("vs_default")
-    vs = "" if v is None else f"  vs default +{v['gained']}/-{v['lost']} (McNemar p {v['p_mcnemar']:.2g}" + (
-        f", Holm {v['p_holm']:.2g}; paired time {v['median_time_difference_s'] or 0:+.0f} s, Holm p {v['p_holm_time']:.2g})"
-        if "p_holm" in v else ")")
+    vs = (
+      ""
+      if v is None
+      else f"  vs default +{v['gained']}/-{v['lost']} (McNemar p {v['p_mcnemar']:.2g}"
+      + (
+        f", Holm {v['p_holm']:.2g}; paired time {v['median_time_difference_s'] or 0:+.0f} s, Holm p "
+        f"{v['p_holm_time']:.2g})"
+        if "p_holm" in v
+        else ")"
+      )
+    )
     print(f"  {name:22s} success {r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]  median time {t}{vs}")
   return 0
 

@@ -63,12 +63,20 @@ def fake_results(subjects, ids, cfg, seed: int) -> dict:
     row["rec_u"] = np.stack([rec(), rec()], -1)
     row.update({f"{part}_{f.name}": np.float32(rng.uniform(0.1, 1)) for part in ("assisted", "zero_torque")
                 for f in dataclasses.fields(metrics.CycleMetrics)})
-    row.update(converged=bool(rng.integers(2)), action_updates=np.int32(n), assisted_time_s=np.float32(rng.uniform(10, 900)),
-               t_peak=np.float32(rng.uniform(15, 40)), t_offset=np.float32(rng.uniform(30, 55)),
-               eta_final=np.float32(rng.uniform(0, 1)), sim_time_s=np.float32(rng.uniform(10, 1000)),
-               initial_timing=rng.uniform(15, 40, 2).astype(np.float32), policy_updates=np.int32(rng.integers(5)),
-               rejected_policy_updates=np.int32(rng.integers(2)), unstable_policy_updates=np.int32(0),
-               body_mass_seen=np.float32(s.body_mass_kg))
+    row.update(
+      converged=bool(rng.integers(2)),
+      action_updates=np.int32(n),
+      assisted_time_s=np.float32(rng.uniform(10, 900)),
+      t_peak=np.float32(rng.uniform(15, 40)),
+      t_offset=np.float32(rng.uniform(30, 55)),
+      eta_final=np.float32(rng.uniform(0, 1)),
+      sim_time_s=np.float32(rng.uniform(10, 1000)),
+      initial_timing=rng.uniform(15, 40, 2).astype(np.float32),
+      policy_updates=np.int32(rng.integers(5)),
+      rejected_policy_updates=np.int32(rng.integers(2)),
+      unstable_policy_updates=np.int32(0),
+      body_mass_seen=np.float32(s.body_mass_kg),
+    )
     rows.append(row)
   return {k: np.stack([r[k] for r in rows]) for k in rows[0]}
 

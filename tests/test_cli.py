@@ -156,7 +156,9 @@ def test_velocity_cutoff_corners_work():
   from hipexo_jax.people import subjects
   bodies = [subjects.Subject(), subjects.Subject(30.0, 1.2, 2.0), subjects.Subject(200.0, 2.2, 0.4)]
   lo, hi = limits.VELOCITY_CUTOFF_HZ
-  r = simulate(bodies * 2, "assist", timing_pct=(40.0, 45.0), ctrl=[{"velocity_cutoff_hz": c} for c in (lo, lo, lo, hi, hi, hi)])
+  r = simulate(
+    bodies * 2, "assist", timing_pct=(40.0, 45.0), ctrl=[{"velocity_cutoff_hz": c} for c in (lo, lo, lo, hi, hi, hi)]
+  )
   eta, true = r["eta"][:, 0], r["eta_true"][:, 0]
   assert np.all(r["recorded"] == SIM_CYCLES)
   stride = np.array([b.stride_s for b in bodies * 2])[:, None]
@@ -234,7 +236,9 @@ def test_run_uses_its_default_personalizer_only_where_the_config_names_none(tmp_
   want = registry.config(method)
   want = want if gamma is None else dataclasses.replace(want, gamma=gamma)
   assert seen["spec"].protocol.personalizer == want
-  assert seen["spec"].protocol.window_cycles == (4 if "window_cycles" in toml else config.ProtocolConfig().window_cycles)
+  assert seen["spec"].protocol.window_cycles == (
+    4 if "window_cycles" in toml else config.ProtocolConfig().window_cycles
+  )
   assert config.study_spec(None).protocol.personalizer == registry.config("lspi")
 
 

@@ -155,10 +155,25 @@ def test_a_separately_started_scheduler_and_workers(tmp_path):
       time.sleep(0.2)
     import json
     address = json.loads(sched_file.read_text())["address"]
-    procs.append(subprocess.Popen([os.path.join(bindir, "dask"), "worker", address, "--nworkers", "2", "--nthreads", "1",
-                                   "--no-dashboard", "--host", "127.0.0.1"],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                  env={**os.environ, **cluster.worker_env(1)}))
+    procs.append(
+      subprocess.Popen(
+        [
+          os.path.join(bindir, "dask"),
+          "worker",
+          address,
+          "--nworkers",
+          "2",
+          "--nthreads",
+          "1",
+          "--no-dashboard",
+          "--host",
+          "127.0.0.1",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, **cluster.worker_env(1)},
+      )
+    )
     args = ["--config", str(cfg), "--subjects", "8", "--seed", "4", "--chunk-size", str(CHUNK), "--json"]
     run = lambda *a: subprocess.run([sys.executable, "-m", "hipexo_jax.cli", "run", *args, *a], capture_output=True,
                                     text=True, timeout=600)

@@ -70,10 +70,17 @@ def test_a_walker_that_fell_is_classed_fell_and_counted():
   import xarray as xr
   from hipexo_jax.report import summary
   eta = np.full((3, 4), 0.2)
-  ds = xr.Dataset({"eta": (("subject", "update"), eta), "t_peak": (("subject", "update"), np.full((3, 4), 25.0)),
-                   "t_offset": (("subject", "update"), np.full((3, 4), 40.0)),
-                   "converged": (("subject",), np.array([0, 1, 0])), "fell": (("subject",), np.array([1, 0, 0])),
-                   "fall_kind": (("subject",), np.array([3, 0, 0])), "fall_time_s": (("subject",), np.array([4.5, np.inf, np.inf]))})
+  ds = xr.Dataset(
+    {
+      "eta": (("subject", "update"), eta),
+      "t_peak": (("subject", "update"), np.full((3, 4), 25.0)),
+      "t_offset": (("subject", "update"), np.full((3, 4), 40.0)),
+      "converged": (("subject",), np.array([0, 1, 0])),
+      "fell": (("subject",), np.array([1, 0, 0])),
+      "fall_kind": (("subject",), np.array([3, 0, 0])),
+      "fall_time_s": (("subject",), np.array([4.5, np.inf, np.inf])),
+    }
+  )
   classes = failures.classify(ds, T, TOL, COUNT, BOUNDS)
   assert list(classes) == ["fell", "converged", "learner_stuck"]
   models = np.array(["none"] * 3)

@@ -78,8 +78,13 @@ def test_a_really_full_filesystem(tmp_path):
     cfg = tmp_path / "c.toml"
     cfg.write_text(f"[study]\nsubjects = {CHUNK + 1}\nchunk_size = {CHUNK}\nseed = 8\n" + SHORT_TOML)
     out = small / "run"
-    r = subprocess.run([sys.executable, "-m", "hipexo_jax.cli", "run", "--config", str(cfg), "--out", str(out), "--quiet"],
-                       capture_output=True, text=True, timeout=900, env=dict(os.environ, HIPEXO_MIN_FREE_MB="0"))
+    r = subprocess.run(
+      [sys.executable, "-m", "hipexo_jax.cli", "run", "--config", str(cfg), "--out", str(out), "--quiet"],
+      capture_output=True,
+      text=True,
+      timeout=900,
+      env=dict(os.environ, HIPEXO_MIN_FREE_MB="0"),
+    )
     err = r.stderr.strip().splitlines()
     assert r.returncode == errors.EXIT_OUTPUT and len(err) == 1 and "No space left" in err[0], r.stderr
     left = sorted(p.name for p in out.rglob("*") if p.is_file())
@@ -90,8 +95,12 @@ def test_a_really_full_filesystem(tmp_path):
     roomy = tmp_path / "roomy"
     shutil.copytree(out, roomy)
     stamps = {p.name: p.stat().st_mtime_ns for p in (roomy / "chunks").glob("chunk_*.npz")}
-    r = subprocess.run([sys.executable, "-m", "hipexo_jax.cli", "run", "--config", str(cfg), "--out", str(roomy), "--quiet"],
-                       capture_output=True, text=True, timeout=900)
+    r = subprocess.run(
+      [sys.executable, "-m", "hipexo_jax.cli", "run", "--config", str(cfg), "--out", str(roomy), "--quiet"],
+      capture_output=True,
+      text=True,
+      timeout=900,
+    )
     assert r.returncode == 0, r.stderr
     assert {n: (roomy / "chunks" / n).stat().st_mtime_ns for n in stamps} == stamps and (roomy / "study.nc").exists()
   finally:
@@ -118,20 +127,26 @@ def test_ctrl_c_exits_130_in_one_line_and_keeps_finished_chunks(tmp_path):
   assert proc.returncode == errors.EXIT_INTERRUPTED, err
   assert time.time() - t_signal < 30  # a segment is ~4 s of wall time
   assert not (out / "chunks" / "chunk_00001.npz").exists() and not (out / "study.nc").exists()
-  lines = [l for l in err.strip().splitlines() if l.strip()]
+  lines = [ln for ln in err.strip().splitlines() if ln.strip()]
   assert len(lines) == 1 and "interrupted" in lines[0], err
   assert (out / "chunks" / "chunk_00000.npz").exists()
   assert not [p for p in (out / "chunks").iterdir() if ".tmp" in p.name]
 
 
-@pytest.mark.parametrize("text,field", [
+@pytest.mark.parametrize(
+  "text,field",
+  [
     (b"[protocol]\npeak_bounds_pct = [15.0]\n", "list of 2"),
     (b"[protocol]\npeak_bounds_pct = ['a', 'b']\n", "element 0 ('a') must be a number"),
-    (b"[protocol.personalizer]\nmethod = 'lspi'\nexplore_std_pct = [1.0, 'x']\n", "protocol.personalizer.explore_std_pct"),
+    (
+      b"[protocol.personalizer]\nmethod = 'lspi'\nexplore_std_pct = [1.0, 'x']\n",
+      "protocol.personalizer.explore_std_pct",
+    ),
     (b"subjects = 3\n", "subjects = 3 is not allowed at the top level"),
     (b"\xff\xfe\x00garbage", "not UTF-8"),
     (b"[study\n", "not valid TOML"),
-])
+  ],
+)
 def test_config_errors_name_the_file_and_the_field(tmp_path, capsys, text, field):
   cfg = tmp_path / "bad.toml"
   cfg.write_bytes(text)

@@ -96,12 +96,15 @@ def test_oracle_landscape_at_the_corners_of_the_body_range():
   cfg = protocol.ProtocolConfig()
   oracle = OracleConfig(n_cycles=10, warmup_cycles=3)
   land = landscapes.run(bodies, [0, 1], seed=2, n_cycles=10, warmup_cycles=3, adapted=True)
-  params = oracle_lib.from_landscapes(oracle, land, cfg)  # what oracle_lib.subject_params(oracle, bodies, [0, 1], 2, cfg) returns
+  # what oracle_lib.subject_params(oracle, bodies, [0, 1], 2, cfg) returns
+  params = oracle_lib.from_landscapes(oracle, land, cfg)
   lo, hi = np.array([cfg.peak_bounds_pct, cfg.offset_bounds_pct]).T
   for s, q in enumerate(params):
     eta = land["eta"][s]
     valid = np.isfinite(eta)
-    assert valid.sum() == (O[None] - P[:, None] >= cfg.min_gap_pct).sum() and np.all((eta[valid] > 0) & (eta[valid] < 1)), eta
+    assert valid.sum() == (O[None] - P[:, None] >= cfg.min_gap_pct).sum() and np.all(
+      (eta[valid] > 0) & (eta[valid] < 1)
+    ), eta
     pts = q.points[np.isfinite(q.points[:, 0])]
     assert np.all((pts >= lo - 1e-4) & (pts <= hi + 1e-4)) and np.all(pts[:, 1] - pts[:, 0] >= cfg.min_gap_pct - 1e-4)
     i, k = np.unravel_index(np.nanargmin(np.abs(eta - cfg.eta_target)), eta.shape)

@@ -34,7 +34,9 @@ def run_surrogate(method, n, cap_s, opt, two_min_sd=resp.TWO_MIN_SD, hold_s=120.
                                 final_hold_s=hold_s, respirometry=resp.RespirometryParams(two_min_sd=two_min_sd))
   p = cfg.traced()
   cost_of = bowl(opt)
-  f = jax.jit(jax.vmap(lambda k: surrogate.trial(cfg, p, k, cfg.zero_torque_s + cap_s + hold_s + 60.0, cost_of, 330.0)[0]))
+  f = jax.jit(
+    jax.vmap(lambda k: surrogate.trial(cfg, p, k, cfg.zero_torque_s + cap_s + hold_s + 60.0, cost_of, 330.0)[0])
+  )
   s = f(jax.random.split(jax.random.key(0), n))
   report = jax.vmap(cfg.personalizer.make().report)(s.personalizer)
   dist = np.abs((np.asarray(s.timing) - np.asarray(opt)) / RANGE_PCT).max(1)
@@ -174,13 +176,19 @@ def test_config_reads_the_respirometry_and_refuses_bad_values(tmp_path):
   assert spec.protocol.respirometry.breath_s == 4.0 and spec.protocol.measures_metabolic
   assert spec.protocol.personalizer.condition_s == 180.0
   assert spec.protocol.as_dict()["respirometry"]["breath_s"] == 4.0
-  for text, needle in (("[protocol.respirometry]\nbreath_s = 0.1\n", "protocol.respirometry.breath_s=0.1 is not allowed"),
-                       ("[protocol.respirometry]\nbreaths = 3\n", "protocol.respirometry.breaths is not allowed"),
-                       ("[protocol]\nfinal_hold_s = -1.0\n", "protocol.final_hold_s=-1.0 is not allowed"),
-                       ("[protocol.personalizer]\nmethod = \"metabolic_bo\"\nestimator = \"median\"\n",
-                        "protocol.personalizer.estimator='median' is not allowed: must be one of fit, mean"),
-                       ("[protocol.personalizer]\nmethod = \"metabolic_refine\"\nrefine_evals = 0\n",
-                        "protocol.personalizer.refine_evals=0 is not allowed")):
+  for text, needle in (
+    ("[protocol.respirometry]\nbreath_s = 0.1\n", "protocol.respirometry.breath_s=0.1 is not allowed"),
+    ("[protocol.respirometry]\nbreaths = 3\n", "protocol.respirometry.breaths is not allowed"),
+    ("[protocol]\nfinal_hold_s = -1.0\n", "protocol.final_hold_s=-1.0 is not allowed"),
+    (
+      "[protocol.personalizer]\nmethod = \"metabolic_bo\"\nestimator = \"median\"\n",
+      "protocol.personalizer.estimator='median' is not allowed: must be one of fit, mean",
+    ),
+    (
+      "[protocol.personalizer]\nmethod = \"metabolic_refine\"\nrefine_evals = 0\n",
+      "protocol.personalizer.refine_evals=0 is not allowed",
+    ),
+  ):
     f.write_text(text)
     with pytest.raises(ValueError) as e:
       config.study_spec(f)
@@ -206,8 +214,16 @@ def test_a_metabolic_trial_in_mjx_ends_at_its_cap_with_its_answer():
   from hipexo_jax.experiment import trials
   from hipexo_jax.people import population
   subs, _ = population.sample("adults", 2, seed=0)
-  cfg = protocol.ProtocolConfig(zero_torque_s=5.0, ramp_cycles=2, window_cycles=2, max_assist_s=75.0, capacity=64,
-                                metrics_cycles=4, final_hold_s=8.0, personalizer=metabolic.MetabolicBOConfig(condition_s=30.0))
+  cfg = protocol.ProtocolConfig(
+    zero_torque_s=5.0,
+    ramp_cycles=2,
+    window_cycles=2,
+    max_assist_s=75.0,
+    capacity=64,
+    metrics_cycles=4,
+    final_hold_s=8.0,
+    personalizer=metabolic.MetabolicBOConfig(condition_s=30.0),
+  )
   r = trials.run(subs, cfg, seed=0)
   assert not r["converged"].any()
   np.testing.assert_allclose(r["assisted_time_s"], 75.0, atol=0.06)

@@ -47,8 +47,13 @@ def test_static_optimization_matches_scipy_including_infeasible_moments(problems
   a, reserve = np.asarray(a, float), np.asarray(reserve, float)
   want_a, want_r = [], []
   for A, bb in zip(a_mat.astype(float), b.astype(float)):
-    r = lsq_linear(np.vstack([np.eye(M.N_MUSCLES), A / M.RESERVE_NM]), np.concatenate([np.zeros(M.N_MUSCLES), bb / M.RESERVE_NM]),
-                   bounds=(0, 1), method="bvls", tol=1e-12)
+    r = lsq_linear(
+      np.vstack([np.eye(M.N_MUSCLES), A / M.RESERVE_NM]),
+      np.concatenate([np.zeros(M.N_MUSCLES), bb / M.RESERVE_NM]),
+      bounds=(0, 1),
+      method="bvls",
+      tol=1e-12,
+    )
     want_a.append(r.x)
     want_r.append(bb - A @ r.x)
   want_a, want_r = np.array(want_a), np.array(want_r)
@@ -106,8 +111,9 @@ def test_moment_arms_are_the_paths_geometry(hip_deg, knee_deg):
 def test_polynomial_lengths_follow_the_path_over_the_walking_box():
   (h0, h1), (k0, k1) = M.FIT_BOX
   hh, kk = np.meshgrid(np.linspace(h0, h1, 17), np.linspace(k0, k1, 17), indexing="ij")
-  length, _, _ = jax.jit(jax.vmap(lambda q: M.geometry(M.params(M.GENERIC_MASS_KG, M.GENERIC_HEIGHT_M), q, jnp.zeros(2))))(
-      jnp.asarray(np.stack([hh.ravel(), kk.ravel()], -1), jnp.float32))
+  length, _, _ = jax.jit(
+    jax.vmap(lambda q: M.geometry(M.params(M.GENERIC_MASS_KG, M.GENERIC_HEIGHT_M), q, jnp.zeros(2)))
+  )(jnp.asarray(np.stack([hh.ravel(), kk.ravel()], -1), jnp.float32))
   np.testing.assert_allclose(np.asarray(length), M.path_lengths(hh, kk).reshape(-1, M.N_MUSCLES), atol=2e-4)
 
 
@@ -142,7 +148,9 @@ def _hand_umberger(a, v_norm, lt, fl, r, force, mass, lopt):
   return (heat + work) * mass
 
 
-@pytest.mark.parametrize("a,v_norm,lt", [(0.3, -2.0, 0.95), (0.8, -0.5, 1.1), (0.5, 1.5, 1.05), (0.02, 0.0, 0.9), (1.0, -6.0, 1.0)])
+@pytest.mark.parametrize(
+  "a,v_norm,lt", [(0.3, -2.0, 0.95), (0.8, -0.5, 1.1), (0.5, 1.5, 1.05), (0.02, 0.0, 0.9), (1.0, -6.0, 1.0)]
+)
 def test_metabolic_power_is_umbergers_by_hand(a, v_norm, lt):
   """Constant activation and fibre velocity: `metabolics` against the formulas written out by hand
   (shortening, lengthening, past optimal length, the 1 W/kg floor)."""
@@ -150,11 +158,22 @@ def test_metabolic_power_is_umbergers_by_hand(a, v_norm, lt):
   n = M.N_MUSCLES
   fl = float(M.force_length(jnp.float32(lt)))
   fv = float(M.force_velocity(jnp.float32(v_norm / M.V_MAX)))
-  fibers = M.Fibers(length_norm=jnp.full(n, lt, jnp.float32), velocity_norm=jnp.full(n, v_norm / M.V_MAX, jnp.float32),
-                    cos_alpha=jnp.ones(n), f_active=p.max_force_n * fl * fv, f_passive=jnp.zeros(n), arms=jnp.zeros((2, n)))
-  leg = M.LegMuscles(activation=jnp.full(n, a, jnp.float32), reserve_nm=jnp.zeros(2),
-                     fiber_force_n=a * p.max_force_n * fl * fv, fiber_velocity_m_s=v_norm * p.optimal_fiber_m, fibers=fibers,
-                     dual=jnp.zeros(2))
+  fibers = M.Fibers(
+    length_norm=jnp.full(n, lt, jnp.float32),
+    velocity_norm=jnp.full(n, v_norm / M.V_MAX, jnp.float32),
+    cos_alpha=jnp.ones(n),
+    f_active=p.max_force_n * fl * fv,
+    f_passive=jnp.zeros(n),
+    arms=jnp.zeros((2, n)),
+  )
+  leg = M.LegMuscles(
+    activation=jnp.full(n, a, jnp.float32),
+    reserve_nm=jnp.zeros(2),
+    fiber_force_n=a * p.max_force_n * fl * fv,
+    fiber_velocity_m_s=v_norm * p.optimal_fiber_m,
+    fibers=fibers,
+    dual=jnp.zeros(2),
+  )
   got = float(metabolics.power_w(p, leg))
   want = sum(_hand_umberger(a, v_norm, lt, fl, float(p.slow_twitch[i]), a * float(p.max_force_n[i]) * fl * fv,
                             float(p.mass_kg[i]), float(p.optimal_fiber_m[i])) for i in range(n))
@@ -170,7 +189,12 @@ def test_a_heavier_body_has_stronger_muscles_by_the_stated_rule():
   prev = None
   for mass in (30.0, 55.0, 80.0, 120.0, 200.0):
     p = M.params(mass, 1.75)
-    ratio = (47.05 * mass * 1.75 + 1289.6) / (47.05 * M.GENERIC_MASS_KG * M.GENERIC_HEIGHT_M + 1289.6) * M.GENERIC_HEIGHT_M / 1.75
+    ratio = (
+      (47.05 * mass * 1.75 + 1289.6)
+      / (47.05 * M.GENERIC_MASS_KG * M.GENERIC_HEIGHT_M + 1289.6)
+      * M.GENERIC_HEIGHT_M
+      / 1.75
+    )
     np.testing.assert_allclose(p.max_force_n, base.max_force_n * ratio, rtol=1e-5)
     assert prev is None or np.all(p.max_force_n > prev)
     prev = p.max_force_n

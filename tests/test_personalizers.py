@@ -82,8 +82,11 @@ def test_fixed_never_moves():
 SLOW_INTERFACE = ("cmaes", "metabolic_cmaes", "metabolic_refine")
 
 
-@pytest.mark.parametrize("name", [n if n not in SLOW_INTERFACE else pytest.param(n, marks=pytest.mark.slow) for n in registry.NAMES]
-                         + [pytest.param("lspi_shrink_forget", marks=pytest.mark.slow), pytest.param("bayesopt_fit", marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+  "name",
+  [n if n not in SLOW_INTERFACE else pytest.param(n, marks=pytest.mark.slow) for n in registry.NAMES]
+  + [pytest.param("lspi_shrink_forget", marks=pytest.mark.slow), pytest.param("bayesopt_fit", marks=pytest.mark.slow)],
+)
 def test_shared_interface(name):
   cfg = dataclasses.replace(CFG, personalizer=VARIANTS.get(name, name), stop_count=10 ** 6)  # never stop: all windows
   keys = jax.random.split(jax.random.key(3), 3)
@@ -117,6 +120,36 @@ def test_lanes_personalizer_names_and_rules():
   assert two_bo.gpu_only and not lanes.gpu_only
   with pytest.raises(ValueError, match="GPU only"):
     trials.check_devices(CFG.replace(personalizer=two_bo))
+
+
+def test_lanes_refuse_members_whose_hooks_a_lane_would_drop():
+  """A metabolic method as a lane would run without respirometry and lose its own stopping rule and
+  recommendation (the protocol would stop it by the η̄ rule and answer with its last timing):
+  refused, naming the member; so is any member with a `stop` of its own; a duck-typed config that
+  does not declare the interface is refused too. η members with no hooks pass."""
+  from hipexo_jax.personalize.lanes import Lanes
+  for name in ("metabolic_bo", "metabolic_cmaes", "metabolic_refine"):
+    with pytest.raises(ValueError, match=f"members: {name} is not allowed as a lane"):
+      Lanes((registry.config("lspi"), registry.config(name)))
+
+  class OwnStop(StepDown):
+    name = "own_stop"
+
+    def make(self):
+      return super().make()._replace(stop=lambda s: s > 3)
+
+  with pytest.raises(ValueError, match="own_stop is not allowed as a lane .has its own stop"):
+    Lanes((StepDown(), OwnStop()))
+
+  class Duck:
+    name, TRACED = "duck", ()
+    traced = make = lambda self: None
+
+  with pytest.raises(ValueError, match="members"):
+    Lanes((StepDown(), Duck()))
+  with pytest.raises(ValueError, match="personalizer"):
+    CFG.replace(personalizer=Duck())
+  assert Lanes((registry.config("lspi"), registry.config("cmaes"), StepDown())).members[2].name == "step_down"
 
 
 def test_oracle_goes_straight_to_the_nearest_contour_point_and_holds():
@@ -240,14 +273,11 @@ def test_bad_config(make, field):
     make()
 
 
-class StepDown:
-  """A personalizer written outside the package: lowers t_offset by 1 % while η̄ is above η_t,
-  raises it while below (a proportional-sign rule). The protocol runs it unchanged."""
+class StepDown(personalizer.MethodConfig):
+  """A personalizer written outside the package (on the declared interface, `base.MethodConfig`):
+  lowers t_offset by 1 % while η̄ is above η_t, raises it while below (a proportional-sign rule).
+  The protocol runs it unchanged."""
   name = "step_down"
-  TRACED = ()
-
-  def traced(self):
-    return ()
 
   def make(self):
     def init(params, problem, timing0, key):

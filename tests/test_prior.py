@@ -24,10 +24,19 @@ def synthetic(n=40, seed=0):
   reach = np.ones(n, bool)
   reach[:2] = False
   nanif = lambda a: np.where(reach, a, np.nan)
-  return xr.Dataset({"body_mass_kg": ("subject", mass), "height_m": ("subject", height), "stride_s": ("subject", stride),
-                     "reachable": ("subject", reach.astype(np.int32)), "near_t_peak": ("subject", nanif(peak)),
-                     "near_t_offset": ("subject", nanif(off)), "slope_peak": ("subject", nanif(np.full(n, -0.004))),
-                     "slope_offset": ("subject", nanif(np.full(n, -0.002)))}, attrs={"preset": "test", "seed": 3})
+  return xr.Dataset(
+    {
+      "body_mass_kg": ("subject", mass),
+      "height_m": ("subject", height),
+      "stride_s": ("subject", stride),
+      "reachable": ("subject", reach.astype(np.int32)),
+      "near_t_peak": ("subject", nanif(peak)),
+      "near_t_offset": ("subject", nanif(off)),
+      "slope_peak": ("subject", nanif(np.full(n, -0.004))),
+      "slope_offset": ("subject", nanif(np.full(n, -0.002))),
+    },
+    attrs={"preset": "test", "seed": 3},
+  )
 
 
 def test_fit_recovers_a_linear_population_and_the_dead_beat_gain():

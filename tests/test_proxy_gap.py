@@ -104,12 +104,20 @@ def test_metabolic_hilo_reports_each_method_on_its_own_leading_subjects():
 
   def study(n, hold):
     models = np.array(["none", "error_based", "error_effort", "none"] * 3)[:n]
-    return xr.Dataset({"hold_metabolic_w": (("subject",), hold), "zero_torque_metabolic_w": (("subject",), np.full(n, 140.0)),
-                       "assisted_time_s": (("subject",), rng.uniform(60, 900, n)),
-                       "converged": (("subject",), np.ones(n, bool)), "adaptation_model": (("subject",), models),
-                       "body_mass_kg": (("subject",), np.linspace(40.0, 190.0, n)),
-                       "final_t_peak": (("subject",), np.full(n, 22.0)), "final_t_offset": (("subject",), np.full(n, 47.0))},
-                      coords={"subject": np.arange(n)})
+    return xr.Dataset(
+      {
+        "hold_metabolic_w": (("subject",), hold),
+        "zero_torque_metabolic_w": (("subject",), np.full(n, 140.0)),
+        "assisted_time_s": (("subject",), rng.uniform(60, 900, n)),
+        "converged": (("subject",), np.ones(n, bool)),
+        "adaptation_model": (("subject",), models),
+        "body_mass_kg": (("subject",), np.linspace(40.0, 190.0, n)),
+        "final_t_peak": (("subject",), np.full(n, 22.0)),
+        "final_t_offset": (("subject",), np.full(n, 47.0)),
+      },
+      coords={"subject": np.arange(n)},
+    )
+
   a = study(8, np.linspace(120.0, 134.0, 8))
   b = study(6, np.linspace(120.0, 134.0, 8)[:6] - np.arange(1.0, 7.0))  # 1..6 W lower than a on a's first 6
   rows = {m: hilo.per_subject(ds, land) for m, ds in (("bayesopt", a), ("metabolic_bo", b))}
@@ -135,5 +143,7 @@ def test_metabolic_hilo_reports_each_method_on_its_own_leading_subjects():
     assert effort.at(land["metabolic_w"].values[0], P, O, t) == pytest.approx(want)  # the bounds' corners, the steepest
   np.testing.assert_allclose(ra["timing_benefit"][:4], 1.0 - 115.0 / 140.0, rtol=1e-6)  # final timing (22, 47) %
   assert np.all(np.isnan(ra["timing_benefit"][4:]))
-  rho = res["metabolic_bo"]["vs_bayesopt"]["benefit_spearman"]["body_mass_kg"]  # d rises with the subject index, so does mass
+  rho = res["metabolic_bo"]["vs_bayesopt"]["benefit_spearman"][
+    "body_mass_kg"
+  ]  # d rises with the subject index, so does mass
   assert rho["n"] == 6 and rho["rho"] == pytest.approx(1.0)

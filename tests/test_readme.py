@@ -16,7 +16,10 @@ pytestmark = pytest.mark.p1
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 SHELL = re.findall(r"```bash\n(.*?)```", README, re.S)
-INSTALL = re.compile(r"^python3 -m venv \.venv && \. \.venv/bin/activate && pip install -e (?:\.|\"\.\[\w+\]\") && |^pip install -e \"\.\[\w+\]\" && ")
+INSTALL = re.compile(
+  r"^python3 -m venv \.venv && \. \.venv/bin/activate && pip install -e (?:\.|\"\.\[\w+\]\") && "
+  r"|^pip install -e \"\.\[\w+\]\" && "
+)
 
 
 def _commands():
@@ -53,6 +56,8 @@ def test_the_test_command_is_what_ci_runs():
   (line,) = [b.strip() for b in SHELL if "pytest" in b]
   assert line in ci.splitlines(), (line, ci)
   assert "python -m pytest -q -m slow" in ci.splitlines()
+  lint = [i for i, ln in enumerate(ci.splitlines()) if "ruff check" in ln]
+  assert lint and lint[0] < ci.splitlines().index(line), "ruff check runs before the tests"
 
 
 @pytest.mark.slow

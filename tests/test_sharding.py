@@ -123,5 +123,7 @@ def test_bayesopt_on_several_cpu_devices_is_refused(toml, tmp_path, capsys, monk
     argv += ["--config", str(tmp_path / "bo.toml")]
   assert cli.main(argv) == errors.EXIT_BAD_INPUT
   lines = capsys.readouterr().err.strip().splitlines()
-  assert len(lines) == 1 and "protocol.personalizer: bayesopt" in lines[0] and "HIPEXO_HOST_DEVICES=1" in lines[0], lines
+  assert len(lines) == 1 and "protocol.personalizer: bayesopt" in lines[0] and "HIPEXO_HOST_DEVICES=1" in lines[0], (
+    lines
+  )
   assert 'personalizer = "lspi"' in lines[0] and not (tmp_path / "o").exists()

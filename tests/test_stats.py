@@ -74,8 +74,15 @@ def test_holm_family_by_hand():
 
 def test_paired_studies_refuse_different_subjects():
   import xarray as xr
-  ds = xr.Dataset({"converged": (("subject",), np.array([1, 0, 1])), "assisted_time_s": (("subject",), np.array([1.0, 2, 3])),
-                   "body_mass_kg": (("subject",), np.array([70.0, 80, 90]))}, coords={"subject": [0, 1, 2]})
+
+  ds = xr.Dataset(
+    {
+      "converged": (("subject",), np.array([1, 0, 1])),
+      "assisted_time_s": (("subject",), np.array([1.0, 2, 3])),
+      "body_mass_kg": (("subject",), np.array([70.0, 80, 90])),
+    },
+    coords={"subject": [0, 1, 2]},
+  )
   r = stats.paired_studies(ds, ds)
   assert r["gained"] == r["lost"] == 0 and r["subjects"] == 3
   with pytest.raises(ValueError, match="same subjects"):

@@ -312,8 +312,10 @@ def test_the_lock_file_goes_with_a_clean_exit(tmp_path):
 def holding(out, seconds: float):
   """Another process holding `out`'s lock for `seconds` (killed on exit): yields its Popen. It
   imports only the light storage module, so it starts in a fraction of a second."""
-  code = ("import sys, time, pathlib; from hipexo_jax.core import storage\n"
-          "with storage.locked(pathlib.Path(sys.argv[1])):\n  print('held', flush=True); time.sleep(float(sys.argv[2]))\n")
+  code = (
+    "import sys, time, pathlib; from hipexo_jax.core import storage\n"
+    "with storage.locked(pathlib.Path(sys.argv[1])):\n  print('held', flush=True); time.sleep(float(sys.argv[2]))\n"
+  )
   holder = subprocess.Popen([sys.executable, "-c", code, str(out), str(seconds)], stdout=subprocess.PIPE, text=True)
   try:
     assert holder.stdout.readline().strip() == "held"

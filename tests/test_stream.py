@@ -15,16 +15,21 @@ from short import CHUNK, SHORT, SHORT_TOML  # noqa: E402  (the suite's shared sh
 pytestmark = pytest.mark.p1
 
 
-@pytest.mark.slow  # the whole range (30 s on the suite's p1 worker); test_study's streamed study stays in the default run
+# the whole range (30 s on the suite's p1 worker); test_study's streamed study stays in the default run
+@pytest.mark.slow
 def test_streamed_subjects_equal_their_runs_alone_at_the_corners():
   """The corners of the accepted bodies and speeds and the nominal subject, 5 jobs queued through
   the suite's 4 lanes (the fifth takes the first lane that frees, mid-run): every result
   bit-identical to the same subjects' chunked runs, and the stream compiles no new loop."""
   from hipexo_jax.people.subjects import RANGES, Subject
   m, h, v = RANGES["body_mass_kg"], RANGES["height_m"], RANGES["speed_mps"]
-  subs = [Subject(body_mass_kg=m[0], height_m=h[0], speed_mps=v[1]), Subject(body_mass_kg=m[1], height_m=h[1], speed_mps=v[0]),
-          Subject(), Subject(body_mass_kg=m[1], height_m=h[0], speed_mps=v[1], adaptation="error_effort"),
-          Subject(body_mass_kg=m[0], height_m=h[1], speed_mps=v[0])]
+  subs = [
+    Subject(body_mass_kg=m[0], height_m=h[0], speed_mps=v[1]),
+    Subject(body_mass_kg=m[1], height_m=h[1], speed_mps=v[0]),
+    Subject(),
+    Subject(body_mass_kg=m[1], height_m=h[0], speed_mps=v[1], adaptation="error_effort"),
+    Subject(body_mass_kg=m[0], height_m=h[1], speed_mps=v[0]),
+  ]
   first = trials.run(subs[:CHUNK], SHORT, seed=5)
   last = trials.run(subs[CHUNK:] * CHUNK, SHORT, seed=5, subject_ids=[CHUNK] * CHUNK)
   ref = {k: np.concatenate([first[k], last[k][:1]]) for k in first}
@@ -46,7 +51,9 @@ def test_streamed_subjects_equal_their_runs_alone_at_the_corners():
 
 def test_zero_lanes_is_refused(tmp_path):
   with pytest.raises(ValueError, match="lanes"):
-    runner.run_study(StudySpec(subjects=CHUNK, seed=4, chunk_size=CHUNK, protocol=SHORT), tmp_path, progress=False, lanes=0)
+    runner.run_study(
+      StudySpec(subjects=CHUNK, seed=4, chunk_size=CHUNK, protocol=SHORT), tmp_path, progress=False, lanes=0
+    )
 
 
 @pytest.mark.slow
@@ -60,7 +67,9 @@ def test_bench_population_reports_both_ways(tmp_path, capsys):
   assert out["same_results"] is True and out["population"] == 5 and out["lanes"] == CHUNK
   for m in ("chunked", "streamed"):
     x = out[m]
-    assert x["wall_s"] > 0 and 0 < x["work_efficiency"] <= 1 and x["subjects_per_min"] == pytest.approx(300 / x["wall_s"])
+    assert (
+      x["wall_s"] > 0 and 0 < x["work_efficiency"] <= 1 and x["subjects_per_min"] == pytest.approx(300 / x["wall_s"])
+    )
     assert x["lane_steps_needed"] <= x["lane_steps_computed"]
   # chunked: 2 loops of 4 lanes, every lane to its loop's end; the second loop holds 1 subject
   assert out["chunked"]["work_efficiency"] < out["streamed"]["work_efficiency"]
@@ -242,8 +251,12 @@ def test_a_saved_narrow_loop_is_taken_up_in_a_wider_one(tmp_path):
   from hipexo_jax.core import interrupt
   from hipexo_jax.people.subjects import RANGES, Subject
   m, h, v = RANGES["body_mass_kg"], RANGES["height_m"], RANGES["speed_mps"]
-  subs = [Subject(body_mass_kg=m[1], height_m=h[1], speed_mps=v[0]), Subject(adaptation="error_effort"),
-          Subject(body_mass_kg=m[0], height_m=h[0], speed_mps=v[1]), Subject(body_mass_kg=m[1], height_m=h[0], speed_mps=v[1])]
+  subs = [
+    Subject(body_mass_kg=m[1], height_m=h[1], speed_mps=v[0]),
+    Subject(adaptation="error_effort"),
+    Subject(body_mass_kg=m[0], height_m=h[0], speed_mps=v[1]),
+    Subject(body_mass_kg=m[1], height_m=h[0], speed_mps=v[1]),
+  ]
   ref = trials.run(subs, SHORT, seed=4)
   jobs, keys = [(s, i, None) for i, s in enumerate(subs)], [f"s{i}" for i in range(CHUNK)]
   path = tmp_path / "inflight.npz"

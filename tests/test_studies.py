@@ -55,9 +55,20 @@ def test_notebook_runs_as_the_readme_says(tiny_dataset, tmp_path):
   try:
     for cwd, target in ((ROOT, str(tiny_dataset)), (ROOT / "notebooks", str(link.relative_to(ROOT)))):
       out = tmp_path / f"{cwd.name}.ipynb"
-      r = subprocess.run([str(jupyter), "execute", "notebooks/convergence.ipynb" if cwd == ROOT else "convergence.ipynb",
-                          "--output", str(out)], cwd=cwd, env={**os.environ, "HIPEXO_STUDY": target},
-                         capture_output=True, text=True, timeout=600)
+      r = subprocess.run(
+        [
+          str(jupyter),
+          "execute",
+          "notebooks/convergence.ipynb" if cwd == ROOT else "convergence.ipynb",
+          "--output",
+          str(out),
+        ],
+        cwd=cwd,
+        env={**os.environ, "HIPEXO_STUDY": target},
+        capture_output=True,
+        text=True,
+        timeout=600,
+      )
       assert r.returncode == 0, r.stderr[-2000:]
       nb = nbformat.read(out, as_version=4)
       text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
@@ -116,14 +127,16 @@ def test_heldout_study(tmp_path):
                                  "bayesopt_fit", "cmaes", "cmaes_prior", "oracle"}
   ids = {m: xr.load_dataset(out / "test" / m / "study.nc")["subject"].values.tolist() for m in res["methods"]}
   assert len({tuple(v) for v in ids.values()}) == 1
-  for m, row in res["methods"].items():
+  for row in res["methods"].values():
     lo, hi = row["success_ci95"]
     assert lo <= row["success_rate"] <= hi and row["share_of_ceiling"] is not None
   assert set(res["changes"]) == {"speed", "load"} and (out / "compare.png").exists()
   # The leader: the learner of the highest success (then the shortest median); every other method
   # against it on the same subjects, counted from the studies' own outcomes.
   lead, rows = res["leader"], res["methods"]
-  assert lead != "oracle" and rows[lead]["success_rate"] == max(r["success_rate"] for m, r in rows.items() if m != "oracle")
+  assert lead != "oracle" and rows[lead]["success_rate"] == max(
+    r["success_rate"] for m, r in rows.items() if m != "oracle"
+  )
   conv = {m: xr.load_dataset(out / "test" / m / "study.nc")["converged"].values.astype(bool) for m in rows}
   assert "vs_leader" not in rows[lead]
   for m, row in rows.items():
@@ -153,13 +166,17 @@ def test_heldout_study(tmp_path):
   import shutil
   for m in res["methods"]:
     shutil.rmtree(out / "test" / m / "chunks")
-  r = script("heldout.py", tmp_path, "--train-subjects", "8", "--subjects", str(CHUNK), "--chunk-size", str(CHUNK), "--stored")
+  r = script(
+    "heldout.py", tmp_path, "--train-subjects", "8", "--subjects", str(CHUNK), "--chunk-size", str(CHUNK), "--stored"
+  )
   assert r.returncode == 0, r.stderr
   again = json.loads((out / "heldout.json").read_text())
   assert again["methods"] == res["methods"] and again["leader"] == res["leader"]
   nc = out / "test" / "cmaes" / "study.nc"
   nc.write_bytes(nc.read_bytes()[:-64])
-  r = script("heldout.py", tmp_path, "--train-subjects", "8", "--subjects", str(CHUNK), "--chunk-size", str(CHUNK), "--stored")
+  r = script(
+    "heldout.py", tmp_path, "--train-subjects", "8", "--subjects", str(CHUNK), "--chunk-size", str(CHUNK), "--stored"
+  )
   assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "damaged" in r.stderr, r.stderr
 
 
@@ -168,8 +185,10 @@ def test_at_scale_methods_group_equals_each_study_alone(tmp_path):
   """The held-out study's non-LSPI methods and change runs as at_scale.py groups them on a GPU
   (`compute(methods=True)`; on 2 held-out subjects, the short protocol, about 5 min on 2 cores):
   the oracle, BO, CMA-ES with and without the prior, LSPI with the prior, and three speed-change
-  runs (`heldout.change_spec`: the rule counting from the change, a traced `stop_after_s`) in one loop; every study equals its own
-  run: outcomes and η bit for bit, other float records within 2 ulp (two different programs). BO with the fit is left out: two BO members in one loop are refused on a CPU."""
+  runs (`heldout.change_spec`: the rule counting from the change, a traced `stop_after_s`) in one loop; every study
+  equals its own
+  run: outcomes and η bit for bit, other float records within 2 ulp (two different programs). BO with the fit is left
+  out: two BO members in one loop are refused on a CPU."""
   import xarray as xr
   sys.path.insert(0, str(ROOT / "studies"))
   import _common
@@ -177,12 +196,20 @@ def test_at_scale_methods_group_equals_each_study_alone(tmp_path):
   from hipexo_jax.personalize import prior as prior_lib
   cfg = tmp_path / "short.toml"
   cfg.write_text(SHORT_TOML)
-  args = _common.parser("x", subjects=2, out=str(tmp_path)).parse_args(["--subjects", "2", "--chunk-size", "2", "--config", str(cfg)])
+  args = _common.parser("x", subjects=2, out=str(tmp_path)).parse_args(
+    ["--subjects", "2", "--chunk-size", "2", "--config", str(cfg)]
+  )
   base = _common.base_spec(args)
-  named = dict(heldout.settings(base, dict(heldout.DEFAULT_LEVELS), prior_lib.load(str(ROOT / "results" / "landscapes256_seed1" / "prior.json"))))
+  named = dict(
+    heldout.settings(
+      base, dict(heldout.DEFAULT_LEVELS), prior_lib.load(str(ROOT / "results" / "landscapes256_seed1" / "prior.json"))
+    )
+  )
   runs = [(n, named[n]) for n in ("oracle", "bayesopt", "cmaes", "cmaes_prior", "lspi_prior")]
   for m in ("lspi", "lspi_all", "cmaes"):
-    runs.append((f"speed_{m}", heldout.change_spec(named[m], base.protocol.zero_torque_s + 4.0, event_speed_factor=1.2)))
+    runs.append(
+      (f"speed_{m}", heldout.change_spec(named[m], base.protocol.zero_torque_s + 4.0, event_speed_factor=1.2))
+    )
   assert [len(g) for g in runner.lane_groups(runs, methods=True)] == [len(runs)]
   runner.compute([(tmp_path / "lanes" / n, sp) for n, sp in runs], progress=False, methods=True)
   for n, sp in runs:
@@ -202,13 +229,21 @@ def test_at_scale_methods_group_equals_each_study_alone(tmp_path):
         assert got[v].equals(alone[v]), (n, v)
 
 
-@pytest.mark.parametrize("args,field", [(["--train-seed", "0"], "train_seed"), (["--train-subjects", "3"], "train_subjects"),
-                                        (["--change-methods", "nope"], "change_methods"),
-                                        (["--only", "lspi", "nope"], "only"),
-                                        (["--changes", "--speed-factor", "9"], "speed_factor"),
-                                        (["--changes", "--load-kg", "-500"], "load_kg"),
-                                        (["--partial", "--tune"], "tune"), (["--partial"], "prior.json"),
-                                        (["--stored"], "prior.json"), (["--stored", "--changes"], "changes")])
+@pytest.mark.parametrize(
+  "args,field",
+  [
+    (["--train-seed", "0"], "train_seed"),
+    (["--train-subjects", "3"], "train_subjects"),
+    (["--change-methods", "nope"], "change_methods"),
+    (["--only", "lspi", "nope"], "only"),
+    (["--changes", "--speed-factor", "9"], "speed_factor"),
+    (["--changes", "--load-kg", "-500"], "load_kg"),
+    (["--partial", "--tune"], "tune"),
+    (["--partial"], "prior.json"),
+    (["--stored"], "prior.json"),
+    (["--stored", "--changes"], "changes"),
+  ],
+)
 def test_heldout_bad_input_is_one_line(tmp_path, args, field):
   r = script("heldout.py", tmp_path, *args)
   assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and field in r.stderr, r.stderr
@@ -219,13 +254,19 @@ def test_heldout_bad_input_is_one_line(tmp_path, args, field):
     assert not (tmp_path / "out" / "heldout").exists()
 
 
-@pytest.mark.parametrize("args,field", [(["--parts", "0"], "parts=0"), (["--metabolic-cap", "-1"], "metabolic_cap=-1.0"),
-                                        (["--lanes", "4"], "lanes is not allowed"),
-                                        (["--only", "landscapes", "--lanes", "4"], "lanes is not allowed"),
-                                        (["--report", "--only", "bayesopt"], "only is not allowed"),
-                                        (["--prior", "nope.json"], "prior='nope.json'"),
-                                        (["--report"], "no part is finished"),
-                                        (["--markdown"], "markdown is not allowed")])
+@pytest.mark.parametrize(
+  "args,field",
+  [
+    (["--parts", "0"], "parts=0"),
+    (["--metabolic-cap", "-1"], "metabolic_cap=-1.0"),
+    (["--lanes", "4"], "lanes is not allowed"),
+    (["--only", "landscapes", "--lanes", "4"], "lanes is not allowed"),
+    (["--report", "--only", "bayesopt"], "only is not allowed"),
+    (["--prior", "nope.json"], "prior='nope.json'"),
+    (["--report"], "no part is finished"),
+    (["--markdown"], "markdown is not allowed"),
+  ],
+)
 def test_metabolic_hilo_bad_input_is_one_line(tmp_path, args, field):
   prior = [] if "--prior" in args else ["--prior", str(ROOT / "results" / "heldout256" / "prior.json")]
   r = script("metabolic_hilo.py", tmp_path, "--subjects", "4", "--chunk-size", "2", *prior, *args)
@@ -243,12 +284,25 @@ def test_metabolic_hilo_table_is_the_reports_numbers():
   import metabolic_hilo  # studies/ is on the path (the module's top)
   st = lambda m, lo, hi: {"median": m, "ci95": [lo, hi], "n": 2}
   diff = lambda d, p: {"median_difference": d, "p_holm": p, "p": p, "n": 2}
-  r = {"subjects": 2, "converged": 1, "time_to_stop_s": st(90.0, 60.0, 120.0), "benefit": st(0.017, -0.004, 0.02),
-       "timing_benefit": st(0.015, 0.01, None), "gap_to_optimum": st(None, None, None), "share_of_optimum": st(0.5, 0.25, 0.75),
-       "vs_metabolic_bo": {"time_s": diff(-1530.0, 5.8e-43), "benefit": diff(-0.005, 0.0451), "timing_benefit": diff(0.0, 1.0)}}
+  r = {
+    "subjects": 2,
+    "converged": 1,
+    "time_to_stop_s": st(90.0, 60.0, 120.0),
+    "benefit": st(0.017, -0.004, 0.02),
+    "timing_benefit": st(0.015, 0.01, None),
+    "gap_to_optimum": st(None, None, None),
+    "share_of_optimum": st(0.5, 0.25, 0.75),
+    "vs_metabolic_bo": {
+      "time_s": diff(-1530.0, 5.8e-43),
+      "benefit": diff(-0.005, 0.0451),
+      "timing_benefit": diff(0.0, 1.0),
+    },
+  }
   row = metabolic_hilo.markdown_table({"bayesopt": r}).splitlines()[2]
-  assert row == ("| `bayesopt` (η) | 2 | 1/2 | 1.5 [1.0, 2.0] | 1.7 [−0.4, 2.0] | 1.5 [1.0, —] | — | 0.50 [0.25, 0.75] | — "
-                 "| −25.5 (p 5.8e-43) / −0.5 (p 0.05) / +0.0 (p 1) |"), row
+  assert row == (
+    "| `bayesopt` (η) | 2 | 1/2 | 1.5 [1.0, 2.0] | 1.7 [−0.4, 2.0] | 1.5 [1.0, —] | — | 0.50 [0.25, 0.75] | — "
+    "| −25.5 (p 5.8e-43) / −0.5 (p 0.05) / +0.0 (p 1) |"
+  ), row
   table = metabolic_hilo.markdown_table(json.loads((ROOT / "results" / "hilo256" / "hilo.json").read_text())["methods"])
   doc = (ROOT / "docs" / "hilo.md").read_text()
   assert all(line in doc for line in table.splitlines()), "docs/hilo.md's table is not the committed hilo.json's"
@@ -263,7 +317,20 @@ def test_the_hilo_report_from_what_is_kept(tmp_path):
   out = tmp_path / "hilo256"
   shutil.copytree(src, out)
   assert not list(out.glob("test/*/chunks"))
-  subprocess.run([sys.executable, str(ROOT / "studies" / "metabolic_hilo.py"), "--subjects", "256", "--chunk-size", "16",
-                  "--report", "--out", str(out)], check=True, capture_output=True)
+  subprocess.run(
+    [
+      sys.executable,
+      str(ROOT / "studies" / "metabolic_hilo.py"),
+      "--subjects",
+      "256",
+      "--chunk-size",
+      "16",
+      "--report",
+      "--out",
+      str(out),
+    ],
+    check=True,
+    capture_output=True,
+  )
   got, want = (json.loads((d / "hilo.json").read_text()) for d in (out, src))
   assert got["methods"] == want["methods"] and got["held_out"] == want["held_out"]

@@ -79,7 +79,9 @@ def test_chunk_size_invariance(reference, tmp_path):
   assert trials.advance_batch.cache_size() == before
 
 
-@pytest.mark.slow  # 15 s; lanes of one loop against separate studies stay in the default run for methods (test_methods_as_lanes_equal_separate_studies)
+# 15 s; lanes of one loop against separate studies stay in the default run for methods
+# (test_methods_as_lanes_equal_separate_studies)
+@pytest.mark.slow
 def test_settings_as_lanes_equal_separate_studies(tmp_path):
   """A sweep over traced fields runs its settings as lanes of one loop (2 settings × 2 subjects of
   each chunk: the suite's 4-lane shape); each setting's dataset equals its own study's (its 4
@@ -107,8 +109,9 @@ def test_resume_after_sigkill(reference, tmp_path):
   """Killed (SIGKILL, its process group) after its first chunk file, a chunked run leaves that
   file and nothing else; resumed, the dataset is the uninterrupted one (the child loads the loop
   from the suite's compile cache)."""
-  code = ("import sys; sys.path.insert(0, %r); from hipexo_jax.study import runner; import test_study as t; "
-          "runner.run_study(t.spec(t.CHUNK), %r, progress=False)") % (str(pathlib.Path(__file__).parent), str(tmp_path))
+  code = (f"import sys; sys.path.insert(0, {str(pathlib.Path(__file__).parent)!r}); "
+          "from hipexo_jax.study import runner; import test_study as t; "
+          f"runner.run_study(t.spec(t.CHUNK), {str(tmp_path)!r}, progress=False)")
   proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True, stderr=subprocess.PIPE, text=True)
   chunks = tmp_path / "chunks"
   deadline = time.time() + 300
@@ -160,3 +163,17 @@ def test_methods_with_the_oracle_chunked_and_streamed_equal_separate_studies(tmp
   settings = _methods_settings(oracle=True)
   _assert_methods_equal_alone(tmp_path, settings, "lanes")
   _assert_methods_equal_alone(tmp_path, settings, "streamed", lanes=3)
+
+
+def test_methods_as_lanes_leave_the_metabolic_methods_to_their_own_loops():
+  """`lane_groups(methods=True)` groups η methods into one loop of `Lanes` but never a method that
+  `Lanes` refuses (a metabolic one: its stop, recommendation and respirometry would be dropped); two
+  settings of one metabolic method that differ only in traced fields still share a loop."""
+  from hipexo_jax.personalize import registry
+  base = spec(CHUNK)
+  settings = [(m, dataclasses.replace(base, protocol=base.protocol.replace(personalizer=registry.config(m))))
+              for m in ("lspi", "cmaes", "metabolic_bo")]
+  settings.append(("metabolic_bo_late", dataclasses.replace(base, protocol=base.protocol.replace(
+      personalizer=registry.config("metabolic_bo"), zero_torque_s=base.protocol.zero_torque_s + 1.0))))
+  groups = [[n for n, _ in g] for g in runner.lane_groups(settings, methods=True)]
+  assert sorted(map(sorted, groups)) == [["cmaes", "lspi"], ["metabolic_bo", "metabolic_bo_late"]]

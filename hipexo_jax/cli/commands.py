@@ -91,7 +91,9 @@ def cmd_simulate(args):
     print(f" {label}  {c['stride_s']:8.3f}  {_fmt(c['eta'], '6.3f')}  {_fmt(c['w_pos_j'], '7.3f')}"
           f"  {_fmt(c['w_neg_j'], '7.3f')}  {_fmt(c['peak_positive_power_w'], '11.1f')}  {c['human_effort']:14.2f}"
           f"  {c['metabolic_w']:13.1f}  {c['gluteus_rms']:11.3f}")
-  print("  metabolic: the modelled muscles of both legs (docs/muscles.md); gluteus: the left gluteus maximus activation")
+  print(
+    "  metabolic: the modelled muscles of both legs (docs/muscles.md); gluteus: the left gluteus maximus activation"
+  )
 
 
 def _simulate_walker(args, subject):
@@ -131,12 +133,15 @@ def _gap_summary(ds, measure: str, mask) -> dict:
     red = 1.0 - ds[f"{measure}_optimum"].values / ds[f"{measure}_zero"].values
     red_c = 1.0 - ds[f"{measure}_contour"].values / ds[f"{measure}_zero"].values
   finite = lambda v: v[mask & np.isfinite(v)]
-  return {"median_optimum_reduction": float(np.median(finite(red))) if finite(red).size else None,
-          "median_contour_reduction": float(np.median(finite(red_c))) if finite(red_c).size else None,
-          "median_share_at_contour": med("share_contour"),
-          "median_share_at_best_contour_point": med("share_contour_best"),
-          "optimum_at_bound_fraction": float(ds[f"{measure}_optimum_at_bound"].values[mask].mean()) if mask.any() else None,
-          "median_optimum_t_peak": med("optimum_t_peak"), "median_optimum_t_offset": med("optimum_t_offset")}
+  return {
+    "median_optimum_reduction": float(np.median(finite(red))) if finite(red).size else None,
+    "median_contour_reduction": float(np.median(finite(red_c))) if finite(red_c).size else None,
+    "median_share_at_contour": med("share_contour"),
+    "median_share_at_best_contour_point": med("share_contour_best"),
+    "optimum_at_bound_fraction": float(ds[f"{measure}_optimum_at_bound"].values[mask].mean()) if mask.any() else None,
+    "median_optimum_t_peak": med("optimum_t_peak"),
+    "median_optimum_t_offset": med("optimum_t_offset"),
+  }
 
 
 def cmd_population_landscape(args):
@@ -154,13 +159,17 @@ def cmd_population_landscape(args):
   reach = ds["reachable"].values.astype(bool)
   everyone = np.ones_like(reach)
   mass = ds["body_mass_kg"].values
-  summary = {"subjects": int(ds.sizes["subject"]), "reachable_fraction": float(reach.mean()),
-             "median_p_hold_reachable": float(np.nanmedian(ds["p_hold"].values[reach])) if reach.any() else None,
-             "median_window_sd_reachable": float(np.nanmedian(ds["window_sd_near"].values[reach])) if reach.any() else None,
-             "median_distance_from_generic_pct": float(np.nanmedian(ds["distance_pct"].values[reach])) if reach.any() else None,
-             "median_zero_torque_metabolic_w_kg": float(np.median(ds["zero_metabolic_w"].values / mass)),
-             **{measure: _gap_summary(ds, measure, everyone) for measure in landscapes.EFFORTS},
-             "adapted": bool(args.adapted), "warmup_cycles": warmup}
+  summary = {
+    "subjects": int(ds.sizes["subject"]),
+    "reachable_fraction": float(reach.mean()),
+    "median_p_hold_reachable": float(np.nanmedian(ds["p_hold"].values[reach])) if reach.any() else None,
+    "median_window_sd_reachable": float(np.nanmedian(ds["window_sd_near"].values[reach])) if reach.any() else None,
+    "median_distance_from_generic_pct": float(np.nanmedian(ds["distance_pct"].values[reach])) if reach.any() else None,
+    "median_zero_torque_metabolic_w_kg": float(np.median(ds["zero_metabolic_w"].values / mass)),
+    **{measure: _gap_summary(ds, measure, everyone) for measure in landscapes.EFFORTS},
+    "adapted": bool(args.adapted),
+    "warmup_cycles": warmup,
+  }
   if _write_result(args, "landscapes.json", summary):
     return
   print(f"{summary['subjects']} subjects ({args.preset}, seed {args.seed}, adaptation "
@@ -170,7 +179,10 @@ def cmd_population_landscape(args):
     print(f"  reachable: median window SD {summary['median_window_sd_reachable']:.4f}, median P(10 windows in "
           f"tolerance on the contour) {summary['median_p_hold_reachable']:.2f}, median distance of the contour "
           f"from (25, 35) % {summary['median_distance_from_generic_pct']:.1f} %")
-  for measure, what in (("metabolic", "metabolic power of the modelled muscles"), ("extensor", "hip extensor torque RMS")):
+  for measure, what in (
+    ("metabolic", "metabolic power of the modelled muscles"),
+    ("extensor", "hip extensor torque RMS"),
+  ):
     g = summary[measure]
     fmt = lambda v, f: "-" if v is None else format(v, f)
     print(f"  {what}: the optimum in the bounds saves {fmt(g['median_optimum_reduction'], '.1%')} against zero torque "
@@ -203,7 +215,9 @@ def cmd_landscape(args):
   subject = _subject(args)
   land = evaluate.landscape(subject, n_cycles=args.cycles, seed=args.seed, ctrl=_ctrl_overrides(args))
   gap = _landscape_effort(land)
-  out = {k: (np.asarray(v).tolist() if k not in ("peak_pct", "offset_pct", "zero_torque") else v) for k, v in land.items()}
+  out = {
+    k: (np.asarray(v).tolist() if k not in ("peak_pct", "offset_pct", "zero_torque") else v) for k, v in land.items()
+  }
   out["effort"] = gap
   if args.out:
     with open(args.out, "w") as f:
@@ -211,12 +225,14 @@ def cmd_landscape(args):
   if args.json:
     print(json.dumps(_json_safe(out)))
     return
-  for key, title in (("eta", "eta: what the controller measures (torque sensor × filtered encoder velocity) and drives"),
-                     ("eta_true", "eta_true: from the true torque and velocity (scoring only; the controller never sees it)"),
-                     ("peak_positive_power_w", "peak positive power (W)"),
-                     ("human_effort", "human hip extensor effort, torque RMS (N·m)"),
-                     ("metabolic_w", "metabolic power of the modelled muscles, both legs (W)"),
-                     ("gluteus_rms", "gluteus maximus activation RMS (assisted leg)")):
+  for key, title in (
+    ("eta", "eta: what the controller measures (torque sensor × filtered encoder velocity) and drives"),
+    ("eta_true", "eta_true: from the true torque and velocity (scoring only; the controller never sees it)"),
+    ("peak_positive_power_w", "peak positive power (W)"),
+    ("human_effort", "human hip extensor effort, torque RMS (N·m)"),
+    ("metabolic_w", "metabolic power of the modelled muscles, both legs (W)"),
+    ("gluteus_rms", "gluteus maximus activation RMS (assisted leg)"),
+  ):
     print(f"{title}: rows t_peak %, columns t_offset %")
     print("        " + "".join(f"{o:8.0f}" for o in land["offset_pct"]))
     for p, row in zip(land["peak_pct"], land[key]):
@@ -288,10 +304,14 @@ def cmd_bench(args):
     check_range("seconds", args.seconds, 0.01, 60.0)
     Integer(1)("subjects", args.subjects)
     r = walker_tune.bench_steps(args.subjects, args.seconds)
-    print(json.dumps(r) if args.json else
-          f"{r['lanes']} lanes on {r['backend']}: walker {r['walker_steps_per_s']:.3e} subject-steps/s (compile "
-          f"{r['walker_compile_s']:.1f} s), tracked {r['tracked_steps_per_s']:.3e} (compile {r['tracked_compile_s']:.1f} s): "
-          f"the walker at {r['walker_over_tracked']:.2f}x")
+    print(
+      json.dumps(r)
+      if args.json
+      else f"{r['lanes']} lanes on {r['backend']}: walker {r['walker_steps_per_s']:.3e} subject-steps/s (compile "
+      f"{r['walker_compile_s']:.1f} s), tracked {r['tracked_steps_per_s']:.3e} (compile {r['tracked_compile_s']:.1f} "
+      "s): "
+      f"the walker at {r['walker_over_tracked']:.2f}x"
+    )
     return
   if args.protocol:
     r = bench.protocol_walltime(args.subjects, args.impl)
@@ -323,8 +343,11 @@ def cmd_bench(args):
   if args.json:
     print(json.dumps(r))
     return
-  print(f"device {r['device']} ({r['platform']}, {r['devices']} device(s)), MJX impl {r['impl']}, {r['subjects']} subjects, "
-        f"{r['steps_per_subject']} steps each")
+  print(
+    f"device {r['device']} ({r['platform']}, {r['devices']} device(s)), MJX impl {r['impl']}, {r['subjects']} "
+    "subjects, "
+    f"{r['steps_per_subject']} steps each"
+  )
   print(f"  bare MJX step   {r['bare_steps_per_s']:.3e} steps/s")
   print(f"  full stack      {r['full_steps_per_s']:.3e} steps/s   ratio {r['ratio']:.2f}")
   print(f"  compile         {r['compile_s']:.1f} s (bare {r['bare_compile_s']:.1f}, full {r['full_compile_s']:.1f});"
@@ -368,7 +391,10 @@ def _bench_workers(args):
     return
   a, b = r["in_process"], r["cluster"]
   print(f"hipexo run's study of {r['population']} adults ({r['personalizer']}) on {r['cores']} cores")
-  print(f"  in this process      chunks of {a['chunk_size']:3d}  wall {a['wall_s']:7.1f} s  cores busy {a['cores_busy']:.2f}")
+  print(
+    f"  in this process      chunks of {a['chunk_size']:3d}  wall {a['wall_s']:7.1f} s  cores busy "
+    f"{a['cores_busy']:.2f}"
+  )
   print(f"  {r['workers']} worker processes  chunks of {b['chunk_size']:3d}  wall {b['wall_s']:7.1f} s  cores busy "
         f"{b['cores_busy']:.2f}  (cluster start-up {b['start_up_s']:.1f} s; peak memory per worker "
         f"{', '.join(f'{x:.0f}' for x in b['worker_peak_mb'])} MB)")
@@ -409,9 +435,11 @@ def _write_result(args, name: str, result: dict) -> bool:
 
 
 def _table_note(cfg) -> str:
-  return (f"converged (a success): {cfg.stop_count} consecutive windows within η_t ± {cfg.stop_tol:g} inside the "
-          f"{cfg.max_assist_s:g} s cap; median time: assisted walking to converge, of the converged subjects only; "
-          "effort red.: the drop of the hip extensor effort from zero-torque to assisted walking, % (median over subjects)")
+  return (
+    f"converged (a success): {cfg.stop_count} consecutive windows within η_t ± {cfg.stop_tol:g} inside the "
+    f"{cfg.max_assist_s:g} s cap; median time: assisted walking to converge, of the converged subjects only; "
+    "effort red.: the drop of the hip extensor effort from zero-torque to assisted walking, % (median over subjects)"
+  )
 
 
 def _pct(v):
@@ -427,25 +455,39 @@ def cmd_compare(args):
                     metabolic_cap_s=args.metabolic_cap, **_where(args))
   if _write_result(args, "compare.json", res):
     return
-  print(f"{spec.subjects} subjects ({spec.preset}, seed {spec.seed}, adaptation {spec.adaptation}), each method on all of them")
+  print(
+    f"{spec.subjects} subjects ({spec.preset}, seed {spec.seed}, adaptation {spec.adaptation}), each method on all "
+    "of them"
+  )
   metabolic = any(compare.measures_metabolic(m) for m in res)
   w = max(9, *(len(m) for m in res))
-  print(f"  {'method':{w}s} {'converged':>9s} {'success [95 % CI]':>19s} {'median time (s)':>15s} {'effort red. (%)':>15s}"
-        + (f" {'time to stop (s)':>16s} {'metab. red. (%)':>15s}" if metabolic else ""))
+  print(
+    f"  {'method':{w}s} {'converged':>9s} {'success [95 % CI]':>19s} {'median time (s)':>15s} {'effort red. (%)':>15s}"
+    + (f" {'time to stop (s)':>16s} {'metab. red. (%)':>15s}" if metabolic else "")
+  )
   for m, r in res.items():
     n = r["subjects"]
     k = int(round(r["success_rate"] * n)) if r["success_rate"] is not None else 0
     lo, hi = stats.wilson(k, n)
-    print(f"  {m:{w}s} {f'{k}/{n}':>9s} "
-          f"{_fmt(r['success_rate'], '5.2f')} [{lo:.2f}, {hi:.2f}] {_fmt(r['median_time_to_converge_s'], '15.0f')} "
-          f"{_fmt(_pct(r['effort_reduction']), '15.1f')}"
-          + (f" {_fmt(r['median_time_to_stop_s'], '16.0f')} {_fmt(_pct(r['metabolic_reduction']), '15.1f')}" if metabolic else ""))
+    print(
+      f"  {m:{w}s} {f'{k}/{n}':>9s} "
+      f"{_fmt(r['success_rate'], '5.2f')} [{lo:.2f}, {hi:.2f}] {_fmt(r['median_time_to_converge_s'], '15.0f')} "
+      f"{_fmt(_pct(r['effort_reduction']), '15.1f')}"
+      + (
+        f" {_fmt(r['median_time_to_stop_s'], '16.0f')} {_fmt(_pct(r['metabolic_reduction']), '15.1f')}"
+        if metabolic
+        else ""
+      )
+    )
   print(f"  {_table_note(spec.protocol)}")
   if metabolic:
-    print(f"  the metabolic methods: their own stopping rule, a {max(args.metabolic_cap, spec.protocol.max_assist_s):g} s cap; every method then "
-          f"walked its final timing {compare.HOLD_S:g} s; time to stop: every subject's assisted walking to its stop or "
-          "cap; metab. red.: the drop of the modelled muscles' metabolic power from zero-torque walking to the hold's "
-          "last cycles, % (median)")
+    print(
+      f"  the metabolic methods: their own stopping rule, a {max(args.metabolic_cap, spec.protocol.max_assist_s):g} "
+      "s cap; every method then "
+      f"walked its final timing {compare.HOLD_S:g} s; time to stop: every subject's assisted walking to its stop or "
+      "cap; metab. red.: the drop of the modelled muscles' metabolic power from zero-torque walking to the hold's "
+      "last cycles, % (median)"
+    )
   files = [f"{args.out}/compare.json", f"{args.out}/compare.png"] + [f"{args.out}/{m}/study.nc" for m in res]
   print(f"wrote {', '.join(files)}")
 
@@ -472,8 +514,10 @@ def cmd_run(args):
   if "falls" in summary:
     f = summary["falls"]
     kinds = ", ".join(f"{k} {v}" for k, v in f["kinds"].items())
-    print(f"  the walker fell: {f['fell']} of {f['subjects']}" + (f" ({kinds}; median at {f['median_fall_time_s']:.1f} s)"
-                                                                  if f["fell"] else ""))
+    print(
+      f"  the walker fell: {f['fell']} of {f['subjects']}"
+      + (f" ({kinds}; median at {f['median_fall_time_s']:.1f} s)" if f["fell"] else "")
+    )
   print(f"wrote {', '.join(str(x) for x in [path, pathlib.Path(args.out) / 'summary.json', *figures])}")
 
 

@@ -41,8 +41,12 @@ _ST = limits.STUDY
 def _add_study_args(p, out: str, chunk: int):
   p.add_argument("--config", help="TOML with [study] (see studies/adults.toml) and [protocol] tables; "
                  "the options below override its [study]")
-  p.add_argument("--subjects", type=int, default=None,
-                 help=f"subjects of the population, 0..N-1 (integer >= 1; default: the config's, else {_ST['subjects']})")
+  p.add_argument(
+    "--subjects",
+    type=int,
+    default=None,
+    help=f"subjects of the population, 0..N-1 (integer >= 1; default: the config's, else {_ST['subjects']})",
+  )
   p.add_argument("--seed", type=int, default=None,
                  help=f"the population's seed (0..2**32-1; default: the config's, else {_ST['seed']})")
   p.add_argument("--chunk-size", dest="chunk_size", type=int, default=None,
@@ -67,10 +71,15 @@ def _add_lanes_arg(p):
 
 
 def _add_cluster_args(p):
-  p.add_argument("--workers", type=int, default=None,
-                 help="worker processes of a local Dask cluster, each with its share of the cores, running the "
-                      "chunks at once (integer >= 1; 1: this process alone; more than the chunks are not started; "
-                      "default: $HIPEXO_WORKERS, else 1 on a GPU machine (local workers would share its GPU), else one per 2 cores: 1 on a 2-core machine, whose one process already keeps both busy); the same dataset bit for bit")
+  p.add_argument(
+    "--workers",
+    type=int,
+    default=None,
+    help="worker processes of a local Dask cluster, each with its share of the cores, running the "
+    "chunks at once (integer >= 1; 1: this process alone; more than the chunks are not started; "
+    "default: $HIPEXO_WORKERS, else 1 on a GPU machine (local workers would share its GPU), else one per 2 cores: 1 "
+    "on a 2-core machine, whose one process already keeps both busy); the same dataset bit for bit",
+  )
   p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                  help="run the chunks on an existing Dask cluster instead (tcp://host:8786, or tls:// with Dask's "
                       "security settings; docs/cluster.md)")
@@ -89,31 +98,50 @@ def parser():
   p = add("simulate", "simulate subjects in one mode (free walking, the exo worn at zero torque, or "
           "assisting at one timing) and print per-cycle results")
   p.add_argument("--mode", choices=limits.MODES, default="zero-torque", help="what the exo does")
-  p.add_argument("--peak", type=float, default=25.0, help=f"t_peak with --mode assist, %% of gait cycle ({_P[0]:g}-{_P[1]:g})")
+  p.add_argument(
+    "--peak", type=float, default=25.0, help=f"t_peak with --mode assist, %% of gait cycle ({_P[0]:g}-{_P[1]:g})"
+  )
   p.add_argument("--offset", type=float, default=35.0,
                  help=f"t_offset with --mode assist, %% of gait cycle ({_O[0]:g}-{_O[1]:g}, greater than t_peak)")
-  p.add_argument("--subjects", type=int, default=1, help="copies of the subject (integer >= 1), each with its own noise")
+  p.add_argument(
+    "--subjects", type=int, default=1, help="copies of the subject (integer >= 1), each with its own noise"
+  )
   p.add_argument("--cycles", type=int, default=10, help="gait cycles recorded per subject")
   p.add_argument("--human", choices=limits.HUMANS, default="tracked",
                  help="the wearer: legs that track a normative gait on a fixed pelvis, or the muscle-driven reflex "
                       "walker (docs/walker.md), which can fall")
-  p.add_argument("--seconds", type=float, default=60.0,
-                 help=f"with --human walker: simulated seconds ({limits.WALK_SECONDS[0]:g}-{limits.WALK_SECONDS[1]:g}); "
-                      "the second half is measured")
+  p.add_argument(
+    "--seconds",
+    type=float,
+    default=60.0,
+    help=f"with --human walker: simulated seconds ({limits.WALK_SECONDS[0]:g}-{limits.WALK_SECONDS[1]:g}); "
+    "the second half is measured",
+  )
   _add_subject_args(p)
   _add_velocity_arg(p)
   p.set_defaults(fn="simulate")
   p = add("landscape", "assisted eta, power and effort over the (peak, offset) grid of one subject; "
           "with --preset, of every subject of a population")
   p.add_argument("--cycles", type=int, default=None, help="cycles per grid cell (default: 10; with --preset 20, >= 10)")
-  p.add_argument("--out", help="also write the grid to this JSON file (with --preset: a folder; default there: out/landscapes)")
+  p.add_argument(
+    "--out", help="also write the grid to this JSON file (with --preset: a folder; default there: out/landscapes)"
+  )
   p.add_argument("--preset", choices=limits.PRESETS, help="a population: every subject's landscape")
   p.add_argument("--subjects", type=int, default=16, help="with --preset: subjects 0..N-1")
-  p.add_argument("--chunk-size", type=int, default=None, help="with --preset: subjects per compiled chunk (default: min(N, 8))")
-  p.add_argument("--first", type=int, default=0, help="with --preset: the first subject's id (subjects FIRST..FIRST+N-1)")
-  p.add_argument("--adapted", action="store_true",
-                 help="with --preset: each subject's own adaptation model on, measured after --warmup cycles at each timing")
-  p.add_argument("--warmup", type=int, default=None, help="with --preset: cycles walked before measuring (default 5; --adapted 150)")
+  p.add_argument(
+    "--chunk-size", type=int, default=None, help="with --preset: subjects per compiled chunk (default: min(N, 8))"
+  )
+  p.add_argument(
+    "--first", type=int, default=0, help="with --preset: the first subject's id (subjects FIRST..FIRST+N-1)"
+  )
+  p.add_argument(
+    "--adapted",
+    action="store_true",
+    help="with --preset: each subject's own adaptation model on, measured after --warmup cycles at each timing",
+  )
+  p.add_argument(
+    "--warmup", type=int, default=None, help="with --preset: cycles walked before measuring (default 5; --adapted 150)"
+  )
   _add_quiet_arg(p)
   _add_subject_args(p)
   _add_velocity_arg(p)
@@ -126,26 +154,41 @@ def parser():
   p.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
   _add_quiet_arg(p)
   p.set_defaults(fn="paper")
-  p = add("run", f"a population study (resumable) into --out: the protocol for every subject, with the "
-          f"config's personalizer (default {limits.RUN_PERSONALIZER}, the held-out population's winner; "
-          f"the paper's LSPI: [protocol] personalizer = \"lspi\"); defaults {_ST['subjects']} {_ST['preset']}, seed {_ST['seed']}")
+  p = add(
+    "run",
+    f"a population study (resumable) into --out: the protocol for every subject, with the "
+    f"config's personalizer (default {limits.RUN_PERSONALIZER}, the held-out population's winner; "
+    f"the paper's LSPI: [protocol] personalizer = \"lspi\"); defaults {_ST['subjects']} {_ST['preset']}, seed "
+    f"{_ST['seed']}",
+  )
   _add_study_args(p, "out/run", _ST["chunk_size"])
   _add_lanes_arg(p)
   _add_cluster_args(p)
   p.set_defaults(fn="run")
-  p = add("compare", "the personalizers on the same subjects (one resumable study each): by default LSPI, Bayesian "
-          "optimization, CMA-ES, a fixed timing and the oracle (the ceiling); metabolic_bo, metabolic_cmaes and "
-          "metabolic_refine optimize the measured metabolic cost (40-min cap; then every method walks its answer 2 min)")
+  p = add(
+    "compare",
+    "the personalizers on the same subjects (one resumable study each): by default LSPI, Bayesian "
+    "optimization, CMA-ES, a fixed timing and the oracle (the ceiling); metabolic_bo, metabolic_cmaes and "
+    "metabolic_refine optimize the measured metabolic cost (40-min cap; then every method walks its answer 2 min)",
+  )
   _add_study_args(p, "out/compare", 64)
   p.add_argument("--methods", nargs="+", default=list(limits.COMPARE_DEFAULT), choices=limits.PERSONALIZERS,
                  help="which personalizers; the oracle (the ceiling) is added unless --no-oracle")
   p.add_argument("--no-oracle", dest="no_oracle", action="store_true", help="leave out the oracle's ceiling")
-  p.add_argument("--metabolic-cap", dest="metabolic_cap", type=float, default=2400.0, metavar="S",
-                 help="the metabolic methods' cap on assisted walking, s (default 2400: 40 min; at least the protocol's)")
+  p.add_argument(
+    "--metabolic-cap",
+    dest="metabolic_cap",
+    type=float,
+    default=2400.0,
+    metavar="S",
+    help="the metabolic methods' cap on assisted walking, s (default 2400: 40 min; at least the protocol's)",
+  )
   _add_lanes_arg(p)
   _add_cluster_args(p)
   p.set_defaults(fn="compare")
-  p = add("bench", "steps/s of the bare MJX step and of the full stack (heavy on a CPU: try --subjects 64 --seconds 0.5)")
+  p = add(
+    "bench", "steps/s of the bare MJX step and of the full stack (heavy on a CPU: try --subjects 64 --seconds 0.5)"
+  )
   p.add_argument("--subjects", type=int, default=1024, help="subjects stepped at once")
   p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per subject")
   p.add_argument("--impl", default=None, choices=limits.IMPLS,
@@ -154,18 +197,28 @@ def parser():
   mode = p.add_mutually_exclusive_group()
   mode.add_argument("--protocol", action="store_true",
                     help="instead: wall time of the whole paper protocol for --subjects subjects")
-  mode.add_argument("--kernels", action="store_true",
-                    help="instead: kernels (fusions, copies, custom calls) per loop iteration of the compiled bare and full loops")
-  mode.add_argument("--profile", action="store_true",
-                    help="instead: where the full stack's time goes, by source file and line (one traced call of --seconds)")
+  mode.add_argument(
+    "--kernels",
+    action="store_true",
+    help="instead: kernels (fusions, copies, custom calls) per loop iteration of the compiled bare and full loops",
+  )
+  mode.add_argument(
+    "--profile",
+    action="store_true",
+    help="instead: where the full stack's time goes, by source file and line (one traced call of --seconds)",
+  )
   mode.add_argument("--walker", action="store_true",
                     help="instead: the reflex walker's 1 kHz step (zero torque) beside the tracked human's, "
                          "--subjects lanes of distinct bodies, compile apart (docs/walker.md)")
   mode.add_argument("--population", type=int, default=None, metavar="N",
                     help="instead: the real job (the whole protocol for N adults, seed 0) in each of --modes "
                          "through --lanes lanes: wall, start-up, subjects/min, subject-steps/s, work efficiency")
-  p.add_argument("--lanes", type=int, default=None,
-                 help=f"with --population: lanes (= chunk size when chunked; default min(N, {limits.STUDY['chunk_size']}))")
+  p.add_argument(
+    "--lanes",
+    type=int,
+    default=None,
+    help=f"with --population: lanes (= chunk size when chunked; default min(N, {limits.STUDY['chunk_size']}))",
+  )
   p.add_argument("--modes", nargs="+", default=["chunked", "compacted", "streamed", "streamed_compacted"],
                  choices=("chunked", "compacted", "streamed", "streamed_compacted"),
                  help="with --population: which ways to run it, in this order (compacted: chunk after chunk, each "

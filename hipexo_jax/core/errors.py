@@ -4,7 +4,8 @@
 by another run (`Locked`: nothing was written); 4 an output path that cannot be written
 (`OutputError`: checked before any work; mid-run, finished chunks are kept and no temporary file
 is left); 5 the cluster (`ClusterError`: a scheduler that cannot be reached, or a chunk's task that
-failed on a worker for a reason in its data; finished chunks are kept); 130 interrupted (Ctrl-C; finished chunks are kept). Every error is one line;
+failed on a worker for a reason in its data; finished chunks are kept); 130 interrupted (Ctrl-C; finished chunks are
+kept). Every error is one line;
 HIPEXO_DEBUG=1 shows the traceback too (`cli.guard.guarded`).
 """
 

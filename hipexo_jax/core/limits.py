@@ -24,7 +24,8 @@ WALK_SECONDS = (1.0, 900.0)  # a walker's fixed-mode simulation, s (`hipexo simu
 IMPLS = ("jax", "warp")  # MJX implementations of the physics step
 PRESETS = ("paper-nominal", "adults")  # populations
 PERSONALIZERS = ("lspi", "bayesopt", "cmaes", "fixed", "oracle", "metabolic_bo", "metabolic_cmaes", "metabolic_refine")
-COMPARE_DEFAULT = ("lspi", "bayesopt", "cmaes", "fixed", "oracle")  # `hipexo compare`'s methods: the η ones  # `personalizers.METHODS`' names
+# `hipexo compare`'s methods, the η ones (`personalizers.METHODS`' names)
+COMPARE_DEFAULT = ("lspi", "bayesopt", "cmaes", "fixed", "oracle")
 # A population study's defaults (`study.StudySpec`). The chunk, from the measured cost curve
 # (`experiment.stream.STEP_US`, docs/throughput.md): on the 2-core CPU a lane-step is cheapest in
 # the widest loop (25,000 lane-steps/s at 1 lane, 59,200 at 16, 119,600 at 64), and compaction

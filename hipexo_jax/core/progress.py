@@ -185,7 +185,8 @@ def expected_remaining_s(ends: EndTimes, walking_t, queued: int, lanes: int, chu
                          chunked: bool, rate: float, width: int | None = None, sched: Schedule = Schedule(),
                          compiled: set = frozenset(), draws: int = 200, seed: int = 0, quantile: float = 0.75) -> float:
   """The wall time the run's loops still take (s; the `quantile` of the Monte Carlo draws): the
-  current loop (its walking subjects at times `walking_t`, at `rate` wall s per simulated s with `width` lanes now; with `queued` more
+  current loop (its walking subjects at times `walking_t`, at `rate` wall s per simulated s with `width` lanes now;
+  with `queued` more
   streamed through `lanes`) and, for a chunked run, one loop per remaining chunk (`chunks_left`:
   their sizes, each starting at `lanes` lanes). A chunk's loop runs until its last subject stops,
   a stream's until its last lane does; each compacts as `sched` says (`compiled`: the widths that
@@ -341,8 +342,11 @@ class StudyBar:
     eta = ""
     if np.isfinite(rate) and not p.finished:
       left = self._chunks_left(p.subjects)
-      eta_s = expected_remaining_s(self.ends, t[running], 0, p.subjects, left, True, rate, width, self.sched,
-                                   self.compiled) + self.build_s * len(left) + self.finish_s * self.sched.finish_scale(rate, width)
+      eta_s = (
+        expected_remaining_s(self.ends, t[running], 0, p.subjects, left, True, rate, width, self.sched, self.compiled)
+        + self.build_s * len(left)
+        + self.finish_s * self.sched.finish_scale(rate, width)
+      )
       _log_eta(eta_s)
       self.last_eta_s = eta_s
       eta = f", ETA {_fmt(eta_s)}"
@@ -484,11 +488,15 @@ class ClusterBar:
 
   def eta_s(self) -> float | None:
     """The ETA (s), None until a task has a measured rate."""
-    live = [(j, x) for j, x in self.tasks.items() if x["p"] is not None and np.isfinite(x["rate"].value(x["p"].width or x["lanes"]))]
+    live = [
+      (j, x)
+      for j, x in self.tasks.items()
+      if x["p"] is not None and np.isfinite(x["rate"].value(x["p"].width or x["lanes"]))
+    ]
     if not live or self.ends is None:
       return None
     free, full_rates, scale = [], [], []
-    for j, x in live:
+    for _, x in live:
       p = x["p"]
       width = p.width or p.subjects
       t, running = np.asarray(p.sim_time_s, float), np.asarray(p.running, bool)
@@ -505,7 +513,10 @@ class ClusterBar:
       if size not in whole:
         whole[size] = expected_remaining_s(self.ends, [], 0, size, [size], True, rate, None, self.sched, {size})
       return whole[size]
-    waiting = [j for j in range(len(self.sizes)) if j not in self.done and (j not in self.tasks or self.tasks[j]["p"] is None)]
+
+    waiting = [
+      j for j in range(len(self.sizes)) if j not in self.done and (j not in self.tasks or self.tasks[j]["p"] is None)
+    ]
     for j in waiting:  # a task compiling now: its start-up is as long as the longest measured, less what has passed
       if j in self.tasks:
         free.append(max(max(self.startups) - (now - self.tasks[j]["t0"]), 0.0) + chunk_s(self.sizes[j]))

@@ -67,7 +67,11 @@ def use_host_cores():
   import sys
   n = host_devices()
   flags = os.environ.get("XLA_FLAGS", "")
-  if "jax" in sys.modules or "xla_force_host_platform_device_count" in flags or os.environ.get("HIPEXO_DISTRIBUTED") == "1":
+  if (
+    "jax" in sys.modules
+    or "xla_force_host_platform_device_count" in flags
+    or os.environ.get("HIPEXO_DISTRIBUTED") == "1"
+  ):
     return
   if n > 1:
     os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()

@@ -12,7 +12,7 @@ count and placed with the subject axis sharded (`sharding.py`); callers keep the
 """
 
 import os
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp

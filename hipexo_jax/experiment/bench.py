@@ -131,15 +131,28 @@ def bench(n_subjects: int = 1024, seconds: float = 2.0, repeats: int = 3, impl: 
   peak_dev = _device_peak_bytes()
   peak = peak_dev if peak_dev is not None else _rss_bytes() - rss0
   return {
-      "peak_memory_bytes": peak, "peak_memory_per_subject_bytes": peak / n_subjects,
-      "peak_memory_kind": "device peak_bytes_in_use" if peak_dev is not None else
-                          "host RSS growth (includes compiled code; an upper bound)",
-      "device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(),
-      "devices": jax.device_count(), "subjects": n_subjects, "impl": impl, "steps_per_subject": n_steps,
-      "bare_steps_per_s": float(steps / bare_s), "full_steps_per_s": float(steps / full_s),
-      "ratio": float(np.median(pairs[:, 0] / pairs[:, 1])), "repeats": repeats, "compile_s": bare_compile + full_compile,
-      "bare_compile_s": bare_compile, "full_compile_s": full_compile,
-      "build_subjects_s": build_s, "scan_unroll": sim.scan_unroll(), "bare_wall_s": bare_s, "full_wall_s": full_s,
+    "peak_memory_bytes": peak,
+    "peak_memory_per_subject_bytes": peak / n_subjects,
+    "peak_memory_kind": "device peak_bytes_in_use"
+    if peak_dev is not None
+    else "host RSS growth (includes compiled code; an upper bound)",
+    "device": str(jax.devices()[0].device_kind),
+    "platform": jax.default_backend(),
+    "devices": jax.device_count(),
+    "subjects": n_subjects,
+    "impl": impl,
+    "steps_per_subject": n_steps,
+    "bare_steps_per_s": float(steps / bare_s),
+    "full_steps_per_s": float(steps / full_s),
+    "ratio": float(np.median(pairs[:, 0] / pairs[:, 1])),
+    "repeats": repeats,
+    "compile_s": bare_compile + full_compile,
+    "bare_compile_s": bare_compile,
+    "full_compile_s": full_compile,
+    "build_subjects_s": build_s,
+    "scan_unroll": sim.scan_unroll(),
+    "bare_wall_s": bare_s,
+    "full_wall_s": full_s,
   }
 
 
@@ -189,19 +202,35 @@ def population_throughput(n: int, lanes: int, modes=("chunked", "streamed"), pre
         k = len(chunk)
         ids = list(range(first, first + k)) + [first + k - 1] * (lanes - k)  # one compiled width
         jobs = [(s, i, None) for s, i in zip(batch_lib.pad(chunk, lanes), ids)]
-        stats.append(stream.stream(jobs, cfg, lanes, seed=seed, compact=compact,
-                                   on_done=lambda idx, r, f=first: on_done(idx[idx < k], {key: v[idx < k] for key, v in r.items()}, f)))
+        stats.append(
+          stream.stream(
+            jobs,
+            cfg,
+            lanes,
+            seed=seed,
+            compact=compact,
+            on_done=lambda idx, r, f=first: on_done(idx[idx < k], {key: v[idx < k] for key, v in r.items()}, f),
+          )
+        )
     else:
       stats.append(stream.stream([(s, i, None) for i, s in enumerate(subs)], cfg, lanes, seed=seed, on_done=on_done,
                                  compact=compact))
     wall = time.perf_counter() - t0
     flat = {key: np.stack([got[i][key] for i in range(n)]) for key in got[0]}
-    busy = float(flat["sim_time_s"].sum()) / (sim.BLOCK_STEPS * 0.001)  # the real subjects' blocks (not a padding lane's)
+    # the real subjects' blocks (not a padding lane's)
+    busy = float(flat["sim_time_s"].sum()) / (sim.BLOCK_STEPS * 0.001)
     spent = sum(st.lane_blocks for st in stats)
-    row = {"wall_s": wall, "start_up_s": stats[0].compile_s, "start_up_s_all_loops": float(sum(st.compile_s for st in stats)),
-           "work_efficiency": busy / max(spent, 1), "lane_steps_computed": int(spent * sim.BLOCK_STEPS),
-           "lane_steps_needed": int(round(busy * sim.BLOCK_STEPS)), "segments": int(sum(st.segments for st in stats)),
-           "widths": [list(st.widths) for st in stats], "compact_s": float(sum(st.compact_s for st in stats))}
+    row = {
+      "wall_s": wall,
+      "start_up_s": stats[0].compile_s,
+      "start_up_s_all_loops": float(sum(st.compile_s for st in stats)),
+      "work_efficiency": busy / max(spent, 1),
+      "lane_steps_computed": int(spent * sim.BLOCK_STEPS),
+      "lane_steps_needed": int(round(busy * sim.BLOCK_STEPS)),
+      "segments": int(sum(st.segments for st in stats)),
+      "widths": [list(st.widths) for st in stats],
+      "compact_s": float(sum(st.compact_s for st in stats)),
+    }
     sim_total = float(flat["sim_time_s"].sum())
     row["run_s"] = wall - row["start_up_s"]  # after the first compile
     row.update({"subjects_per_min": 60.0 * n / wall, "subject_steps_per_s": sim_total / 0.001 / wall,
@@ -210,7 +239,9 @@ def population_throughput(n: int, lanes: int, modes=("chunked", "streamed"), pre
     results[mode] = flat
   if len(results) >= 2:
     first = next(iter(results.values()))
-    out["same_results"] = all(all(np.array_equal(first[k], r[k], equal_nan=True) for k in first) for r in results.values())
+    out["same_results"] = all(
+      all(np.array_equal(first[k], r[k], equal_nan=True) for k in first) for r in results.values()
+    )
     base = out[modes[0]]
     for mode in modes[1:]:
       out[f"speedup_{mode}"] = base["wall_s"] / out[mode]["wall_s"]  # as run: the first pays the compile

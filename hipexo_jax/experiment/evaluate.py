@@ -5,7 +5,7 @@ subject batch (`batch.build`), and vmaps the one-subject trial once, at the outs
 """
 
 import functools
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp

@@ -14,7 +14,7 @@ is `report.contour.analyze`; `population` runs and analyses a preset population 
 import dataclasses
 import json
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -73,10 +73,17 @@ def run(subjects: Sequence[Subject], subject_ids=None, seed: int = 0, peaks=PEAK
            for s in subjects]
   lanes = [(i, c) for i in range(n) for c in range(len(grid))]
   timing = np.array([(peaks[grid[c][0]], offsets[grid[c][1]]) for _, c in lanes] + [REFERENCE_PCT] * n, np.float32)
-  r = evaluate.simulate([still[i] for i, _ in lanes] + still, ["assist"] * len(lanes) + ["zero-torque"] * n,
-                        timing_pct=timing, n_cycles=n_cycles, warmup_cycles=warmup_cycles, seed=seed, ctrl=ctrl,
-                        subject_ids=[int(ids[i]) * len(grid) + c for i, c in lanes] + [ZERO_STREAM + int(i) for i in ids],
-                        progress=progress)
+  r = evaluate.simulate(
+    [still[i] for i, _ in lanes] + still,
+    ["assist"] * len(lanes) + ["zero-torque"] * n,
+    timing_pct=timing,
+    n_cycles=n_cycles,
+    warmup_cycles=warmup_cycles,
+    seed=seed,
+    ctrl=ctrl,
+    subject_ids=[int(ids[i]) * len(grid) + c for i, c in lanes] + [ZERO_STREAM + int(i) for i in ids],
+    progress=progress,
+  )
   n_w = n_cycles // window_cycles
   shape = (n, len(peaks), len(offsets))
   out = {k: np.full(shape, np.nan) for k in GRIDS}
@@ -117,7 +124,9 @@ def population(preset: str = "adults", n: int = 16, seed: int = 0, chunk_size: i
   if not isinstance(first, int) or isinstance(first, bool) or first < 0:
     raise ValueError(f"first={first!r} is not allowed: must be an integer >= 0")
   lanes_per = len(cells()) + 1
-  batch_lib.check_size(min(chunk_size, n) * lanes_per, f"chunk_size × (grid cells + 1) ({min(chunk_size, n)} × {lanes_per})")
+  batch_lib.check_size(
+    min(chunk_size, n) * lanes_per, f"chunk_size × (grid cells + 1) ({min(chunk_size, n)} × {lanes_per})"
+  )
   subs, meta = population_lib.sample(preset, first + n, seed, adaptation=adaptation)
   subs, meta = subs[first:], {k: v[first:] for k, v in meta.items()}
   parts = []

@@ -86,21 +86,42 @@ def table(summary: dict) -> str:
   rng = lambda xs, fmt: "-" if not xs else (format(min(xs), fmt) + "–" + format(max(xs), fmt))
   paper = lambda k: ", ".join(f"{v:g}" for v in np.atleast_1d(PAPER[k]))
   rows = [
-      ("success rate", f"3 of 4 ({PAPER['success_rate']:.2f})", f"{sum(t['converged'] for t in summary['trials'])} of "
-       f"{len(summary['trials'])} ({summary['success_rate']:.2f})"),
-      ("action updates to stop", paper("action_updates"), rng([t["action_updates"] for t in conv], "d")
-       + f" (median {summary['median_action_updates']})"),
-      ("policy updates", paper("policy_updates"), rng([t.get("policy_updates", 0) for t in conv], "d")),
-      ("assisted time to stop (s)", paper("assisted_time_s"), rng([t["assisted_time_s"] for t in conv], ".0f")
-       + (f" (median {summary['median_assisted_time_s']:.0f})" if conv else "")),
-      ("final t_peak (%)", paper("t_peak"), rng([t["t_peak"] for t in conv], ".2f")),
-      ("final t_offset (%)", paper("t_offset"), rng([t["t_offset"] for t in conv], ".2f")),
-      ("final eta", paper("eta_final"), rng([t["eta_final"] for t in conv], ".4f")),
-      ("zero-torque eta", paper("zero_torque_eta"), f"{summary['zero_torque']['eta']:.4f}"),
-      ("zero-torque peak positive power (W)", paper("zero_torque_peak_positive_power_w"), f"{summary['zero_torque']['peak_positive_power_w']:.1f}"),
-      ("assisted peak positive power (W)", paper("assisted_peak_positive_power_w"), f"{summary['assisted']['peak_positive_power_w']:.1f}"),
-      ("effort reduction vs zero-torque", f"{PAPER['effort_reduction_emg']:.0%} (RMS EMG)",
-       f"{summary['assisted']['effort_reduction']:.0%} (RMS extensor torque)"),
+    (
+      "success rate",
+      f"3 of 4 ({PAPER['success_rate']:.2f})",
+      f"{sum(t['converged'] for t in summary['trials'])} of {len(summary['trials'])} ({summary['success_rate']:.2f})",
+    ),
+    (
+      "action updates to stop",
+      paper("action_updates"),
+      rng([t["action_updates"] for t in conv], "d") + f" (median {summary['median_action_updates']})",
+    ),
+    ("policy updates", paper("policy_updates"), rng([t.get("policy_updates", 0) for t in conv], "d")),
+    (
+      "assisted time to stop (s)",
+      paper("assisted_time_s"),
+      rng([t["assisted_time_s"] for t in conv], ".0f")
+      + (f" (median {summary['median_assisted_time_s']:.0f})" if conv else ""),
+    ),
+    ("final t_peak (%)", paper("t_peak"), rng([t["t_peak"] for t in conv], ".2f")),
+    ("final t_offset (%)", paper("t_offset"), rng([t["t_offset"] for t in conv], ".2f")),
+    ("final eta", paper("eta_final"), rng([t["eta_final"] for t in conv], ".4f")),
+    ("zero-torque eta", paper("zero_torque_eta"), f"{summary['zero_torque']['eta']:.4f}"),
+    (
+      "zero-torque peak positive power (W)",
+      paper("zero_torque_peak_positive_power_w"),
+      f"{summary['zero_torque']['peak_positive_power_w']:.1f}",
+    ),
+    (
+      "assisted peak positive power (W)",
+      paper("assisted_peak_positive_power_w"),
+      f"{summary['assisted']['peak_positive_power_w']:.1f}",
+    ),
+    (
+      "effort reduction vs zero-torque",
+      f"{PAPER['effort_reduction_emg']:.0%} (RMS EMG)",
+      f"{summary['assisted']['effort_reduction']:.0%} (RMS extensor torque)",
+    ),
   ]
   w = max(len(r[0]) for r in rows)
   w2 = max(len(r[1]) for r in rows)

@@ -82,7 +82,9 @@ def instruction_sources(hlo_text: str) -> dict:
       section = None
     elif section is not None and re.match(r"\d+ ", s):
       key, rest = s.split(" ", 1)
-      section[int(key)] = rest.strip('"') if rest.startswith('"') else {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", rest)}
+      section[int(key)] = (
+        rest.strip('"') if rest.startswith('"') else {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", rest)}
+      )
   files, funcs, locs, frames = (tables[k] for k in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"))
 
   def chain(fid):
@@ -144,8 +146,15 @@ def trace_profile(n_subjects: int = 1024, seconds: float = 0.3) -> dict:
   total = sum(by_file.values())
   share = lambda c, k: [{"where": w, "share": v / total} for w, v in c.most_common(k)]
   mjx_share = sum(v for f, v in by_file.items() if f.startswith("mjx/")) / total
-  return {"device": str(jax.devices()[0].device_kind), "subjects": n_subjects, "steps": round(seconds / 0.001),
-          "leaf_time_s": total / 1e6, "mjx_share": mjx_share, "by_file": share(by_file, 30), "by_line": share(by_line, 30)}
+  return {
+    "device": str(jax.devices()[0].device_kind),
+    "subjects": n_subjects,
+    "steps": round(seconds / 0.001),
+    "leaf_time_s": total / 1e6,
+    "mjx_share": mjx_share,
+    "by_file": share(by_file, 30),
+    "by_line": share(by_line, 30),
+  }
 
 
 def kernel_counts(n_subjects: int = 1024) -> dict:

@@ -44,7 +44,7 @@ from hipexo_jax.personalize import lspi, registry as personalizers
 from hipexo_jax.physics import metrics, profile, respirometry, sim
 from hipexo_jax.physics.walker import sim as walker_sim
 from hipexo_jax.core.pytrees import pytree
-from hipexo_jax.personalize.base import Problem, Window, random_timing
+from hipexo_jax.personalize.base import MethodConfig, Problem, Window, random_timing
 from hipexo_jax.core import limits
 from hipexo_jax.core.validation import Bounds, Integer, OneOf, Range, check_fields, field
 
@@ -63,12 +63,11 @@ def _respirometry(name, value):
 
 
 def _method(name, value):
-  """A personalizer config: any object with `name`, `TRACED`, `traced()` and `make()`
-  (`personalizers.py`; the package's methods are `personalizers.NAMES`)."""
-  if not all(hasattr(value, a) for a in ("name", "TRACED", "traced", "make")):
+  """A personalizer config: a `personalize.base.MethodConfig` (the package's methods are
+  `personalizers.NAMES`)."""
+  if not isinstance(value, MethodConfig):
     raise ValueError(f"{name}={value!r} is not allowed: must be a personalizer config "
-                     f"(one of {', '.join(personalizers.NAMES)}, or an object with name, TRACED, "
-                     "traced() and make())")
+                     f"(one of {', '.join(personalizers.NAMES)}, or a personalize.base.MethodConfig)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,7 +93,8 @@ class ProtocolConfig:
   personalizer: object = field(lspi.LSPIConfig(), _method)  # what drives the timing
   final_hold_s: float = field(0.0, Range(0.0, 600.0))  # after the stop, the final timing walked this long, s
   respirometry: object = field(respirometry.RespirometryParams(), _respirometry)  # the lab's metabolic measurement
-  human: str = field("tracked", OneOf(limits.HUMANS))  # the wearer: torque-tracked legs, or the reflex walker (can fall)
+  # the wearer: torque-tracked legs, or the reflex walker (can fall)
+  human: str = field("tracked", OneOf(limits.HUMANS))
 
   def __post_init__(self):
     if isinstance(self.personalizer, str):  # a method's name: its default config
@@ -103,17 +103,15 @@ class ProtocolConfig:
     if self.offset_bounds_pct[1] - self.peak_bounds_pct[0] < self.min_gap_pct:
       raise ValueError("offset_bounds_pct is not allowed: no timing satisfies t_offset - t_peak >= "
                        f"min_gap_pct={self.min_gap_pct} inside the bounds (empty)")
-    check_box = getattr(self.personalizer, "check_box", None)
-    if check_box is not None:
-      try:
-        check_box(self.peak_bounds_pct, self.offset_bounds_pct, self.min_gap_pct)
-      except ValueError as e:
-        raise ValueError(f"personalizer.{e}") from None
+    try:
+      self.personalizer.check_box(self.peak_bounds_pct, self.offset_bounds_pct, self.min_gap_pct)
+    except ValueError as e:
+      raise ValueError(f"personalizer.{e}") from None
 
   @property
   def measures_metabolic(self) -> bool:
     """Whether the loop runs the respirometry (its personalizer asks for it)."""
-    return bool(getattr(self.personalizer, "measures_metabolic", False))
+    return bool(self.personalizer.measures_metabolic)
 
   @property
   def learner_side(self) -> int:
@@ -169,8 +167,19 @@ class ProtocolConfig:
 FIELDS = tuple(f.name for f in dataclasses.fields(ProtocolConfig))
 _LATER_FIELDS = {"stop_after_s": 0.0, "final_hold_s": 0.0, "respirometry": respirometry.RespirometryParams(),
                  "human": "tracked"}  # field: its default (see `as_dict`)
-TRACED_FIELDS = ("alpha", "eta_target", "window_cycles", "stop_tol", "stop_count", "stop_after_s", "max_assist_s", "zero_torque_s",
-                 "peak_bounds_pct", "offset_bounds_pct", "min_gap_pct")
+TRACED_FIELDS = (
+  "alpha",
+  "eta_target",
+  "window_cycles",
+  "stop_tol",
+  "stop_count",
+  "stop_after_s",
+  "max_assist_s",
+  "zero_torque_s",
+  "peak_bounds_pct",
+  "offset_bounds_pct",
+  "min_gap_pct",
+)
 
 
 @pytree
@@ -469,11 +478,12 @@ def advance(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams
       ss, out = step(m, sim_params, ss, u, k)
       cyc = out.cycle
       hit = cyc.complete[side]
-      new_ev = (ev[0] | hit,
-                jnp.where(hit, cyc.eta[side], ev[1]),
-                jnp.where(hit, cyc.peak_power_w[side], ev[2]),
-                jnp.where(hit, out.effort_rms_nm[side], ev[3])) + tuple(
-                    jnp.where(hit, getattr(out.muscle, f)[side], ev[4 + j]) for j, f in enumerate(metrics.MUSCLE_FIELDS))
+      new_ev = (
+        ev[0] | hit,
+        jnp.where(hit, cyc.eta[side], ev[1]),
+        jnp.where(hit, cyc.peak_power_w[side], ev[2]),
+        jnp.where(hit, out.effort_rms_nm[side], ev[3]),
+      ) + tuple(jnp.where(hit, getattr(out.muscle, f)[side], ev[4 + j]) for j, f in enumerate(metrics.MUSCLE_FIELDS))
       return (ss, new_ev, u), None
     ev0 = (jnp.zeros((), bool),) + tuple(jnp.zeros(()) for _ in range(3 + len(metrics.MUSCLE_FIELDS)))
     (ss, ev, _), _ = jax.lax.scan(body, (ss, ev0, inputs(cfg, ps)), jax.random.split(k_steps, sim.BLOCK_STEPS),

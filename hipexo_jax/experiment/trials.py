@@ -4,7 +4,7 @@ segments (`core.segments`); streamed through lanes in `stream.py`."""
 import dataclasses
 import functools
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +16,6 @@ from hipexo_jax.core import runtime, segments, sharding
 from hipexo_jax.core.progress import Progress
 from hipexo_jax.experiment.protocol import ProtocolConfig
 from hipexo_jax.people.subjects import Subject
-from hipexo_jax.personalize.oracle import OracleConfig
 
 
 @functools.partial(runtime.jit, static_argnames=("cfg", "max_time_s"))
@@ -30,7 +29,9 @@ def run_batch(b: batch_lib.SubjectBatch, *, cfg: ProtocolConfig, max_time_s: flo
 @functools.partial(runtime.jit, static_argnames=("cfg",))
 def start_batch(b: batch_lib.SubjectBatch, *, cfg: ProtocolConfig) -> protocol.Loop:
   """`protocol.start` vmapped over the batch."""
-  return sharding.constrain(jax.vmap(lambda b: protocol.start(cfg, b.model, b.sim, b.protocol, b.key()), in_axes=(b.in_axes(),))(b))
+  return sharding.constrain(
+    jax.vmap(lambda b: protocol.start(cfg, b.model, b.sim, b.protocol, b.key()), in_axes=(b.in_axes(),))(b)
+  )
 
 
 @functools.partial(runtime.jit, static_argnames=("cfg",))
@@ -38,14 +39,14 @@ def advance_batch(b: batch_lib.SubjectBatch, loop: protocol.Loop, until_blocks, 
   """`protocol.advance` vmapped over the batch, each lane to its own `until_blocks` (a traced
   (lanes,) bound: every segment of a run is one compile); with each lane's blocks so far, its
   simulated time and whether it has not stopped."""
-  loop = sharding.constrain(jax.vmap(lambda b, l, u: protocol.advance(cfg, b.model, b.sim, b.protocol, l, u),
+  loop = sharding.constrain(jax.vmap(lambda b, lp, u: protocol.advance(cfg, b.model, b.sim, b.protocol, lp, u),
                                     in_axes=(b.in_axes(), 0, 0))(b, loop, until_blocks))
   return loop, loop.blocks, loop.ss.time_s, protocol.running(loop)
 
 
 @functools.partial(runtime.jit, static_argnames=("cfg",))
 def finish_batch(loop: protocol.Loop, *, cfg: ProtocolConfig) -> protocol.TrialResult:
-  return jax.vmap(lambda l: protocol.finish(cfg, l))(loop)
+  return jax.vmap(lambda lp: protocol.finish(cfg, lp))(loop)
 
 
 def run_segments(b: batch_lib.SubjectBatch, cfg: ProtocolConfig, max_time_s: float, n: int,
@@ -92,11 +93,11 @@ def check_devices(cfg: ProtocolConfig) -> None:
   the devices JAX has: one marked `one_cpu_device` (Bayesian optimization) on several CPU devices,
   and methods as lanes of one loop marked `gpu_only` (`personalize.lanes.Lanes`) on a CPU."""
   p = cfg.personalizer
-  if getattr(p, "gpu_only", False) and jax.default_backend() == "cpu":
+  if p.gpu_only and jax.default_backend() == "cpu":
     raise ValueError(f"protocol.personalizer: {', '.join(m.name for m in p.members)} as lanes of one loop "
                      "run on a GPU only (two methods' batched LAPACK solves at once hang XLA:CPU); "
                      "on a CPU run them one after another (study.runner.compute without methods=True)")
-  if getattr(p, "one_cpu_device", False) and jax.default_backend() == "cpu" and jax.device_count() > 1:
+  if p.one_cpu_device and jax.default_backend() == "cpu" and jax.device_count() > 1:
     raise ValueError(f"protocol.personalizer: {p.name} runs on one CPU device only, not {jax.device_count()} "
                      f"(jaxlib's batched LAPACK solves deadlock XLA:CPU's thread pool); "
                      f"set {runtime.HOST_DEVICES_ENV}=1, use a GPU or another personalizer "
@@ -118,7 +119,9 @@ _NESTED = ("records", "assisted", "zero_torque", "personalizer", "human")
 def flatten_fields() -> tuple:
   """The names `flatten` gives the protocol's own outputs (the personalizer's come on top)."""
   names = [f"rec_{f.name}" for f in dataclasses.fields(protocol.Records)]
-  names += [f"{part}_{f.name}" for part in ("assisted", "zero_torque") for f in dataclasses.fields(metrics.CycleMetrics)]
+  names += [
+    f"{part}_{f.name}" for part in ("assisted", "zero_torque") for f in dataclasses.fields(metrics.CycleMetrics)
+  ]
   return tuple(names + [f.name for f in dataclasses.fields(protocol.TrialResult) if f.name not in _NESTED])
 
 
@@ -142,9 +145,9 @@ def subject_params(personalizer, subjects, subject_ids, seed: int, cfg: Protocol
   None. The oracle's come from each subject's measured landscape (`experiment.oracle`); a method
   may bring its own `subject_params(subjects, subject_ids, seed, cfg)` (e.g. a population prior's
   initial timings, `personalize.prior`)."""
-  if isinstance(personalizer, OracleConfig):
+  if personalizer.needs_landscape:
     return oracle.subject_params(personalizer, subjects, subject_ids, seed, cfg)
-  hook = getattr(personalizer, "subject_params", None)
+  hook = personalizer.subject_params
   return None if hook is None else hook(list(subjects), [int(i) for i in subject_ids], seed, cfg)
 
 

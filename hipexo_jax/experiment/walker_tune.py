@@ -193,12 +193,17 @@ def make_evaluator(bodies, n_steps: int, conditions=CONDITIONS):
   return evaluate
 
 
-def make_class_evaluator(class_bodies, popsize: int, n_steps: int, conditions=CONDITIONS):
+def make_class_evaluator(class_bodies, popsize: int, n_steps: int, conditions=CONDITIONS,
+                         lane_batch: int | None = None):
   """Many classes in one compiled call: f(xs (K, pop, dim), bases (K, dim), key) -> (WalkScore per
   lane, lane's class, lane's candidate). Class k's candidates walk only its own bodies
   (`class_bodies[k]`, any number each) in every condition; its lanes take the keys
   `split(fold_in(key, k), n_pairs_k)`, as `make_evaluator` with `fold_in(key, k)` does, so one class
-  alone scores as there. A generation of every class fills one batch (the GPU's width)."""
+  alone scores as there. A generation of every class fills one batch (the GPU's width);
+  `lane_batch` walks it in calls of that many lanes instead (one compiled width, the last group
+  padded): on this 2-core CPU (jaxlib 0.10), XLA's runtime stalls, idle and never returning, on one
+  walk loop of 512 or 704 lanes of distinct bodies, while one of 448 returns, and so do 704 lanes
+  in calls of 176 (measured; a GPU ran 4,096 in one)."""
   lane_body, lane_input, lane_class, lane_cand, lane_pair = [], [], [], [], []
   for k, bodies in enumerate(class_bodies):
     pairs = [(b, c) for b in bodies for c in conditions]
@@ -219,11 +224,34 @@ def make_class_evaluator(class_bodies, popsize: int, n_steps: int, conditions=CO
     rp, start = decode(x, base)
     return walk(mb, pb.replace(reflex=rp, start=start), u, key, n_steps)
 
+  run_lanes = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, axes, 0, 0)))
+  n_lanes = len(lane_body)
+  width = n_lanes if lane_batch is None else min(lane_batch, n_lanes)
+  starts = range(0, n_lanes, width)
+  m_axes = jax.tree.leaves(axes, is_leaf=lambda a: a is None)
+  m_leaves, m_def = jax.tree.flatten(m)
+
+  def lanes_of(tree, i, j, tree_axes=None):  # lanes i..j-1 (the last group padded by its last lane)
+    pick = np.minimum(np.arange(i, i + width), n_lanes - 1)
+    if tree_axes is None:
+      return jax.tree.map(lambda a: a[pick], tree)
+    return jax.tree.unflatten(m_def, [leaf[pick] if ax is not None else leaf for leaf, ax in zip(m_leaves, tree_axes)])
+
+  groups = [(lanes_of(p, i, i + width), lanes_of(m, i, i + width, m_axes), lanes_of(inputs, i, i + width))
+            for i in starts]
+
   @jax.jit
-  def evaluate(xs, bases, key):
+  def lane_inputs(xs, bases, key):
     keys = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(key, k), n_pairs))(jnp.arange(len(class_bodies)))
-    return jax.vmap(one, in_axes=(0, 0, 0, axes, 0, 0))(
-        xs[lane_class, lane_cand], bases[lane_class], p, m, inputs, keys[lane_class, lane_pair])
+    return xs[lane_class, lane_cand], bases[lane_class], keys[lane_class, lane_pair]
+
+  def evaluate(xs, bases, key):
+    x, base, keys = lane_inputs(xs, bases, key)
+    out = []
+    for i, (pg, mg, ug) in zip(starts, groups):
+      pick = np.minimum(np.arange(i, i + width), n_lanes - 1)
+      out.append(run_lanes(x[pick], base[pick], pg, mg, ug, keys[pick]))
+    return jax.tree.map(lambda *a: np.concatenate([np.asarray(v) for v in a])[:n_lanes], *out)
 
   return evaluate, lane_class, lane_cand
 
@@ -237,7 +265,7 @@ def lane_means(values, lane_class, lane_cand, shape) -> np.ndarray:
 
 def tune_classes(class_bodies, seconds: float, generations: int, popsize: int = 32, sigma: float = 0.5,
                  seed: int = 0, x0s=None, strategies=None, conditions=CONDITIONS, log=print, on_generation=None,
-                 budget_s: float | None = None):
+                 budget_s: float | None = None, lane_batch: int | None = None):
   """One CMA-ES per class (`tune`'s search and cost), every class's generation walked in one
   batch (`make_class_evaluator`). `x0s` (K, dim): each class's start (default: the published
   gains); `strategies`: pycma objects to continue (a resumed run). `on_generation(g, strategies,
@@ -247,7 +275,7 @@ def tune_classes(class_bodies, seconds: float, generations: int, popsize: int = 
   import cma
   K, dim = len(class_bodies), len(SEARCH)
   base = base_vector()
-  evaluate, lc, lj = make_class_evaluator(class_bodies, popsize, int(round(seconds / 1e-3)), conditions)
+  evaluate, lc, lj = make_class_evaluator(class_bodies, popsize, int(round(seconds / 1e-3)), conditions, lane_batch)
   if strategies is None:
     x0s = np.zeros((K, dim)) if x0s is None else np.asarray(x0s)
     strategies = [cma.CMAEvolutionStrategy(x0s[k], sigma, {"popsize": popsize, "seed": seed + 1 + k, "verbose": -9})

@@ -54,10 +54,17 @@ def _draws(base, ids):
     key = jax.random.fold_in(base, i)
     k = jax.random.split(key, 6)
     ka = [jax.random.fold_in(key, 100 + j) for j in range(7)]
-    return dict(male=jax.random.bernoulli(k[0], 0.5), z_height=jax.random.normal(k[1]), z_bmi=jax.random.normal(k[2]), z_speed=jax.random.normal(k[3]),
-                stride_cv=jax.random.uniform(k[4], minval=0.015, maxval=0.035),
-                amp_cv=jax.random.uniform(k[5], minval=0.01, maxval=0.03),
-                model=jax.random.randint(ka[0], (), 0, 3), z_rates=jnp.stack([jax.random.normal(kk) for kk in ka[1:]]))
+    return dict(
+      male=jax.random.bernoulli(k[0], 0.5),
+      z_height=jax.random.normal(k[1]),
+      z_bmi=jax.random.normal(k[2]),
+      z_speed=jax.random.normal(k[3]),
+      stride_cv=jax.random.uniform(k[4], minval=0.015, maxval=0.035),
+      amp_cv=jax.random.uniform(k[5], minval=0.01, maxval=0.03),
+      model=jax.random.randint(ka[0], (), 0, 3),
+      z_rates=jnp.stack([jax.random.normal(kk) for kk in ka[1:]]),
+    )
+
   return jax.vmap(one)(ids)
 
 
@@ -92,7 +99,7 @@ def check(preset: str, adaptation: str = "mixed", event: dict | None = None):
     raise ValueError(f"preset={preset!r} is not allowed: must be one of {', '.join(PRESETS)}")
   if adaptation not in ADAPTATION:
     raise ValueError(f"adaptation={adaptation!r} is not allowed: must be one of {', '.join(ADAPTATION)}")
-  for k, v in (event or {}).items():
+  for k in (event or {}):
     if k not in EVENT_FIELDS:
       raise ValueError(f"event.{k} is not allowed: unknown field (allowed: {', '.join(EVENT_FIELDS)})")
   Subject(**(event or {}))  # range checks of the event fields

@@ -22,7 +22,8 @@ A method that is expensive per window runs its update under `only_if(window.do, 
 under vmap only the subjects that closed a window compute it.
 """
 
-from typing import Callable, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -63,16 +64,49 @@ class Personalizer(NamedTuple):
   recommend: Callable | None = None  # (state, problem, timing) -> the final timing at the cap (None: timing)
 
 
-class StaticConfig:
-  """Base of a method's config whose fields are all static (closed over by `make()`): validates
-  the fields' declared rules and has no traced parameters."""
-  TRACED: ClassVar[tuple] = ()
+class MethodConfig:
+  """The personalizer config interface: every method's config derives from it (a frozen
+  dataclass of its settings) and declares what it needs of the loop here, as class fields, so
+  that the layers above read capabilities, never probe for them.
 
-  def __post_init__(self):
-    check_fields(self)
+  - `name`: the method's name (`registry.NAMES`); `TRACED`: the fields `traced()` carries into the
+    loop as traced parameters (sweepable as lanes); `make()`: its `Personalizer`.
+  - `measures_metabolic`: the loop runs the lab's respirometry for it (its windows carry breaths).
+  - `one_cpu_device`: batched LAPACK solves that deadlock XLA:CPU on several CPU devices.
+  - `gpu_only`: runs on a GPU only (`lanes.Lanes` of two `one_cpu_device` members).
+  - `needs_landscape`: its traced parameters are each subject's measured landscape (the oracle's,
+    measured by `experiment.oracle`).
+  - `check_box(peak_bounds, offset_bounds, min_gap)`: raises ValueError (its field named) for a
+    timing box its settings cannot live in; `subject_params`: None, or a hook
+    (subjects, subject_ids, seed, cfg) -> per-subject traced parameters (a population prior's).
+  """
+  name: ClassVar[str]
+  TRACED: ClassVar[tuple] = ()
+  measures_metabolic: ClassVar[bool] = False
+  one_cpu_device: ClassVar[bool] = False
+  gpu_only: ClassVar[bool] = False
+  needs_landscape: ClassVar[bool] = False
 
   def traced(self):
     return ()
+
+  def make(self) -> Personalizer:
+    raise NotImplementedError(f"{type(self).__name__}.make")
+
+  def check_box(self, peak_bounds, offset_bounds, min_gap) -> None:
+    """Every box is fine unless a method says otherwise."""
+
+  @property
+  def subject_params(self):
+    return None
+
+
+class StaticConfig(MethodConfig):
+  """Base of a method's config whose fields are all static (closed over by `make()`): validates
+  the fields' declared rules and has no traced parameters."""
+
+  def __post_init__(self):
+    check_fields(self)
 
 
 def random_timing(problem: Problem, key):
@@ -114,7 +148,8 @@ def only_if(do, f, args, otherwise):
   back, so a block of a 256-lane batch in which 2 subjects close a window pays 4 of f, not 256.
   Bayesian optimization's GP (a 48-point factorization and 489 posterior points, and with the
   fit 20 Adam steps through it) was otherwise the whole batch's work in most 50-step blocks (an
-  estimate, not counted: ~90 % at 256 lanes, each closing a window every ~110 blocks). Each subject's result is f of its own row: bit for bit the same whatever else is
+  estimate, not counted: ~90 % at 256 lanes, each closing a window every ~110 blocks). Each subject's result is f of
+  its own row: bit for bit the same whatever else is
   gathered and whatever the batch's size (`tests/test_personalizers.py::test_only_if_under_vmap`;
   against f compiled alone it can differ in the last bit, as any change of the compiled graph
   can; the protocol's results did not: `sims/identity_probe.py`). On several devices the gather would

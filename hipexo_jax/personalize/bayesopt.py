@@ -3,7 +3,8 @@
 Human-in-the-loop optimization in the manner of Ding et al. (2018, Sci Robot 3:eaar5438): each
 candidate timing is walked for one measurement window and scored by the cost
 c = ((η̄ − η_t) / tol)² (1 at the edge of the stopping tolerance), modelled as y = log(1 + c):
-the same minimizer, without the heavy tail far from the target that a stationary GP fits badly. A small GP of our own (no
+the same minimizer, without the heavy tail far from the target that a stationary GP fits badly. A small GP of our own
+(no
 JAX GP library we could vet fits a masked, fixed-shape, vmapped loop):
 
 - inputs: timings normalized to [0, 1]² over the bounds; squared-exponential kernel
@@ -121,8 +122,12 @@ def neg_log_marginal_likelihood(s: BOState, h: Hypers):
 def fit(s: BOState, h: Hypers, steps: int, learning_rate: float) -> Hypers:
   """`steps` Adam steps (optax) on the negative log marginal likelihood from `h`, projected onto
   `FIT_BOUNDS` after each step."""
-  lo = Hypers(jnp.full(2, np.log(FIT_BOUNDS["length_scale"][0]), jnp.float32), jnp.log(jnp.float32(FIT_BOUNDS["noise"][0])))
-  hi = Hypers(jnp.full(2, np.log(FIT_BOUNDS["length_scale"][1]), jnp.float32), jnp.log(jnp.float32(FIT_BOUNDS["noise"][1])))
+  lo = Hypers(
+    jnp.full(2, np.log(FIT_BOUNDS["length_scale"][0]), jnp.float32), jnp.log(jnp.float32(FIT_BOUNDS["noise"][0]))
+  )
+  hi = Hypers(
+    jnp.full(2, np.log(FIT_BOUNDS["length_scale"][1]), jnp.float32), jnp.log(jnp.float32(FIT_BOUNDS["noise"][1]))
+  )
   opt = optax.adam(learning_rate)
   grad = jax.grad(lambda h: neg_log_marginal_likelihood(s, h))
 

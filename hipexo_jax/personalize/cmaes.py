@@ -89,7 +89,9 @@ def update(s: CMAState) -> CMAState:
   p_sigma = (1 - C_SIGMA) * s.p_sigma + math.sqrt(C_SIGMA * (2 - C_SIGMA) * MU_EFF) * inv_sqrt @ y_w
   norm_ps = jnp.linalg.norm(p_sigma)
   g = s.generation + 1
-  h_sigma = (norm_ps / jnp.sqrt(1 - (1 - C_SIGMA) ** (2 * g).astype(jnp.float32)) < (1.4 + 2 / (N + 1)) * CHI_N).astype(jnp.float32)
+  h_sigma = (norm_ps / jnp.sqrt(1 - (1 - C_SIGMA) ** (2 * g).astype(jnp.float32)) < (1.4 + 2 / (N + 1)) * CHI_N).astype(
+    jnp.float32
+  )
   p_c = (1 - C_C) * s.p_c + h_sigma * math.sqrt(C_C * (2 - C_C) * MU_EFF) * y_w
   rank_mu = jnp.einsum("i,ij,ik->jk", w, y, y)
   delta = (1 - h_sigma) * C_C * (2 - C_C)

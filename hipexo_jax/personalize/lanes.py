@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hipexo_jax.core.pytrees import pytree
-from hipexo_jax.personalize.base import Personalizer, Problem, Window
+from hipexo_jax.personalize.base import MethodConfig, Personalizer, Problem, Window
 
 
 @pytree
@@ -19,8 +19,17 @@ class LanesParams:
   members: tuple  # each member's traced parameters (the lane's own member's; the others' defaults)
 
 
+def refusal(m: MethodConfig) -> str:
+  """Why `m` cannot be a member of `Lanes` ('' where it can): the hooks of its own that a lane
+  would drop."""
+  made = m.make()
+  hooks = (("measures metabolic cost", m.measures_metabolic), ("has its own stop", made.stop is not None),
+           ("has its own recommendation", made.recommend is not None))
+  return ", ".join(h for h, on in hooks if on)
+
+
 @dataclasses.dataclass(frozen=True)
-class Lanes:
+class Lanes(MethodConfig):
   """Several personalizers (`members`, static configs) as lanes of one compiled loop.
 
   Every lane keeps every member's state, gives each member every window and the same keys, and
@@ -31,19 +40,27 @@ class Lanes:
   the time (a GPU, where each loop costs ~2.5 min of latency whatever its lanes), not on a CPU.
 
   Its report names member k's diagnostic `d` as `"k:d"`; `member_outputs` gives back member k's
-  own names."""
+  own names. A member with hooks of its own that a lane cannot pass on is refused, one line before
+  anything compiles: one that measures metabolic cost (the loop would run no respirometry for it)
+  and one with its own stopping rule or final recommendation (`Personalizer.stop`, `recommend`:
+  the protocol would stop and answer by the η̄ rule instead); run those as studies of their own."""
   members: tuple
 
   name: ClassVar[str] = "lanes"
   TRACED: ClassVar[tuple] = ()
 
   def __post_init__(self):
-    if not self.members or not all(hasattr(m, a) for m in self.members for a in ("name", "traced", "make")):
+    if not self.members or not all(isinstance(m, MethodConfig) for m in self.members):
       raise ValueError(f"members={self.members!r} is not allowed: must be one or more personalizer configs")
+    for m in self.members:
+      why = refusal(m)
+      if why:
+        raise ValueError(f"members: {m.name} is not allowed as a lane ({why}: a lane would drop it); "
+                         "run it as a study of its own")
 
   @property
   def one_cpu_device(self) -> bool:
-    return any(getattr(m, "one_cpu_device", False) for m in self.members)
+    return any(m.one_cpu_device for m in self.members)
 
   @property
   def gpu_only(self) -> bool:
@@ -53,7 +70,7 @@ class Lanes:
     0.10.2's `ParallelBatchMap` inside the triangular solve, the rest idle), as several CPU
     devices do (`trials.check_devices`). On a CPU these lanes buy nothing anyway: a CPU loop's
     time is its arithmetic, which every lane running every method only adds to."""
-    return sum(bool(getattr(m, "one_cpu_device", False)) for m in self.members) > 1
+    return sum(bool(m.one_cpu_device) for m in self.members) > 1
 
   def params(self, k: int, own) -> LanesParams:
     """A lane of member `k` with that member's traced parameters `own`."""

@@ -46,7 +46,7 @@ import numpy as np
 
 from hipexo_jax.core.pytrees import pytree
 from hipexo_jax.personalize import prior as prior_lib
-from hipexo_jax.personalize.base import Personalizer, Problem, Window, apply_action, start_timing
+from hipexo_jax.personalize.base import MethodConfig, Personalizer, Problem, Window, apply_action, start_timing
 from hipexo_jax.core.validation import Flag, Integer, Numbers, OneOf, Range, SPDMatrix, check_fields, field
 
 
@@ -255,7 +255,7 @@ class PersonalizerState:
 
 
 @dataclasses.dataclass(frozen=True)
-class LSPIConfig:
+class LSPIConfig(MethodConfig):
   """The paper's LSPI (Sec. II.B). The paper does not give γ, R_x, R_u, exploration, the initial
   policies or the ridge: these are our choices, picked on the surrogate of sims/tune_lspi.py,
   where they gave the highest success rate of a 324-setting grid (0.88, median 63.5 action

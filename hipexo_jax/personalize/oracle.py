@@ -14,7 +14,7 @@ import numpy as np
 
 from hipexo_jax.core.pytrees import pytree
 from hipexo_jax.core.validation import Integer, check_fields, field
-from hipexo_jax.personalize.base import Personalizer, Problem, Window
+from hipexo_jax.personalize.base import MethodConfig, Personalizer, Problem, Window
 from hipexo_jax.personalize.fixed import FixedConfig
 
 
@@ -26,16 +26,18 @@ class OracleParams:
 
 
 @dataclasses.dataclass(frozen=True)
-class OracleConfig:
+class OracleConfig(MethodConfig):
   """The landscape-knowing ceiling (module docstring). Its landscape is measured per subject
   (`experiment.oracle.subject_params`) over `experiment.landscapes.PEAKS_PCT × OFFSETS_PCT`,
-  `n_cycles` cycles a cell, with the subject's own adaptation model on after `warmup_cycles` of walking at the cell (a slacking human raises η by ~0.02 at a
+  `n_cycles` cycles a cell, with the subject's own adaptation model on after `warmup_cycles` of walking at the cell (a
+  slacking human raises η by ~0.02 at a
   timing: the landscape without adaptation would send the oracle to the wrong contour)."""
   n_cycles: int = field(20, Integer(10))
   warmup_cycles: int = field(60, Integer(3))
 
   name: ClassVar[str] = "oracle"
   TRACED: ClassVar[tuple] = ()
+  needs_landscape: ClassVar[bool] = True  # experiment.oracle measures each subject's
   N_POINTS: ClassVar[int] = 72  # 2 × the grid's cells: every edge crossing fits
 
   def __post_init__(self):

@@ -12,7 +12,7 @@ import functools
 import io
 import os
 from importlib import resources
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp

@@ -198,8 +198,14 @@ def params(body_mass_kg: float, height_m: float, names=MUSCLES, **overrides) -> 
   force = col("max_isometric_force_n") * muscle_volume_cm3(body_mass_kg, height_m) / muscle_volume_cm3(
       GENERIC_MASS_KG, GENERIC_HEIGHT_M) / s
   lopt = col("optimal_fiber_length_m") * s
-  values = dict(scale=np.float64(s), max_force_n=force, optimal_fiber_m=lopt, tendon_slack_m=col("tendon_slack_length_m") * s,
-                fiber_width_m=lopt * np.sin(col("pennation_rad")), slow_twitch=col("slow_twitch_ratio"))
+  values = dict(
+    scale=np.float64(s),
+    max_force_n=force,
+    optimal_fiber_m=lopt,
+    tendon_slack_m=col("tendon_slack_length_m") * s,
+    fiber_width_m=lopt * np.sin(col("pennation_rad")),
+    slow_twitch=col("slow_twitch_ratio"),
+  )
   for k, v in overrides.items():
     if k not in values or k == "scale":
       raise ValueError(f"muscle.{k} is not allowed: must be one of {', '.join(x for x in values if x != 'scale')}")

@@ -158,8 +158,15 @@ def init(m: mjx.Model, params: SimParams, inputs: SimInputs, key) -> SimState:
                       jax.random.normal(k_s, (4,)), worn=inputs.mode != FREE)
   ctrl = jax.vmap(lambda a, t: controller.init(params.ctrl, a, t, 0.0))(sens.angle_rad, sens.torque_nm)
   z = jnp.zeros(2)
-  return SimState(d=d, human=hs, ctrl=ctrl, effort_sq=z, effort_t=z, muscle=MuscleSums(z, z, z, z, z, z, jnp.zeros((2, 2))),
-                  time_s=jnp.zeros(()))
+  return SimState(
+    d=d,
+    human=hs,
+    ctrl=ctrl,
+    effort_sq=z,
+    effort_t=z,
+    muscle=MuscleSums(z, z, z, z, z, z, jnp.zeros((2, 2))),
+    time_s=jnp.zeros(()),
+  )
 
 
 def step(m: mjx.Model, params: SimParams, state: SimState, inputs: SimInputs, key):
@@ -221,7 +228,9 @@ def _muscles(params: SimParams, state: SimState, tau_h, ev):
   q = jnp.stack([d.qpos[jnp.array(model.HIP)], d.qpos[jnp.array(model.KNEE)]], -1)  # (2 legs, hip/knee)
   qd = jnp.stack([d.qvel[jnp.array(model.HIP)], d.qvel[jnp.array(model.KNEE)]], -1)
   q, qd, tau = jax.lax.optimization_barrier((q, qd, tau_h))
-  legs = jax.vmap(lambda q_, qd_, t_, mu: muscles.resolve(params.muscles, q_, qd_, t_, mu))(q, qd, tau, state.muscle.dual)
+  legs = jax.vmap(lambda q_, qd_, t_, mu: muscles.resolve(params.muscles, q_, qd_, t_, mu))(
+    q, qd, tau, state.muscle.dual
+  )
   power = jax.vmap(lambda leg: metabolics.power_w(params.muscles, leg))(legs)  # (2 legs,) W
   dt = params.dt
   a = legs.activation
@@ -236,10 +245,15 @@ def _muscles(params: SimParams, state: SimState, tau_h, ev):
                       activation_sq=s.activation_sq / t, flexor_rms_nm=jnp.sqrt(s.flexor_sq / t),
                       reserve_rms_nm=jnp.sqrt(s.reserve_sq / t))
   keep = lambda acc, x: jnp.where(ev, 0.0, acc) + x
-  sums = MuscleSums(metabolic_j=keep(s.metabolic_j, step.metabolic_j), glut_sq=keep(s.glut_sq, step.glut_sq),
-                    glut_peak=jnp.maximum(jnp.where(ev, 0.0, s.glut_peak), step.glut_peak),
-                    activation_sq=keep(s.activation_sq, step.activation_sq), flexor_sq=keep(s.flexor_sq, step.flexor_sq),
-                    reserve_sq=keep(s.reserve_sq, step.reserve_sq), dual=legs.dual)
+  sums = MuscleSums(
+    metabolic_j=keep(s.metabolic_j, step.metabolic_j),
+    glut_sq=keep(s.glut_sq, step.glut_sq),
+    glut_peak=jnp.maximum(jnp.where(ev, 0.0, s.glut_peak), step.glut_peak),
+    activation_sq=keep(s.activation_sq, step.activation_sq),
+    flexor_sq=keep(s.flexor_sq, step.flexor_sq),
+    reserve_sq=keep(s.reserve_sq, step.reserve_sq),
+    dual=legs.dual,
+  )
   return sums, cycle
 
 
@@ -262,7 +276,9 @@ def start_cycles(m: mjx.Model, params: SimParams, inputs: SimInputs, key, n_cycl
   key, k0 = jax.random.split(key)
   state = init(m, params, inputs, k0)
   nan = jnp.full((2, n_cycles), jnp.nan)
-  table = CycleTable(nan, nan, nan, nan, nan, nan, nan, jnp.zeros(2, jnp.int32), MuscleCycle(nan, nan, nan, nan, nan, nan))
+  table = CycleTable(
+    nan, nan, nan, nan, nan, nan, nan, jnp.zeros(2, jnp.int32), MuscleCycle(nan, nan, nan, nan, nan, nan)
+  )
   return (state, table, jnp.zeros(2, jnp.int32), jnp.zeros((2, 2)), 0, key)
 
 

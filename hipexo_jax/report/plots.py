@@ -31,7 +31,9 @@ def save(fig, path) -> pathlib.Path:
   import matplotlib.pyplot as plt
   fig.tight_layout()
   try:
-    return storage.atomic_write(path, lambda p: fig.savefig(p, dpi=90, format=pathlib.Path(path).suffix.lstrip(".") or "png"))
+    return storage.atomic_write(
+      path, lambda p: fig.savefig(p, dpi=90, format=pathlib.Path(path).suffix.lstrip(".") or "png")
+    )
   finally:
     plt.close(fig)
 
@@ -104,7 +106,8 @@ def study(ds, out_dir) -> list[pathlib.Path]:
   assisted walking time (the cap is the censoring), overall and per adaptation model, with n and
   each final rate's 95 % interval; and the window errors |η̄ − η_t| of the converged subjects
   over their runs scaled to each one's stop, beside those of the others over their whole run
-  (every subject of a group in every bin: no panel is made of survivors). population.png: success by body mass, speed and adaptation model (95 %
+  (every subject of a group in every bin: no panel is made of survivors). population.png: success by body mass, speed
+  and adaptation model (95 %
   intervals, n on each bar), time to converge per model (n on each box), the final timings of
   converged and not converged subjects."""
   plt = pyplot()
@@ -122,13 +125,27 @@ def study(ds, out_dir) -> list[pathlib.Path]:
   err = np.abs(ds["eta"].values - eta_t)
   progress = t_as / np.maximum(ds["assisted_time_s"].values[:, None], 1e-9)  # 0: assistance starts, 1: the stop
   if conv.any():
-    _band(ax[1], progress[conv].ravel(), err[conv].ravel(), np.linspace(0.0, 1.0, 11), f"converged (n={int(conv.sum())})", "C2")
+    _band(
+      ax[1],
+      progress[conv].ravel(),
+      err[conv].ravel(),
+      np.linspace(0.0, 1.0, 11),
+      f"converged (n={int(conv.sum())})",
+      "C2",
+    )
   ax[1].axhline(tol, color="k", lw=0.8, ls="--", label=f"tolerance ±{tol:g}")
   ax[1].set_xlabel("share of the subject's assisted time until its stop (each subject in every bin)")
   ax[1].set_ylabel("|η̄ − η_t| of a window (median, 10-90 %)")
   ax[1].set_title("converged subjects, their runs scaled to the stop", fontsize=10)
   if (~conv).any():
-    _band(ax[2], t_as[~conv].ravel(), err[~conv].ravel(), np.linspace(0.0, cap, 16), f"not converged (n={int((~conv).sum())})", "C3")
+    _band(
+      ax[2],
+      t_as[~conv].ravel(),
+      err[~conv].ravel(),
+      np.linspace(0.0, cap, 16),
+      f"not converged (n={int((~conv).sum())})",
+      "C3",
+    )
   ax[2].axhline(tol, color="k", lw=0.8, ls="--", label=f"tolerance ±{tol:g}")
   ax[2].set_xlabel("assisted walking time (s)")
   ax[2].set_title("subjects that did not converge, their whole run", fontsize=10)
@@ -140,7 +157,10 @@ def study(ds, out_dir) -> list[pathlib.Path]:
   paths = [save(fig, out / "convergence.png")]
 
   fig, ax = plt.subplots(2, 2, figsize=(11, 8))
-  for a, v, label in ((ax[0, 0], "body_mass_kg", "body mass (kg), quartiles"), (ax[0, 1], "speed_mps", "speed (m/s), quartiles")):
+  for a, v, label in (
+    (ax[0, 0], "body_mass_kg", "body mass (kg), quartiles"),
+    (ax[0, 1], "speed_mps", "speed (m/s), quartiles"),
+  ):
     x = ds[v].values
     edges = np.quantile(x, np.linspace(0, 1, 5))
     idx = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, 3)
@@ -357,7 +377,9 @@ def proxy_gap(ds, path):
     for i, md in enumerate(models):
       med, lo, hi = stats.median_ci(y[am == md])
       err = np.nan_to_num(np.clip([[med - lo], [hi - med]], 0, 5))
-      a.errorbar(i + 0.15 * (j - 0.5), med, yerr=err, fmt="o", capsize=3, color=f"C{j}", label=label if i == 0 else None)
+      a.errorbar(
+        i + 0.15 * (j - 0.5), med, yerr=err, fmt="o", capsize=3, color=f"C{j}", label=label if i == 0 else None
+      )
   a.set_xticks(range(len(models)), [f"{md}\nn={int(np.sum(am == md))}" for md in models], fontsize=8)
   a.axhline(1.0, color="0.6", lw=0.8, ls=":")
   a.axhline(0.0, color="0.6", lw=0.8)
@@ -381,7 +403,9 @@ def target_sweep(sweeps: dict, eta_opt: dict, features: dict, path, n: int, titl
   fig, ax = plt.subplots(1, 2 + len(features), figsize=(5 * (2 + len(features)), 4))
   a = ax[0]
   for j, (name, sw) in enumerate(sweeps.items()):
-    a.plot(sw["targets"], sw["median_share"], "o-", ms=3, color=f"C{j}", label=f"{name} (best η_t {sw['best_target']:.2f})")
+    a.plot(
+      sw["targets"], sw["median_share"], "o-", ms=3, color=f"C{j}", label=f"{name} (best η_t {sw['best_target']:.2f})"
+    )
   first = next(iter(sweeps.values()))
   b = a.twinx()
   b.plot(first["targets"], first["reachable_fraction"], color="0.6", ls="--", label="reachable")
@@ -400,7 +424,7 @@ def target_sweep(sweeps: dict, eta_opt: dict, features: dict, path, n: int, titl
   a.set_ylabel("subjects")
   a.legend(fontsize=8)
   e = next(iter(eta_opt.values()))
-  for a, (name, (x, label)) in zip(ax[2:], features.items()):
+  for a, (x, label) in zip(ax[2:], features.values()):
     a.scatter(x, e, s=8, alpha=0.6)
     a.set_xlabel(label)
     a.set_ylabel(f"η at the {next(iter(eta_opt))} optimum")

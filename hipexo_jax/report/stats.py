@@ -70,8 +70,12 @@ def paired_studies(base, ds) -> dict:
   must be equal: a ValueError otherwise, since unpaired subjects make the paired test wrong)."""
   if not (np.array_equal(base["subject"].values, ds["subject"].values)
           and np.array_equal(base["body_mass_kg"].values, ds["body_mass_kg"].values)):
-    raise ValueError("subjects: the two studies are not on the same subjects; a paired comparison needs the same population")
-  return paired(base["converged"].values, ds["converged"].values, base["assisted_time_s"].values, ds["assisted_time_s"].values)
+    raise ValueError(
+      "subjects: the two studies are not on the same subjects; a paired comparison needs the same population"
+    )
+  return paired(
+    base["converged"].values, ds["converged"].values, base["assisted_time_s"].values, ds["assisted_time_s"].values
+  )
 
 
 def adjust_family(comparisons: list) -> None:

@@ -40,16 +40,20 @@ def summarize(ds) -> dict:
     c = conv[mask]
     upd = ds["action_updates"].values[mask][c]
     t = ds["assisted_time_s"].values[mask][c]
-    return {"subjects": int(mask.sum()), "success_rate": float(c.mean()) if mask.any() else None,
-            "median_action_updates": float(np.median(upd)) if len(upd) else None,
-            "median_time_to_stop_s": _median(ds, "assisted_time_s", mask),  # every subject: the converged and the capped
-            "median_assisted_time_s": float(np.median(t)) if len(t) else None,
-            "p90_assisted_time_s": float(np.percentile(t, 90)) if len(t) else None,  # of those converged
-            "median_effort_reduction": _reduction(ds, "human_effort_nm", mask),
-            "median_metabolic_reduction": _reduction(ds, "metabolic_w", mask),
-            "median_gluteus_reduction": _reduction(ds, "gluteus_rms", mask),
-            "median_zero_torque_metabolic_w_kg": _median(ds, "zero_torque_metabolic_w_kg", mask),
-            "median_assisted_metabolic_w_kg": _median(ds, "assisted_metabolic_w_kg", mask)}
+    return {
+      "subjects": int(mask.sum()),
+      "success_rate": float(c.mean()) if mask.any() else None,
+      "median_action_updates": float(np.median(upd)) if len(upd) else None,
+      "median_time_to_stop_s": _median(ds, "assisted_time_s", mask),  # every subject: the converged and the capped
+      "median_assisted_time_s": float(np.median(t)) if len(t) else None,
+      "p90_assisted_time_s": float(np.percentile(t, 90)) if len(t) else None,  # of those converged
+      "median_effort_reduction": _reduction(ds, "human_effort_nm", mask),
+      "median_metabolic_reduction": _reduction(ds, "metabolic_w", mask),
+      "median_gluteus_reduction": _reduction(ds, "gluteus_rms", mask),
+      "median_zero_torque_metabolic_w_kg": _median(ds, "zero_torque_metabolic_w_kg", mask),
+      "median_assisted_metabolic_w_kg": _median(ds, "assisted_metabolic_w_kg", mask),
+    }
+
   everyone = np.ones_like(conv)
   models = ds["adaptation_model"].values if "adaptation_model" in ds else np.array(["none"] * len(conv))
   out = stats(everyone)

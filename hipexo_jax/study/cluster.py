@@ -136,7 +136,8 @@ def connect(workers=None, scheduler: str | None = None, client=None, security=No
   import dask
   from distributed import Client, LocalCluster
   threads = max(cores() // n, 1)
-  logging.getLogger("distributed").setLevel(logging.ERROR)  # the scheduler runs in this process: its INFO lines are noise
+  # the scheduler runs in this process: its INFO lines are noise
+  logging.getLogger("distributed").setLevel(logging.ERROR)
   with dask.config.set({"distributed.nanny.pre-spawn-environ": worker_env(threads),
                         "distributed.admin.system-monitor.gil.enabled": False}):
     # no dashboard; the scheduler's own HTTP routes (health, metrics) on a free port of 127.0.0.1

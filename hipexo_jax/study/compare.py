@@ -43,10 +43,12 @@ HOLD_S = 120.0
 
 
 def measures_metabolic(method: str) -> bool:
-  return bool(getattr(registry.METHODS[method], "measures_metabolic", False))
+  return bool(registry.METHODS[method].measures_metabolic)
 
 
-def method_protocol(base_protocol, method: str, own=None, hold_s: float = 0.0, metabolic_cap_s: float = METABOLIC_CAP_S):
+def method_protocol(
+  base_protocol, method: str, own=None, hold_s: float = 0.0, metabolic_cap_s: float = METABOLIC_CAP_S
+):
   """The protocol `method` runs under in a comparison (module docstring): its personalizer (`own`
   where given), the metabolic cap (at least the protocol's) and record room for a metabolic
   method, and the final hold."""

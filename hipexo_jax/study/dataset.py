@@ -24,9 +24,13 @@ from hipexo_jax.report import failures
 PER_SUBJECT = ("converged", "action_updates", "assisted_time_s", "t_peak", "t_offset", "eta_final", "sim_time_s",
                "hold_metabolic_w", "t_assist_start_s")
 PER_UPDATE = ("rec_time_s", "rec_eta", "rec_x", "rec_t_peak", "rec_t_offset", "rec_metabolic_w", "rec_gluteus_rms")
-METRICS = tuple(f"{part}_{f.name}" for part in ("assisted", "zero_torque") for f in dataclasses.fields(metrics.CycleMetrics))
-UNITS = ("time s; timings % of gait cycle; power W (metabolic_w: of the modelled muscles, both legs); human_effort_nm "
-         "N·m (RMS hip extensor torque), flexor_rms_nm and reserve_rms_nm N·m; gluteus_* and activation_sq: activations")
+METRICS = tuple(
+  f"{part}_{f.name}" for part in ("assisted", "zero_torque") for f in dataclasses.fields(metrics.CycleMetrics)
+)
+UNITS = (
+  "time s; timings % of gait cycle; power W (metabolic_w: of the modelled muscles, both legs); human_effort_nm "
+  "N·m (RMS hip extensor torque), flexor_rms_nm and reserve_rms_nm N·m; gluteus_* and activation_sq: activations"
+)
 
 
 def payload(r: dict, subs, meta, n: int) -> dict:

@@ -186,7 +186,9 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -
 
   order, need = [], {s_i: [] for s_i in range(len(studies))}
   for i in sorted({i for _, i in todo}):
-    for s_i, ((store, sp), (subs, ids, meta, n)) in enumerate(zip(studies, lane_subjects([sp for _, sp in studies], i))):
+    for s_i, ((store, sp), (subs, ids, meta, n)) in enumerate(
+      zip(studies, lane_subjects([sp for _, sp in studies], i))
+    ):
       if (s_i, i) not in todo:
         continue
       rows = store.pending_rows(i, sp.fingerprint(i), n)
@@ -212,8 +214,13 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -
     return None
   prior = eta_prior.for_protocols([sp.protocol for _, sp in studies])
   if bar is None:
-    bar = progress_lib.stream_bar(progress, len(jobs), desc=f"{len(jobs)} subject runs through {min(lanes, len(jobs))} lanes",
-                                  sched=stream.schedule(), prior=prior)
+    bar = progress_lib.stream_bar(
+      progress,
+      len(jobs),
+      desc=f"{len(jobs)} subject runs through {min(lanes, len(jobs))} lanes",
+      sched=stream.schedule(),
+      prior=prior,
+    )
 
   def on_done(idx, r):
     for row, job in enumerate(idx):

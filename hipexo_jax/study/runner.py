@@ -26,6 +26,7 @@ from hipexo_jax.core import runtime, storage
 from hipexo_jax.core import progress as progress_lib
 from hipexo_jax.core.validation import Integer
 from hipexo_jax.experiment import batch, stream, trials
+from hipexo_jax.personalize import lanes as lanes_lib
 from hipexo_jax.people import population
 from hipexo_jax.report import summary
 from hipexo_jax.study import cluster, dataset, eta_prior, execute
@@ -121,9 +122,17 @@ def _tasks(group: list, todo: list, lanes: int | None, client, missing=None) -> 
                                 f"{name}: chunks {share[0]}-{share[-1]} streamed", lanes))
     return tasks
   kind = "chunk" if len(specs) == 1 else "lanes"
-  return [cluster.Task(kind, specs, stores, [i], sum(real(s_i, i) for s_i in range(len(specs))),
-                       f"{name}: chunk {i} (subjects {i * specs[0].chunk_size}-{i * specs[0].chunk_size + real(0, i) - 1})")
-          for i in todo]
+  return [
+    cluster.Task(
+      kind,
+      specs,
+      stores,
+      [i],
+      sum(real(s_i, i) for s_i in range(len(specs))),
+      f"{name}: chunk {i} (subjects {i * specs[0].chunk_size}-{i * specs[0].chunk_size + real(0, i) - 1})",
+    )
+    for i in todo
+  ]
 
 
 def assemble(spec: StudySpec, store: ChunkStore) -> pathlib.Path:
@@ -166,11 +175,13 @@ def lane_groups(settings, methods: bool = False) -> list:
   """The groups (of two or more) of named settings that differ only in traced protocol fields
   (same population, same compiled loop; a personalizer's per-subject parameters, e.g. a prior's
   initial timings, are traced too): each group runs as lanes of one loop. `methods`: the
-  personalizer and the event (traced per subject) may differ too (`personalize.lanes.Lanes`)."""
+  personalizer and the event (traced per subject) may differ too (`personalize.lanes.Lanes`), but
+  a method that `Lanes` refuses (`lanes.refusal`: a metabolic one) shares a loop only with its own
+  method's settings."""
   groups = {}
   for name, sp in settings:
     st = sp.protocol.static()
-    if methods:
+    if methods and not lanes_lib.refusal(st.personalizer):
       key = (tuple((f.name, getattr(sp, f.name)) for f in dataclasses.fields(sp)
                    if f.name != "protocol" and f.name not in population.EVENT_FIELDS),
              tuple((f.name, getattr(st, f.name)) for f in dataclasses.fields(st) if f.name != "personalizer"))

@@ -20,7 +20,8 @@ class StudySpec:
   preset: str = field(limits.STUDY["preset"], OneOf(population.PRESETS))
   subjects: int = field(limits.STUDY["subjects"], Integer(1))
   seed: int = field(limits.STUDY["seed"], Integer(0, SEED_MAX))
-  chunk_size: int = field(limits.STUDY["chunk_size"], Integer(1))  # subjects per compiled chunk (each written atomically)
+  # subjects per compiled chunk (each written atomically)
+  chunk_size: int = field(limits.STUDY["chunk_size"], Integer(1))
   adaptation: str = field("mixed", OneOf(population.ADAPTATION))  # "mixed": sampled per subject
   event_time_s: float = math.inf  # a treadmill-speed / load change for everyone (inf: none)
   event_speed_factor: float = 1.0
@@ -61,8 +62,15 @@ class StudySpec:
     "lspi (update_period 3); protocol: zero_torque_s 2, max_assist_s 12")."""
     pz = self.protocol.personalizer
     fmt = lambda v: f"{v:g}" if isinstance(v, float) else str(v)
-    own = [f"{f.name} {fmt(getattr(pz, f.name))}" for f in dataclasses.fields(pz)
-           if dataclasses.is_dataclass(pz) and getattr(pz, f.name) != getattr(type(pz)(), f.name)] if dataclasses.is_dataclass(pz) else []
+    own = (
+      [
+        f"{f.name} {fmt(getattr(pz, f.name))}"
+        for f in dataclasses.fields(pz)
+        if dataclasses.is_dataclass(pz) and getattr(pz, f.name) != getattr(type(pz)(), f.name)
+      ]
+      if dataclasses.is_dataclass(pz)
+      else []
+    )
     base = ProtocolConfig()
     proto = [f"{f.name} {fmt(getattr(self.protocol, f.name))}" for f in dataclasses.fields(self.protocol)
              if f.name != "personalizer" and getattr(self.protocol, f.name) != getattr(base, f.name)]

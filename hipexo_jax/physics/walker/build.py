@@ -1,7 +1,7 @@
 """Walker parameters for a body, and batches of them for MJX (`model.stack_models` on the walker's
 template), from plain numbers: body mass, height, speed and a reflex parameter set."""
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
