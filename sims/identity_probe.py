@@ -33,6 +33,15 @@ except ImportError:  # the flat package before it
   stream_fn = trials.stream
 
 
+def compare(old: dict, new: dict) -> tuple[list, list]:
+  """(names of `old`'s arrays that `new` lacks or holds otherwise: shape, dtype or any bit, NaNs
+  equal; names only `new` has)."""
+  gone = sorted(set(old) - set(new))
+  added = sorted(set(new) - set(old))
+  same = lambda a, b: a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind in "fc")
+  return gone + [k for k in old if k in new and not same(np.asarray(old[k]), np.asarray(new[k]))], added
+
+
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   ap.add_argument("out", help="the .npz to write")
@@ -69,15 +78,13 @@ def main(argv=None):
   for mode in ("free", "zero-torque", "assist"):
     r = evaluate.simulate(subs, mode, timing_pct=(25.0, 40.0), n_cycles=6, warmup_cycles=3, seed=3)
     out.update({f"simulate_{mode}/{k}": np.asarray(x) for k, x in r.items()})
-  np.savez(args.out, **out)
+  np.savez_compressed(args.out, **out)
   print(f"{len(out)} arrays, {len(subs)} subjects -> {args.out}")
   if args.against:
-    old = np.load(args.against)
-    gone = sorted(set(old.files) - set(out))
-    added = sorted(set(out) - set(old.files))
-    differ = gone + [k for k in old.files if k in out and not np.array_equal(old[k], out[k], equal_nan=True)]
+    old = dict(np.load(args.against))
+    differ, added = compare(old, out)
     print(
-      f"against {args.against}: {len(differ)} of {len(old.files)} arrays differ or are gone"
+      f"against {args.against}: {len(differ)} of {len(old)} arrays differ or are gone"
       + (f": {', '.join(differ)}" if differ else "")
       + f"; {len(added)} new arrays"
       + (f" ({', '.join(added)})" if added else "")

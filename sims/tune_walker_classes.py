@@ -149,7 +149,7 @@ def main(argv=None):
       log=log,
       on_generation=keep,
       budget_s=args.budget_s,
-      lane_batch=args.lane_batch if args.lane_batch else (256 if jax.default_backend() == "cpu" else None),
+      lane_batch=args.lane_batch or (T.CPU_LANES if jax.default_backend() == "cpu" else None),
     )
     state = pickle.loads(state_path.read_bytes())
     print(f"{len(state['history'])} generations in all, {state['wall_s']:.0f} s", flush=True)

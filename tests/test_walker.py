@@ -258,3 +258,24 @@ def test_a_walker_protocol_ends_at_its_fall(monkeypatch):
   assert all(W.FALL_KINDS[int(k)] == "collapse" for k in r["fall_kind"])
   np.testing.assert_allclose(r["sim_time_s"], r["fall_time_s"], atol=0.06)  # the loop stopped at the fall's block
   assert (r["fall_time_s"] < 3.0).all()
+
+
+@pytest.mark.slow
+def test_classes_in_one_batch_score_as_each_class_alone():
+  """`walker_tune.make_class_evaluator`: two classes (two bodies and one body) in one batch, and in
+  calls of 5 lanes (`lane_batch`, the last padded), give each candidate the cost its class's own
+  `make_evaluator` gives with the key `fold_in(key, k)`. Within 1e-3 relative: the programs differ
+  in width, so XLA:CPU rounds them differently, and a walk, being chaotic, grows a last-bit
+  difference over its 0.3 s (measured: ~5e-5); the lanes' mapping to classes and candidates is
+  what this checks, and a wrong one moves a cost by its whole size (walks of other bodies)."""
+  from hipexo_jax.experiment import walker_tune as T
+  bodies = [[(80.0, 1.72, 1.3), (60.0, 1.6, 1.1)], [(90.0, 1.8, 1.5)]]
+  conditions = T.CONDITIONS[:2]
+  x = (np.random.default_rng(0).normal(size=(2, 3, len(T.SEARCH))) * 0.3).astype(np.float32)
+  key, bases = jax.random.PRNGKey(5), jnp.asarray(np.tile(T.base_vector(), (2, 1)))
+  for lane_batch in (None, 5):
+    ev, lc, lj = T.make_class_evaluator(bodies, 3, 300, conditions, lane_batch)
+    got = T.lane_means(ev(jnp.asarray(x), bases, key).cost, lc, lj, (2, 3))
+    for k in range(2):
+      alone = T.make_evaluator(bodies[k], 300, conditions)(jnp.asarray(x[k]), bases[k], jax.random.fold_in(key, k))
+      np.testing.assert_allclose(got[k], np.asarray(alone.cost).mean(1), rtol=1e-3)

@@ -41,6 +41,7 @@ SEARCH = tuple(f for f in reflex.FIELDS if f != "drift_max") + tuple(f"start_{s}
 BLOCK = 100  # steps per scan block of the walk loop
 MIN_STRIDE_HZ = 0.6  # strides per second below which a walk is penalized (people walk ~0.8-1 Hz)
 SETTLE_STEPS = 1000  # the slip and the strides count from 1 s on (the start posture settles)
+CPU_LANES = 256  # the widest walk loop run in one call on a CPU (`make_class_evaluator`)
 GRF_MAX_BW = 1.5  # a vertical ground force peak above this many body weights costs (walking: 1.1-1.3)
 
 
@@ -354,17 +355,22 @@ def tune(bodies, seconds: float, generations: int, popsize: int = 32, sigma: flo
 
 
 def simulate(bodies, mode: str = "zero-torque", timing_pct=(25.0, 35.0), seconds: float = 60.0, seed: int = 0,
-             assist_sides=(True, False), params=None) -> WalkScore:
+             assist_sides=(True, False), params=None, first: int = 0) -> WalkScore:
   """Walkers of bodies (mass kg, height m, speed m/s) in one fixed mode for `seconds` each (one
   compiled loop; each stops where it falls), with the shipped reflex gains of each body's class
   (`tuned.for_body`), or `params` = (ReflexParams, start) for all. Returns the WalkScore arrays,
-  one entry per body."""
+  one entry per body. On a CPU, in calls of at most `CPU_LANES` bodies (`make_class_evaluator`
+  says why)."""
+  if jax.default_backend() == "cpu" and len(bodies) > CPU_LANES:
+    parts = [simulate(bodies[i:i + CPU_LANES], mode, timing_pct, seconds, seed, assist_sides, params, first=first + i)
+             for i in range(0, len(bodies), CPU_LANES)]
+    return jax.tree.map(lambda *a: np.concatenate(a), *parts)
   classes = [tuned.for_body(*b) for b in bodies] if params is None else [params] * len(bodies)
   rp = jax.tree.map(lambda *x: jnp.stack(x), *[c[0] for c in classes])
   start = jnp.stack([c[1] for c in classes])
   m, axes, p = build.batch(bodies, rp, start)
   inputs = tracked.inputs(mode, timing_pct, assist_sides)
-  keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(len(bodies)))
+  keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(first + jnp.arange(len(bodies)))
   n = int(round(seconds / 1e-3))
   f = jax.jit(jax.vmap(lambda mb, pb, k: walk(mb, pb, inputs, k, n), in_axes=(axes, 0, 0)))
   return jax.tree.map(np.asarray, f(m, p, keys))
