@@ -5,7 +5,11 @@ the share that did not fall, and every fall counted and classified (kind, time, 
     python sims/walker_population.py --subjects 256 --seconds 60 --out results/walker_population_256.json
 
 Subjects are the population sampler's (seed `--seed`), so subject i is the same person as in the
-studies; the walker uses their body and speed (not their stride variability or adaptation model)."""
+studies; the walker uses their body and speed (not their stride variability or adaptation model).
+`--corners` walks instead the paper's subject (80 kg, 1.72 m, 1.3 m/s) and the corners of the
+accepted box: mass × height at the slowest and fastest speed (0.4, 2.0 m/s), and the two
+mass-height corners 30 kg / 2.2 m and 200 kg / 1.2 m at 1.3 m/s."""
+
 
 import argparse
 import json
@@ -16,6 +20,20 @@ import time
 
 import numpy as np
 
+CORNERS = [(80.0, 1.72, 1.3), (30.0, 1.2, 0.4), (30.0, 1.2, 2.0), (200.0, 2.2, 0.4), (200.0, 2.2, 2.0),
+           (30.0, 2.2, 1.3), (200.0, 1.2, 1.3)]
+
+
+def _by_class(bodies, fell, tuned) -> dict:
+  """{class name: [walked, bodies]} (the class each body takes its gains from)."""
+  out = {}
+  for b, f in zip(bodies, fell):
+    c = tuned.class_of(*b)
+    row = out.setdefault(c["name"] if c else "published", [0, 0])
+    row[0] += int(not f)
+    row[1] += 1
+  return out
+
 
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -24,22 +42,29 @@ def main(argv=None):
   ap.add_argument("--seconds", type=float, default=60.0)
   ap.add_argument("--timing", type=float, nargs=2, action="append", metavar=("PEAK", "OFFSET"),
                   help="assisted timings (%%; default the paper's 25 35)")
+  ap.add_argument("--corners", action="store_true", help="the paper's subject and the box's corners instead")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
   import hipexo_jax  # noqa: F401
   from hipexo_jax.experiment import walker_tune as T
   from hipexo_jax.people import population
   from hipexo_jax.physics.walker import sim as W
-  subs = population.sample("adults", args.subjects, seed=args.seed)[0]
-  bodies = [(s.body_mass_kg, s.height_m, s.speed_mps) for s in subs]
+  from hipexo_jax.physics.walker import tuned
+  if args.corners:
+    bodies = CORNERS
+  else:
+    subs = population.sample("adults", args.subjects, seed=args.seed)[0]
+    bodies = [(s.body_mass_kg, s.height_m, s.speed_mps) for s in subs]
   conditions = [("zero-torque", (25.0, 35.0))] + [("assist", tuple(t)) for t in (args.timing or [(25.0, 35.0)])]
-  res = {"subjects": args.subjects, "seed": args.seed, "seconds": args.seconds, "conditions": {}}
+  res = {"subjects": len(bodies), "bodies": "corners" if args.corners else "adults", "seed": args.seed,
+         "seconds": args.seconds, "conditions": {}}
   for mode, timing in conditions:
     t0 = time.time()
     r = T.simulate(bodies, mode, timing, args.seconds, args.seed)
     fell = np.asarray(r.fallen, bool)
     name = mode if mode == "zero-torque" else f"assist {timing[0]:g}/{timing[1]:g}"
-    falls = [{"subject": i, "kind": W.FALL_KINDS[int(r.fall_kind[i])], "time_s": float(r.fall_time_s[i]),
+    falls = [{"subject": int(i), "class": tuned.class_of(*bodies[i])["name"] if tuned.classes() else None,
+              "kind": W.FALL_KINDS[int(r.fall_kind[i])], "time_s": float(r.fall_time_s[i]),
               "body_mass_kg": bodies[i][0], "height_m": bodies[i][1], "speed_mps": bodies[i][2]}
              for i in np.flatnonzero(fell)]
     kinds = [f["kind"] for f in falls]
@@ -47,6 +72,7 @@ def main(argv=None):
     res["conditions"][name] = {
         "walked": int(ok.sum()), "share_walked": float(ok.mean()), "falls": len(falls),
         "fall_kinds": {k: kinds.count(k) for k in sorted(set(kinds))}, "fall_list": falls,
+        "by_class": _by_class(bodies, fell, tuned),
         "median_metabolic_w_kg": float(np.median(np.asarray(r.metabolic_w)[ok] / np.array([b[0] for b in bodies])[ok]))
         if ok.any() else None, "wall_s": round(time.time() - t0, 1)}
     print(name, json.dumps({k: v for k, v in res["conditions"][name].items() if k != "fall_list"}), flush=True)

@@ -223,6 +223,20 @@ def test_a_body_takes_its_class_gains(monkeypatch):
   assert float(rp.g_sol) == pytest.approx(reflex.PUBLISHED["g_sol"]) and float(jnp.abs(start).max()) == 0.0
 
 
+def test_the_shipped_classes_cover_their_bodies_and_the_paper_subject_keeps_its_gains():
+  """The asset: every class's tuning bodies lie in its own box and take its gains; the paper's
+  subject (80 kg, 1.72 m, 1.3 m/s) takes the `nominal` class, whose walk docs/walker.md validates;
+  every class carries its walk check and provenance."""
+  from hipexo_jax.physics.walker import tuned
+  cs = tuned.classes()
+  assert cs and tuned.class_of(80.0, 1.72, 1.3)["name"] == "nominal"
+  for c in cs:
+    for b in c["bodies"]:
+      assert tuned.class_of(*b)["name"] == c["name"], (c["name"], b)
+    assert set(c["reflex"]) <= set(reflex.FIELDS) and set(c["start"]) == set(tuned.START)
+    assert c["walk_check"]["seconds"] >= 60 and c["provenance"]["commit"]
+
+
 def test_a_walker_without_muscle_drive_collapses_and_the_fall_is_recorded():
   """Every reflex gain and prestimulation at zero (excitations at their 0.01 floor): nothing holds
   the body up, it falls within 2 s, as a collapse, and the walk says when; the exo's sensors never
