@@ -8,7 +8,8 @@ The classes (`CLASSES`): the `adults` preset's range cut into speed (0.9-1.7 m/s
 height (1.40-1.95 m, two bins), each tuned on four bodies spread inside its box (BMI 22 and 30 at
 the quartiles of its height and speed bins), so its gains are asked to carry a class, not one body;
 the six corners of the accepted box (30-200 kg, 1.2-2.2 m, 0.4-2.0 m/s) that `tests` and the issue
-walk, one body each; and the shipped `nominal` class (80 kg, 1.72 m, 1.3 m/s), kept as it is. Every
+walk, one body each; and the shipped `nominal` class (80 kg, 1.72 m, 1.3 m/s), its gains kept, its
+box cut to its own region (`NOMINAL_BOX`) once classes are written beside it. Every
 class starts from the nominal class's gains (`--from`). `--state` holds every class's pycma state
 and best (pickled, written atomically after each generation), so a run cut short (a device call's
 10 minutes) goes on from its last generation. `--write` walks each class's best on its bodies in
@@ -68,6 +69,7 @@ def _corner_classes():
 
 
 CLASSES = _adult_classes() + _corner_classes()
+NOMINAL_BOX = {"mass_kg": [75.0, 85.0], "height_m": [1.68, 1.76], "speed_mps": [1.25, 1.35]}
 
 
 def _save(path: pathlib.Path, obj):
@@ -178,7 +180,7 @@ def main(argv=None):
       "provenance": {
         "commit": commit,
         "command": "python " + " ".join(sys.argv),
-        "date": datetime.datetime.now(datetime.UTC).isoformat("seconds"),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "machine_check": f"{platform.node()}, {os.cpu_count()} cores, {jax.default_backend()}",
         "tuning_backend": state.get("backend"),
         "tuning_wall_s": round(state["wall_s"]),
@@ -190,6 +192,9 @@ def main(argv=None):
         "stages": "results/walker_tuning/README.md",
       },
     }
+  # The nominal class keeps its gains but, beside classes of its own region, only its own box (the
+  # paper's subject and the bodies nearest it), not the whole range it covered alone.
+  old = [{**c, "box": NOMINAL_BOX} if c["name"] == "nominal" else c for c in old]
   merged = [c for c in old if c["name"] not in written] + list(written.values())
   tmp = ASSET.with_suffix(".json.tmp")
   tmp.write_text(json.dumps({"note": "written by sims/tune_walker.py and sims/tune_walker_classes.py; docs/walker.md",
