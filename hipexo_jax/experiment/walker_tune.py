@@ -203,8 +203,8 @@ def make_class_evaluator(class_bodies, popsize: int, n_steps: int, conditions=CO
   alone scores as there. A generation of every class fills one batch (the GPU's width);
   `lane_batch` walks it in calls of that many lanes instead (one compiled width, the last group
   padded): on this 2-core CPU (jaxlib 0.10), XLA's runtime stalls, idle and never returning, on one
-  walk loop of 512 or 704 lanes of distinct bodies, while one of 448 returns, and so do 704 lanes
-  in calls of 176 (measured; a GPU ran 4,096 in one)."""
+  walk loop of 512 lanes (distinct bodies) or 704 (one body), while 300 and 448 return, and so do
+  1,280 lanes in calls of 176 (measured; a GPU ran 4,096 in one)."""
   lane_body, lane_input, lane_class, lane_cand, lane_pair = [], [], [], [], []
   for k, bodies in enumerate(class_bodies):
     pairs = [(b, c) for b in bodies for c in conditions]
