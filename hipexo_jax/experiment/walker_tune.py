@@ -228,18 +228,17 @@ def make_class_evaluator(class_bodies, popsize: int, n_steps: int, conditions=CO
   run_lanes = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, axes, 0, 0)))
   n_lanes = len(lane_body)
   width = n_lanes if lane_batch is None else min(lane_batch, n_lanes)
-  starts = range(0, n_lanes, width)
   m_axes = jax.tree.leaves(axes, is_leaf=lambda a: a is None)
   m_leaves, m_def = jax.tree.flatten(m)
 
-  def lanes_of(tree, i, j, tree_axes=None):  # lanes i..j-1 (the last group padded by its last lane)
-    pick = np.minimum(np.arange(i, i + width), n_lanes - 1)
+  picks = [np.minimum(np.arange(i, i + width), n_lanes - 1) for i in range(0, n_lanes, width)]  # last one padded
+
+  def lanes_of(tree, pick, tree_axes=None):
     if tree_axes is None:
       return jax.tree.map(lambda a: a[pick], tree)
     return jax.tree.unflatten(m_def, [leaf[pick] if ax is not None else leaf for leaf, ax in zip(m_leaves, tree_axes)])
 
-  groups = [(lanes_of(p, i, i + width), lanes_of(m, i, i + width, m_axes), lanes_of(inputs, i, i + width))
-            for i in starts]
+  groups = [(lanes_of(p, pick), lanes_of(m, pick, m_axes), lanes_of(inputs, pick)) for pick in picks]
 
   @jax.jit
   def lane_inputs(xs, bases, key):
@@ -249,8 +248,7 @@ def make_class_evaluator(class_bodies, popsize: int, n_steps: int, conditions=CO
   def evaluate(xs, bases, key):
     x, base, keys = lane_inputs(xs, bases, key)
     out = []
-    for i, (pg, mg, ug) in zip(starts, groups):
-      pick = np.minimum(np.arange(i, i + width), n_lanes - 1)
+    for pick, (pg, mg, ug) in zip(picks, groups):
       out.append(run_lanes(x[pick], base[pick], pg, mg, ug, keys[pick]))
     return jax.tree.map(lambda *a: np.concatenate([np.asarray(v) for v in a])[:n_lanes], *out)
 
