@@ -85,7 +85,9 @@ def main(argv=None):
   ap.add_argument("--popsize", type=int, default=32)
   ap.add_argument("--sigma", type=float, default=0.5, help="CMA-ES step, in the search's scaled units")
   ap.add_argument("--seed", type=int, default=0)
-  ap.add_argument("--from", dest="x0", default=str(NOMINAL_X), help="every class's start (.npy)")
+  ap.add_argument("--from", dest="x0", default=str(NOMINAL_X),
+                  help="every class's start (.npy), or 'asset': each class from its own shipped gains, else from "
+                       "those of the shipped class nearest its box's centre")
   ap.add_argument("--state", default="out/walker_classes.pkl", help="the run's state: resumed if it exists")
   ap.add_argument(
     "--conditions",
@@ -137,7 +139,13 @@ def main(argv=None):
       )
     hist = []
     log = lambda s: (hist.append(s), print(s, flush=True))
-    x0 = np.load(args.x0)
+    if args.x0 == "asset":
+      from hipexo_jax.physics.walker import tuned
+      centre = lambda c: [0.5 * sum(c["box"][ax]) for ax in tuned.AXES]
+      x0s = np.stack([T.encode(*tuned.for_body(*centre(c))) for c in classes])
+      print("starts:", {c["name"]: tuned.class_of(*centre(c))["name"] for c in classes}, flush=True)
+    else:
+      x0s = np.tile(np.load(args.x0), (len(classes), 1))
     T.tune_classes(
       [[tuple(b) for b in c["bodies"]] for c in classes],
       args.seconds,
@@ -145,7 +153,7 @@ def main(argv=None):
       args.popsize,
       args.sigma,
       args.seed,
-      x0s=np.tile(x0, (len(classes), 1)),
+      x0s=x0s,
       conditions=T.CONDITIONS[: args.conditions],
       strategies=state["strategies"] if state else None,
       log=log,
@@ -162,13 +170,19 @@ def main(argv=None):
   commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
   old = json.loads(ASSET.read_text())["classes"] if ASSET.is_file() else []
   written = {}
+  # Every class's best on its own bodies, all classes in one batch per mode (one compile).
+  decoded = [T.decode(state["bests"][k], T.base_vector()) for k in range(len(classes))]
+  owner = [k for k, c in enumerate(classes) for _ in c["bodies"]]
+  walks = {mode: T.simulate([tuple(b) for c in classes for b in c["bodies"]], mode, seconds=args.check_seconds,
+                            seed=args.seed, params=[decoded[k] for k in owner])
+           for mode in ("zero-torque", "assist")}
+  owner = np.asarray(owner)
   for k, c in enumerate(classes):
-    rp, start = T.decode(state["bests"][k], T.base_vector())
+    rp, start = decoded[k]
     bodies = [tuple(b) for b in c["bodies"]]
     check = {}
-    for mode in ("zero-torque", "assist"):
-      r = T.simulate(bodies, mode, seconds=args.check_seconds, seed=args.seed, params=(rp, start))
-      s = T.summary(r, float(np.mean([b[0] for b in bodies])))
+    for mode, r in walks.items():
+      s = T.summary(jax.tree.map(lambda a: np.asarray(a)[owner == k], r), float(np.mean([b[0] for b in bodies])))
       check[mode] = {k2: s[k2] for k2 in ("falls", "fall_kinds", "metabolic_w_kg", "cost_of_transport",
                                           "speed_error", "stride_s")}
     print(c["name"], json.dumps(check), flush=True)
@@ -188,7 +202,7 @@ def main(argv=None):
         "stage_seconds": state["seconds"],
         "popsize": state["popsize"],
         "conditions": state.get("conditions"),
-        "from": os.path.relpath(args.x0, ROOT),
+        "from": args.x0 if args.x0 == "asset" else os.path.relpath(args.x0, ROOT),
         "stages": "results/walker_tuning/README.md",
       },
     }

@@ -293,3 +293,28 @@ def test_classes_in_one_batch_score_as_each_class_alone():
     for k in range(2):
       alone = T.make_evaluator(bodies[k], 300, conditions)(jnp.asarray(x[k]), bases[k], jax.random.fold_in(key, k))
       np.testing.assert_allclose(got[k], np.asarray(alone.cost).mean(1), rtol=1e-3)
+
+
+def test_encode_inverts_decode():
+  """`walker_tune.encode` (a shipped class's gains as a search start) is `decode`'s inverse, to
+  float32 rounding of the scaled units (~1e-6 of a unit, a unit being a tenth of a gain)."""
+  from hipexo_jax.experiment import walker_tune as T
+  x = (np.random.default_rng(1).normal(size=len(T.SEARCH)) * 2.0).astype(np.float32)
+  np.testing.assert_allclose(T.encode(*T.decode(x, T.base_vector())), x, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_simulate_gives_each_body_its_own_params():
+  """`walker_tune.simulate(params=[...])`: two bodies with their own gains in one batch walk as
+  each alone with its gains (rtol 1e-3, the widths' rounding as above); swapped gains change
+  the walks (the mapping is what this checks)."""
+  from hipexo_jax.experiment import walker_tune as T
+  from hipexo_jax.physics.walker import tuned
+  bodies = [(80.0, 1.72, 1.3), (55.0, 1.55, 1.0)]
+  pa, pb = tuned.for_body(*bodies[0]), T.decode(np.full(len(T.SEARCH), 0.5, np.float32), T.base_vector())
+  both = T.simulate(bodies, seconds=0.4, params=[pa, pb])
+  for i, p in enumerate((pa, pb)):
+    alone = T.simulate([bodies[i]], seconds=0.4, params=p, first=i)
+    np.testing.assert_allclose(both.metabolic_w[i], alone.metabolic_w[0], rtol=1e-3)
+  swapped = T.simulate(bodies, seconds=0.4, params=[pb, pa])
+  assert not np.allclose(swapped.metabolic_w, both.metabolic_w, rtol=1e-2)

@@ -22,6 +22,7 @@ arXiv:1604.00772).
 """
 
 import dataclasses
+import functools
 import time
 
 import jax
@@ -352,26 +353,46 @@ def tune(bodies, seconds: float, generations: int, popsize: int = 32, sigma: flo
   return TuneResult(x=best, base=base, cost=best_cost, history=history)
 
 
+@functools.lru_cache(maxsize=16)
+def _walk_lanes(n_steps: int, axes_leaves: tuple, axes_def):
+  """The compiled walk of a batch (lanes of bodies, one SimInputs for all): one per walk length and
+  batch layout, so checks and population chunks of one width share a compile (the mode and timing
+  are traced)."""
+  axes = jax.tree.unflatten(axes_def, axes_leaves)
+  return jax.jit(jax.vmap(lambda mb, pb, u, k: walk(mb, pb, u, k, n_steps), in_axes=(axes, 0, None, 0)))
+
+
+def encode(rp: reflex.ReflexParams, start) -> np.ndarray:
+  """The search vector (scaled units around the published gains) of gains and start offsets:
+  `decode`'s inverse."""
+  return (base_vector(rp, start) - base_vector()) / SCALE
+
+
 def simulate(bodies, mode: str = "zero-torque", timing_pct=(25.0, 35.0), seconds: float = 60.0, seed: int = 0,
              assist_sides=(True, False), params=None, first: int = 0) -> WalkScore:
   """Walkers of bodies (mass kg, height m, speed m/s) in one fixed mode for `seconds` each (one
   compiled loop; each stops where it falls), with the shipped reflex gains of each body's class
-  (`tuned.for_body`), or `params` = (ReflexParams, start) for all. Returns the WalkScore arrays,
-  one entry per body. On a CPU, in calls of at most `CPU_LANES` bodies (`make_class_evaluator`
-  says why)."""
+  (`tuned.for_body`), or `params` = (ReflexParams, start) for all, or a list of them, one per body.
+  Returns the WalkScore arrays, one entry per body. On a CPU, in calls of at most `CPU_LANES`
+  bodies (`make_class_evaluator` says why)."""
+  per_body = isinstance(params, list)
+  if per_body and len(params) != len(bodies):
+    raise ValueError(f"params: {len(params)} entries for {len(bodies)} bodies")
   if jax.default_backend() == "cpu" and len(bodies) > CPU_LANES:
-    parts = [simulate(bodies[i:i + CPU_LANES], mode, timing_pct, seconds, seed, assist_sides, params, first=first + i)
+    cut = lambda i: params[i:i + CPU_LANES] if per_body else params
+    parts = [simulate(bodies[i:i + CPU_LANES], mode, timing_pct, seconds, seed, assist_sides, cut(i), first=first + i)
              for i in range(0, len(bodies), CPU_LANES)]
     return jax.tree.map(lambda *a: np.concatenate(a), *parts)
-  classes = [tuned.for_body(*b) for b in bodies] if params is None else [params] * len(bodies)
+  classes = ([tuned.for_body(*b) for b in bodies] if params is None else params if per_body
+             else [params] * len(bodies))
   rp = jax.tree.map(lambda *x: jnp.stack(x), *[c[0] for c in classes])
   start = jnp.stack([c[1] for c in classes])
   m, axes, p = build.batch(bodies, rp, start)
   inputs = tracked.inputs(mode, timing_pct, assist_sides)
   keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(first + jnp.arange(len(bodies)))
-  n = int(round(seconds / 1e-3))
-  f = jax.jit(jax.vmap(lambda mb, pb, k: walk(mb, pb, inputs, k, n), in_axes=(axes, 0, 0)))
-  return jax.tree.map(np.asarray, f(m, p, keys))
+  leaves, treedef = jax.tree.flatten(axes, is_leaf=lambda a: a is None)
+  f = _walk_lanes(int(round(seconds / 1e-3)), tuple(leaves), treedef)
+  return jax.tree.map(np.asarray, f(m, p, inputs, keys))
 
 
 def summary(r: WalkScore, body_mass_kg: float, worn: bool = True) -> dict:
