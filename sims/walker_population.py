@@ -14,6 +14,7 @@ mass-height corners 30 kg / 2.2 m and 200 kg / 1.2 m at 1.3 m/s."""
 import argparse
 import json
 import pathlib
+import platform
 import subprocess
 import sys
 import time
@@ -45,6 +46,7 @@ def main(argv=None):
   ap.add_argument("--corners", action="store_true", help="the paper's subject and the box's corners instead")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
+  import jax
   import hipexo_jax  # noqa: F401
   from hipexo_jax.experiment import walker_tune as T
   from hipexo_jax.people import population
@@ -58,9 +60,16 @@ def main(argv=None):
   conditions = [("zero-torque", (25.0, 35.0))] + [("assist", tuple(t)) for t in (args.timing or [(25.0, 35.0)])]
   res = {"subjects": len(bodies), "bodies": "corners" if args.corners else "adults", "seed": args.seed,
          "seconds": args.seconds, "conditions": {}}
-  for mode, timing in conditions:
-    t0 = time.time()
-    r = T.simulate(bodies, mode, timing, args.seconds, args.seed)
+  # Every condition's walkers in one batch (a GPU's width; a CPU walks it in calls of
+  # `CPU_LANES`), subject i with the same key in each.
+  t0 = time.time()
+  n = len(bodies)
+  lanes = [(b, mode, timing) for mode, timing in conditions for b in bodies]
+  r_all = T.simulate([b for b, _, _ in lanes], [mo for _, mo, _ in lanes], np.array([t for _, _, t in lanes]),
+                     args.seconds, args.seed, ids=np.tile(np.arange(n), len(conditions)))
+  res["wall_s"] = round(time.time() - t0, 1)
+  for j, (mode, timing) in enumerate(conditions):
+    r = jax.tree.map(lambda a: np.asarray(a)[j * n:(j + 1) * n], r_all)
     fell = np.asarray(r.fallen, bool)
     name = mode if mode == "zero-torque" else f"assist {timing[0]:g}/{timing[1]:g}"
     falls = [{"subject": int(i), "class": tuned.class_of(*bodies[i])["name"] if tuned.classes() else None,
@@ -74,10 +83,13 @@ def main(argv=None):
         "fall_kinds": {k: kinds.count(k) for k in sorted(set(kinds))}, "fall_list": falls,
         "by_class": _by_class(bodies, fell, tuned),
         "median_metabolic_w_kg": float(np.median(np.asarray(r.metabolic_w)[ok] / np.array([b[0] for b in bodies])[ok]))
-        if ok.any() else None, "wall_s": round(time.time() - t0, 1)}
+        if ok.any() else None}
     print(name, json.dumps({k: v for k, v in res["conditions"][name].items() if k != "fall_list"}), flush=True)
+  print(f"{len(lanes)} walks in {res['wall_s']} s ({jax.default_backend()})", flush=True)
   commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-  res["provenance"] = {"command": "python " + " ".join(sys.argv), "git_commit": commit}
+  res["provenance"] = {"command": "python " + " ".join(sys.argv), "git_commit": commit,
+                       "machine": f"{platform.node()}, {jax.default_backend()}: {jax.devices()[0].device_kind}",
+                       "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
   if args.out:
     pathlib.Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
   return 0

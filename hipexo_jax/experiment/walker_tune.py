@@ -217,8 +217,10 @@ def make_class_evaluator(class_bodies, popsize: int, n_steps: int, conditions=CO
         lane_cand.append(j)
         lane_pair.append(q)
   m, axes, p = build.batch(lane_body)
-  uniq = {u: tracked.inputs(*u) for u in set(lane_input)}
-  inputs = jax.tree.map(lambda *x: jnp.stack(x), *[uniq[u] for u in lane_input])
+  uniq = sorted(set(lane_input))
+  at = np.asarray([uniq.index(u) for u in lane_input])
+  inputs = jax.tree.map(lambda *x: jnp.asarray(np.stack([np.asarray(v) for v in x])[at]),
+                        *[tracked.inputs(*u) for u in uniq])
   lane_class, lane_cand, lane_pair = (np.asarray(a, np.int32) for a in (lane_class, lane_cand, lane_pair))
   n_pairs = max(len(b) for b in class_bodies) * len(conditions)
 
@@ -354,12 +356,13 @@ def tune(bodies, seconds: float, generations: int, popsize: int = 32, sigma: flo
 
 
 @functools.lru_cache(maxsize=16)
-def _walk_lanes(n_steps: int, axes_leaves: tuple, axes_def):
-  """The compiled walk of a batch (lanes of bodies, one SimInputs for all): one per walk length and
-  batch layout, so checks and population chunks of one width share a compile (the mode and timing
-  are traced)."""
+def _walk_lanes(n_steps: int, axes_leaves: tuple, axes_def, per_lane_inputs: bool):
+  """The compiled walk of a batch (lanes of bodies; one SimInputs for all, or one per lane): one
+  per walk length and batch layout, so checks and population chunks of one width share a compile
+  (the mode and timing are traced)."""
   axes = jax.tree.unflatten(axes_def, axes_leaves)
-  return jax.jit(jax.vmap(lambda mb, pb, u, k: walk(mb, pb, u, k, n_steps), in_axes=(axes, 0, None, 0)))
+  u_axis = 0 if per_lane_inputs else None
+  return jax.jit(jax.vmap(lambda mb, pb, u, k: walk(mb, pb, u, k, n_steps), in_axes=(axes, 0, u_axis, 0)))
 
 
 def encode(rp: reflex.ReflexParams, start) -> np.ndarray:
@@ -368,30 +371,43 @@ def encode(rp: reflex.ReflexParams, start) -> np.ndarray:
   return (base_vector(rp, start) - base_vector()) / SCALE
 
 
-def simulate(bodies, mode: str = "zero-torque", timing_pct=(25.0, 35.0), seconds: float = 60.0, seed: int = 0,
-             assist_sides=(True, False), params=None, first: int = 0) -> WalkScore:
-  """Walkers of bodies (mass kg, height m, speed m/s) in one fixed mode for `seconds` each (one
-  compiled loop; each stops where it falls), with the shipped reflex gains of each body's class
-  (`tuned.for_body`), or `params` = (ReflexParams, start) for all, or a list of them, one per body.
-  Returns the WalkScore arrays, one entry per body. On a CPU, in calls of at most `CPU_LANES`
-  bodies (`make_class_evaluator` says why)."""
+def simulate(bodies, mode="zero-torque", timing_pct=(25.0, 35.0), seconds: float = 60.0, seed: int = 0,
+             assist_sides=(True, False), params=None, first: int = 0, ids=None) -> WalkScore:
+  """Walkers of bodies (mass kg, height m, speed m/s) for `seconds` each (one compiled loop; each
+  stops where it falls), in one fixed `mode` with one `timing_pct` (t_peak, t_offset %), or one of
+  each per body (a list of modes, an (n, 2) array), with the shipped reflex gains of each body's
+  class (`tuned.for_body`), or `params` = (ReflexParams, start) for all, or a list of them, one per
+  body. Body i walks with the key fold_in(PRNGKey(seed), ids[i]) (default first + i). Returns the
+  WalkScore arrays, one entry per body. On a CPU, in calls of at most `CPU_LANES` bodies
+  (`make_class_evaluator` says why)."""
+  n_b = len(bodies)
+  per_lane = not isinstance(mode, str)
+  modes = list(mode) if per_lane else [mode] * n_b
+  timings = np.broadcast_to(np.asarray(timing_pct, np.float32), (n_b, 2)) if per_lane else timing_pct
+  ids = np.arange(first, first + n_b) if ids is None else np.asarray(ids)
   per_body = isinstance(params, list)
-  if per_body and len(params) != len(bodies):
-    raise ValueError(f"params: {len(params)} entries for {len(bodies)} bodies")
-  if jax.default_backend() == "cpu" and len(bodies) > CPU_LANES:
-    cut = lambda i: params[i:i + CPU_LANES] if per_body else params
-    parts = [simulate(bodies[i:i + CPU_LANES], mode, timing_pct, seconds, seed, assist_sides, cut(i), first=first + i)
-             for i in range(0, len(bodies), CPU_LANES)]
+  if (per_body and len(params) != n_b) or len(modes) != n_b or len(ids) != n_b:
+    raise ValueError(f"params, mode, ids: one entry per body ({n_b}), or one for all")
+  if jax.default_backend() == "cpu" and n_b > CPU_LANES:
+    cut = lambda x, i: x[i:i + CPU_LANES]
+    parts = [simulate(bodies[i:i + CPU_LANES], cut(modes, i) if per_lane else mode,
+                      cut(timings, i) if per_lane else timing_pct, seconds, seed, assist_sides,
+                      cut(params, i) if per_body else params, ids=cut(ids, i))
+             for i in range(0, n_b, CPU_LANES)]
     return jax.tree.map(lambda *a: np.concatenate(a), *parts)
   classes = ([tuned.for_body(*b) for b in bodies] if params is None else params if per_body
-             else [params] * len(bodies))
+             else [params] * n_b)
   rp = jax.tree.map(lambda *x: jnp.stack(x), *[c[0] for c in classes])
   start = jnp.stack([c[1] for c in classes])
   m, axes, p = build.batch(bodies, rp, start)
-  inputs = tracked.inputs(mode, timing_pct, assist_sides)
-  keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(first + jnp.arange(len(bodies)))
+  if per_lane:
+    inputs = jax.tree.map(lambda *x: jnp.stack(x),
+                          *[tracked.inputs(mo, t, assist_sides) for mo, t in zip(modes, timings)])
+  else:
+    inputs = tracked.inputs(mode, timing_pct, assist_sides)
+  keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.asarray(ids))
   leaves, treedef = jax.tree.flatten(axes, is_leaf=lambda a: a is None)
-  f = _walk_lanes(int(round(seconds / 1e-3)), tuple(leaves), treedef)
+  f = _walk_lanes(int(round(seconds / 1e-3)), tuple(leaves), treedef, per_lane)
   return jax.tree.map(np.asarray, f(m, p, inputs, keys))
 
 

@@ -5,6 +5,7 @@ from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hipexo_jax.physics import defaults, model
 from hipexo_jax.physics.model import mjx
@@ -38,8 +39,18 @@ def batch(bodies: Sequence[tuple[float, float, float]], reflex_params=None, star
       models[(b[0], b[1])] = B.build_walker_model(b[0], b[1])
   m, axes = model.stack_models([models[(b[0], b[1])] for b in bodies], impl, B.build_walker_model)
   exo, ctrl = exo or [None] * len(bodies), ctrl or [None] * len(bodies)
-  ps = [walker_params(*b, exo=e, ctrl=c) for b, e, c in zip(bodies, exo, ctrl)]
-  p = jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *ps)
+  # One WalkerParams per distinct (body, overrides), stacked on the host, then gathered to the lanes:
+  # a tuning batch repeats each of a few dozen bodies over thousands of lanes.
+  key = lambda b, e, c: (tuple(b), repr(sorted((e or {}).items())), repr(sorted((c or {}).items())))
+  index, uniq = [], {}
+  for b, e, c in zip(bodies, exo, ctrl):
+    k = key(b, e, c)
+    if k not in uniq:
+      uniq[k] = (len(uniq), walker_params(*b, exo=e, ctrl=c))
+    index.append(uniq[k][0])
+  index = np.asarray(index)
+  ps = [v for _, v in uniq.values()]
+  p = jax.tree.map(lambda *x: jnp.asarray(np.stack([np.asarray(v) for v in x])[index]), *ps)
   if reflex_params is not None:
     n = len(bodies)
     p = p.replace(reflex=jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (n,))
