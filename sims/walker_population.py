@@ -25,12 +25,11 @@ CORNERS = [(80.0, 1.72, 1.3), (30.0, 1.2, 0.4), (30.0, 1.2, 2.0), (200.0, 2.2, 0
            (30.0, 2.2, 1.3), (200.0, 1.2, 1.3)]
 
 
-def _by_class(bodies, fell, tuned) -> dict:
+def _by_class(names, fell) -> dict:
   """{class name: [walked, bodies]} (the class each body takes its gains from)."""
   out = {}
-  for b, f in zip(bodies, fell):
-    c = tuned.class_of(*b)
-    row = out.setdefault(c["name"] if c else "published", [0, 0])
+  for name, f in zip(names, fell):
+    row = out.setdefault(name, [0, 0])
     row[0] += int(not f)
     row[1] += 1
   return out
@@ -44,6 +43,9 @@ def main(argv=None):
   ap.add_argument("--timing", type=float, nargs=2, action="append", metavar=("PEAK", "OFFSET"),
                   help="assisted timings (%%; default the paper's 25 35)")
   ap.add_argument("--corners", action="store_true", help="the paper's subject and the box's corners instead")
+  ap.add_argument("--select", type=float, default=0.0, metavar="SECONDS",
+                  help="first choose each subject's gains by walking every class's for SECONDS at zero torque and "
+                       "the paper's timing (walker_tune.select_gains); 0: each subject's class (default)")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
   import jax
@@ -60,19 +62,30 @@ def main(argv=None):
   conditions = [("zero-torque", (25.0, 35.0))] + [("assist", tuple(t)) for t in (args.timing or [(25.0, 35.0)])]
   res = {"subjects": len(bodies), "bodies": "corners" if args.corners else "adults", "seed": args.seed,
          "seconds": args.seconds, "conditions": {}}
+  own = [(tuned.class_of(*b) or {"name": "published"})["name"] for b in bodies]
+  chosen, params = own, None
+  if args.select > 0:
+    t0 = time.time()
+    cs, rank, found = T.select_gains(bodies, args.select, args.seed)
+    chosen, params = [c["name"] for c in cs], [tuned.gains(c) for c in cs]
+    res["selection"] = {"seconds": args.select, "own_class": int((rank == 0).sum()),
+                        "other_class": int((rank > 0).sum()), "none_walked": int((~found).sum()),
+                        "wall_s": round(time.time() - t0, 1)}
+    print("selection", json.dumps(res["selection"]), flush=True)
   # Every condition's walkers in one batch (a GPU's width; a CPU walks it in calls of
   # `CPU_LANES`), subject i with the same key in each.
   t0 = time.time()
   n = len(bodies)
   lanes = [(b, mode, timing) for mode, timing in conditions for b in bodies]
   r_all = T.simulate([b for b, _, _ in lanes], [mo for _, mo, _ in lanes], np.array([t for _, _, t in lanes]),
-                     args.seconds, args.seed, ids=np.tile(np.arange(n), len(conditions)))
+                     args.seconds, args.seed, ids=np.tile(np.arange(n), len(conditions)),
+                     params=None if params is None else params * len(conditions))
   res["wall_s"] = round(time.time() - t0, 1)
   for j, (mode, timing) in enumerate(conditions):
     r = jax.tree.map(lambda a: np.asarray(a)[j * n:(j + 1) * n], r_all)
     fell = np.asarray(r.fallen, bool)
     name = mode if mode == "zero-torque" else f"assist {timing[0]:g}/{timing[1]:g}"
-    falls = [{"subject": int(i), "class": tuned.class_of(*bodies[i])["name"] if tuned.classes() else None,
+    falls = [{"subject": int(i), "class": chosen[i], "own_class": own[i],
               "kind": W.FALL_KINDS[int(r.fall_kind[i])], "time_s": float(r.fall_time_s[i]),
               "body_mass_kg": bodies[i][0], "height_m": bodies[i][1], "speed_mps": bodies[i][2]}
              for i in np.flatnonzero(fell)]
@@ -81,7 +94,7 @@ def main(argv=None):
     res["conditions"][name] = {
         "walked": int(ok.sum()), "share_walked": float(ok.mean()), "falls": len(falls),
         "fall_kinds": {k: kinds.count(k) for k in sorted(set(kinds))}, "fall_list": falls,
-        "by_class": _by_class(bodies, fell, tuned),
+        "by_class": _by_class(chosen, fell),
         "median_metabolic_w_kg": float(np.median(np.asarray(r.metabolic_w)[ok] / np.array([b[0] for b in bodies])[ok]))
         if ok.any() else None}
     print(name, json.dumps({k: v for k, v in res["conditions"][name].items() if k != "fall_list"}), flush=True)

@@ -120,3 +120,42 @@ def test_the_assembly_allowance_scales_with_the_machines_speed():
   assert sched.finish_scale(0.096, 48) == pytest.approx(2.0)
   assert sched.finish_scale(10.0, 48) == 4.0 and sched.finish_scale(0.001, 48) == 0.5
   assert progress.Schedule().finish_scale(0.5, 48) == 1.0
+
+
+def test_every_bar_is_a_bar_and_the_trace_forwards_every_call(tmp_path, monkeypatch):
+  """The one bar interface (`progress.Bar`): the study's, stream's and cluster's bars and a
+  cluster worker's remote bar derive from it; the ETA trace forwards each of its calls, in order
+  and with their arguments, to the bar it wraps, and pickles them at `close`."""
+  import pickle
+
+  from hipexo_jax.core import progress as P
+  from hipexo_jax.study import cluster
+  for cls in (P.StudyBar, P.StreamBar, P.ClusterBar, cluster._Remote):
+    assert issubclass(cls, P.Bar), cls
+  seen = []
+
+  class Rec(P.Bar):
+    def chunk_started(self, lanes):
+      seen.append(("chunk_started", lanes))
+
+    def __call__(self, p):
+      seen.append(("__call__", p))
+
+    def task_done(self, j):
+      seen.append(("task_done", j))
+
+    def close(self):
+      seen.append(("close",))
+
+  monkeypatch.setenv("HIPEXO_ETA_TRACE", str(tmp_path / "trace.pkl"))
+  t = P._traced(Rec(), "study", {"chunks": 1})
+  t.chunk_started(8)
+  t("p")
+  t.chunk_done()  # Rec keeps Bar's default: nothing
+  t.task_done(3)
+  t.close()
+  assert seen == [("chunk_started", 8), ("__call__", "p"), ("task_done", 3), ("close",)]
+  events = pickle.loads((tmp_path / "trace.pkl").read_bytes())
+  assert events[0] == ("study", {"chunks": 1})
+  assert [(e[0], e[3]) for e in events[1:]] == [("chunk_started", (8,)), ("__call__", ("p",)), ("chunk_done", ()),
+                                               ("task_done", (3,)), ("close", ())]

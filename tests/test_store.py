@@ -463,24 +463,31 @@ def test_a_streamed_run_computes_its_chunks_parameters_a_width_at_a_time(tmp_pat
   assert calls == [[0, 1, 2, 3], [4]]
 
 
-def test_the_cluster_workers_store_answers_every_call_the_executor_makes():
-  """`cluster._Collect` stands in for a ChunkStore on a worker: every attribute `study.execute`
-  reads from a store (found in its source, so a new one cannot be missed) is there, and it keeps
-  nothing on the worker's disk (no chunks folder: no in-flight lanes, no kept parameters). CI's
-  slow cluster test once failed on a missing one; this catches it without a cluster or physics."""
+def test_the_executor_reads_a_store_only_through_the_declared_interface(tmp_path):
+  """`study.execute` uses a store only through `store.Store` (every attribute it reads from one,
+  found in its source, so a new one cannot be missed, is declared there), and both stores
+  implement all of it (`abc` refuses to make one that lacks a member): the folder's `ChunkStore`
+  and a cluster worker's `cluster._Collect`, which keeps nothing on the worker's disk (no
+  in-flight folder, no kept parameters). CI's slow cluster test once failed on a member the
+  worker's store lacked; this catches it without a cluster or physics."""
   import ast
   import inspect
 
   from hipexo_jax.study import cluster, execute
+  from hipexo_jax.study import store as store_lib
   tree = ast.parse(inspect.getsource(execute))
   attrs = [n for n in ast.walk(tree) if isinstance(n, ast.Attribute)]
   used = {n.attr for n in attrs if isinstance(n.value, ast.Name) and n.value.id == "store"}  # store.X
   used |= {n.attr for n in attrs if ast.unparse(n.value) == "studies[0][0]"}  # the first study's store
-  assert {"finish", "pending_rows", "write_row", "own", "write_own", "chunks"} <= used, used
-  worker = cluster._Collect()
-  missing = [a for a in used if not hasattr(worker, a)]
-  assert not missing, missing
-  assert worker.chunks is None and worker.own(0, "x") is None
-  assert worker.pending_rows(0, "x", 3) == [None] * 3
+  declared = set(store_lib.Store.__abstractmethods__)
+  assert {"finish", "pending_rows", "write_row", "own", "write_own", "inflight_folder"} <= used <= declared, used
+  worker, folder = cluster._Collect(), store_lib.ChunkStore(tmp_path)
+  assert isinstance(worker, store_lib.Store) and isinstance(folder, store_lib.Store)
+  assert worker.inflight_folder is None and folder.inflight_folder == tmp_path / "chunks"
+  assert worker.own(0, "x") is None and worker.pending_rows(0, "x", 3) == [None] * 3
   worker.finish(2, {"a": 1}, "x")
   assert worker.done == {2: {"a": 1}}
+  class Partial(store_lib.Store):
+    inflight_folder = None
+  with pytest.raises(TypeError, match="abstract"):
+    Partial()

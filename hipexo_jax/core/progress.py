@@ -46,6 +46,40 @@ class Progress:
   compact_s: float = 0.0
   segment_width: int | None = None  # the width the last segment ran at (None: `width`)
 
+  def as_progress(self) -> "Progress":
+    """Itself: every progress record (this, a stream's `StreamProgress`) gives its `Progress`."""
+    return self
+
+
+class Bar:
+  """What a run tells its progress bar: the one interface of the study's, the stream's and the
+  cluster's bars, a cluster worker's remote bar and the trace around any of them. A chunked run
+  calls `chunk_started(lanes)`, then the bar with a progress record (`Progress`, or a stream's
+  `StreamProgress`; both give `as_progress()`) after each segment, then `chunk_done()`; a cluster's
+  client calls `task_started(j, lanes)`, `task_progress(j, Progress)`, `task_done(j)`; every run
+  ends with `close()`. A bar does nothing on the calls it has no use for (these defaults)."""
+
+  def chunk_started(self, lanes: int) -> None:
+    pass
+
+  def __call__(self, p) -> None:
+    pass
+
+  def chunk_done(self) -> None:
+    pass
+
+  def task_started(self, j: int, lanes: int) -> None:
+    pass
+
+  def task_progress(self, j: int, p: "Progress") -> None:
+    pass
+
+  def task_done(self, j: int) -> None:
+    pass
+
+  def close(self) -> None:
+    pass
+
 
 class _Rate:
   """A loop's wall seconds per simulated second at a width: measured at that width once 10
@@ -229,32 +263,43 @@ def _log_eta(eta_s: float):
       f.write(f"{time.time():.3f} {eta_s:.3f}\n")
 
 
-class _Trace:
+class _Trace(Bar):
   """Every call a bar gets, with its clock, pickled to $HIPEXO_ETA_TRACE at `close` when that is
   set: `sims/eta_check.py --replay` feeds them to a bar again (a fake clock), so that a change to
   the estimate is measured against a recorded run without running it again."""
 
-  def __init__(self, bar, kind: str, init: dict):
+  def __init__(self, bar: Bar, kind: str, init: dict):
     self.bar, self.events = bar, [(kind, init)]
     self.path = os.environ.get("HIPEXO_ETA_TRACE")
 
-  def __getattr__(self, name):
-    fn = getattr(self.bar, name)
-    if name not in ("chunk_started", "chunk_done", "close", "__call__", "task_started", "task_progress", "task_done"):
-      return fn
+  def _record(self, name: str, call, *args):
+    self.events.append((name, time.perf_counter(), time.time(), args))
+    call(*args)
 
-    def traced(*args):
-      self.events.append((name, time.perf_counter(), time.time(), args))
-      out = fn(*args)
-      if name == "close" and self.path:
-        import pickle
-        with open(self.path, "wb") as f:
-          pickle.dump(self.events, f)
-      return out
-    return traced
+  def chunk_started(self, lanes):
+    self._record("chunk_started", self.bar.chunk_started, lanes)
 
   def __call__(self, p):
-    return self.__getattr__("__call__")(p)
+    self._record("__call__", self.bar, p)
+
+  def chunk_done(self):
+    self._record("chunk_done", self.bar.chunk_done)
+
+  def task_started(self, j, lanes):
+    self._record("task_started", self.bar.task_started, j, lanes)
+
+  def task_progress(self, j, p):
+    self._record("task_progress", self.bar.task_progress, j, p)
+
+  def task_done(self, j):
+    self._record("task_done", self.bar.task_done, j)
+
+  def close(self):
+    self._record("close", self.bar.close)
+    if self.path:
+      import pickle
+      with open(self.path, "wb") as f:
+        pickle.dump(self.events, f)
 
 
 def _traced(bar, kind: str, init: dict):
@@ -276,7 +321,7 @@ def _compile_estimate(self, compile_s: float, compactions: int, compact_s: float
     self.rate.sched = self.sched
 
 
-class StudyBar:
+class StudyBar(Bar):
   """A chunked run's bar: subjects finished of `subjects` (those of finished chunks counted from
   the start), the current chunk's walking and stopped subjects, the compile when there was one,
   and the ETA (module docstring). Fed by `chunk_started`, one `Progress` per segment, `chunk_done`."""
@@ -376,7 +421,7 @@ def study_bar(enabled: bool, chunks: int, done: int = 0, desc: str = "study", su
   return _traced(StudyBar(chunks, done, desc, subjects, chunk_size, sched, prior, finish_s), "study", init)
 
 
-class StreamBar:
+class StreamBar(Bar):
   """A streamed run's bar: subject runs finished of all, lanes walking, lane occupancy, the ETA
   (module docstring: the queue streamed through the lanes, in Monte Carlo)."""
 
@@ -428,7 +473,7 @@ def stream_bar(enabled: bool, jobs: int, desc: str = "stream", sched: Schedule |
   return _traced(StreamBar(jobs, desc, sched, prior), "stream", init)
 
 
-class ClusterBar:
+class ClusterBar(Bar):
   """The bar of tasks running at once on `workers` workers (`study.cluster`): subjects finished of
   all the tasks' (`sizes`), how many tasks run and wait, and the ETA: each running task's own
   estimate (its subjects' end times from the run's `EndTimes`, its loop's rate at its width, its

@@ -30,11 +30,14 @@ import queue
 import time
 import uuid
 
+import numpy as np
+
 from hipexo_jax.core import progress as progress_lib
 from hipexo_jax.core import runtime
 from hipexo_jax.core.errors import ClusterError
 from hipexo_jax.core.validation import Integer
 from hipexo_jax.study import execute
+from hipexo_jax.study import store as store_lib
 
 TOPIC = "hipexo-progress"
 
@@ -151,7 +154,7 @@ def connect(workers=None, scheduler: str | None = None, client=None, security=No
     cluster.close()
 
 
-class _Remote:
+class _Remote(progress_lib.Bar):
   """A bar on a worker: what `execute`'s functions tell their bar, sent to the client as events."""
 
   def __init__(self, tag: str):
@@ -165,27 +168,19 @@ class _Remote:
     self._send({"started": int(lanes)})
 
   def __call__(self, p):
-    if hasattr(p, "as_progress"):  # a stream's
-      p = p.as_progress()
-    d = dataclasses.asdict(p)
+    d = dataclasses.asdict(p.as_progress())
     d["sim_time_s"] = [float(x) for x in d["sim_time_s"]]
     d["running"] = [bool(x) for x in d["running"]]
-    self._send({"progress": {k: (v.item() if hasattr(v, "item") else v) for k, v in d.items()}})
-
-  def chunk_done(self):
-    pass
-
-  def close(self):
-    pass
+    self._send({"progress": {k: (v.item() if isinstance(v, np.generic) else v) for k, v in d.items()}})
 
 
-class _Collect:
+class _Collect(store_lib.Store):
   """A chunk store on a worker: keeps what a task finishes (the client writes it); a streamed
   task recomputes a chunk's rows kept by an earlier run (the same results). It keeps nothing on
-  the worker's disk (`chunks` None: no in-flight lanes, no kept per-subject parameters), which
-  another machine's worker may not share."""
+  the worker's disk (no in-flight lanes, no kept per-subject parameters), which another machine's
+  worker may not share."""
 
-  chunks = None
+  inflight_folder = None
 
   def __init__(self):
     self.done = {}

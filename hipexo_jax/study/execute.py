@@ -206,7 +206,7 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -
         where.append((s_i, i, j))
         keys.append(f"{sp.fingerprint(i)}:{j}")
     write_if_complete(s_i, i)
-  folder = studies[0][0].chunks  # None: a store that keeps nothing on disk (a cluster worker's)
+  folder = studies[0][0].inflight_folder  # None: a store that keeps nothing on disk (a cluster worker's)
   checkpoint = None if folder is None else folder / INFLIGHT
   if not jobs:
     if checkpoint is not None:

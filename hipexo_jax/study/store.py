@@ -16,6 +16,7 @@ its chunks' fingerprints are this study's, so finished chunks are never relabell
 config or seed. The caller holds the folder's lock (`core.storage.locked`) while it writes.
 """
 
+import abc
 import json
 import os
 import pathlib
@@ -58,12 +59,49 @@ def read_chunk(path: pathlib.Path):
   return data, None
 
 
-class ChunkStore:
+class Store(abc.ABC):
+  """What the execution layer (`study.execute`) writes a study's results through, and reads a
+  resumed run's finished parts from: the interface of the study folder's `ChunkStore` and of a
+  cluster worker's in-memory collector (`cluster._Collect`). Every `fingerprint` is the chunk's
+  (`StudySpec.fingerprint`); what does not carry it is not this study's and is not returned."""
+
+  @property
+  @abc.abstractmethod
+  def inflight_folder(self) -> pathlib.Path | None:
+    """Where a streamed run keeps its walking lanes between calls (`stream.INFLIGHT` inside it);
+    None: a store that keeps nothing on disk, whose stream starts afresh each time."""
+
+  @abc.abstractmethod
+  def pending_rows(self, index: int, fingerprint: str, n: int) -> list:
+    """The `n` rows of unfinished chunk `index`: each a finished subject's arrays, or None."""
+
+  @abc.abstractmethod
+  def write_row(self, index: int, row: int, data: dict, fingerprint: str) -> None:
+    """Keeps one finished subject's row of unfinished chunk `index`."""
+
+  @abc.abstractmethod
+  def finish(self, index: int, data: dict, fingerprint: str) -> None:
+    """Keeps chunk `index`'s arrays, all its subjects finished."""
+
+  @abc.abstractmethod
+  def own(self, index: int, fingerprint: str) -> dict | None:
+    """The kept per-subject parameters of chunk `index`, or None (then they are computed)."""
+
+  @abc.abstractmethod
+  def write_own(self, index: int, data: dict, fingerprint: str) -> None:
+    """Keeps the per-subject parameters of unfinished chunk `index`."""
+
+
+class ChunkStore(Store):
   """The chunk files of one study folder (module docstring)."""
 
   def __init__(self, folder):
     self.folder = pathlib.Path(folder)
     self.chunks = self.folder / "chunks"
+
+  @property
+  def inflight_folder(self) -> pathlib.Path:
+    return self.chunks
 
   def path(self, index: int) -> pathlib.Path:
     return self.chunks / f"chunk_{index:05d}.npz"

@@ -42,12 +42,15 @@ def batch(bodies: Sequence[tuple[float, float, float]], reflex_params=None, star
   # One WalkerParams per distinct (body, overrides), stacked on the host, then gathered to the lanes:
   # a tuning batch repeats each of a few dozen bodies over thousands of lanes.
   key = lambda b, e, c: (tuple(b), repr(sorted((e or {}).items())), repr(sorted((c or {}).items())))
+  # Built on the host's CPU device: on a GPU, thousands of small per-leaf transfers each way
+  # would cost more than the walk's compile.
   index, uniq = [], {}
-  for b, e, c in zip(bodies, exo, ctrl):
-    k = key(b, e, c)
-    if k not in uniq:
-      uniq[k] = (len(uniq), walker_params(*b, exo=e, ctrl=c))
-    index.append(uniq[k][0])
+  with jax.default_device(jax.devices("cpu")[0]):
+    for b, e, c in zip(bodies, exo, ctrl):
+      k = key(b, e, c)
+      if k not in uniq:
+        uniq[k] = (len(uniq), walker_params(*b, exo=e, ctrl=c))
+      index.append(uniq[k][0])
   index = np.asarray(index)
   ps = [v for _, v in uniq.values()]
   p = jax.tree.map(lambda *x: jnp.asarray(np.stack([np.asarray(v) for v in x])[index]), *ps)

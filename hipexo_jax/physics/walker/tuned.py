@@ -33,18 +33,26 @@ def _distance(c: dict, body) -> float:
   return d  # <= 1: inside the box
 
 
+def ranked(body_mass_kg: float, height_m: float, speed_mps: float) -> list[dict]:
+  """The shipped classes from the body's own (the one whose box holds it, else the nearest) to
+  the farthest, by the distance in half-widths of each box."""
+  return sorted(classes(), key=lambda c: _distance(c, (body_mass_kg, height_m, speed_mps)))
+
+
 def class_of(body_mass_kg: float, height_m: float, speed_mps: float) -> dict | None:
-  cs = classes()
-  if not cs:
-    return None
-  return min(cs, key=lambda c: _distance(c, (body_mass_kg, height_m, speed_mps)))
+  cs = ranked(body_mass_kg, height_m, speed_mps)
+  return cs[0] if cs else None
 
 
-def for_body(body_mass_kg: float, height_m: float, speed_mps: float):
-  """(ReflexParams, start offsets (7,)) for one body."""
-  c = class_of(body_mass_kg, height_m, speed_mps)
+def gains(c: dict | None):
+  """(ReflexParams, start offsets (7,)) of a shipped class (None: the published gains, no offsets)."""
   if c is None:
     return reflex.published(), jnp.zeros(len(START), jnp.float32)
   values = {**reflex.PUBLISHED, **c["reflex"]}
   return (reflex.ReflexParams(**{k: jnp.float32(values[k]) for k in reflex.FIELDS}),
           jnp.asarray(np.asarray([c["start"][k] for k in START]), jnp.float32))
+
+
+def for_body(body_mass_kg: float, height_m: float, speed_mps: float):
+  """(ReflexParams, start offsets (7,)) for one body: its class's."""
+  return gains(class_of(body_mass_kg, height_m, speed_mps))
