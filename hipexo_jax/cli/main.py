@@ -91,10 +91,8 @@ def _add_velocity_arg(p):
                       f"({limits.VELOCITY_CUTOFF_HZ[0]:g}-{limits.VELOCITY_CUTOFF_HZ[1]:g}; default: the device's 40)")
 
 
-def parser():
-  ap = argparse.ArgumentParser(prog="hipexo", description=__doc__, formatter_class=_Help)
-  sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
-  add = lambda name, help: sub.add_parser(name, help=help, description=help, formatter_class=_Help)
+def _simulate_command(add):
+  """`hipexo simulate`'s arguments."""
   p = add("simulate", "simulate subjects in one mode (free walking, the exo worn at zero torque, or "
           "assisting at one timing) and print per-cycle results")
   p.add_argument("--mode", choices=limits.MODES, default="zero-torque", help="what the exo does")
@@ -120,6 +118,10 @@ def parser():
   _add_subject_args(p)
   _add_velocity_arg(p)
   p.set_defaults(fn="simulate")
+
+
+def _landscape_command(add):
+  """`hipexo landscape`'s arguments."""
   p = add("landscape", "assisted eta, power and effort over the (peak, offset) grid of one subject; "
           "with --preset, of every subject of a population")
   p.add_argument("--cycles", type=int, default=None, help="cycles per grid cell (default: 10; with --preset 20, >= 10)")
@@ -146,6 +148,10 @@ def parser():
   _add_subject_args(p)
   _add_velocity_arg(p)
   p.set_defaults(fn="landscape")
+
+
+def _paper_command(add):
+  """`hipexo paper`'s arguments."""
   p = add("paper", "the paper's LSPI experiment on its nominal subject (80 kg, 1.72 m, 1.3 m/s)")
   p.add_argument("--trials", type=int, default=4, help="independent trials (integer >= 1)")
   p.add_argument("--seed", type=int, default=0, help="the trials' seed (0..2**32-1)")
@@ -154,6 +160,10 @@ def parser():
   p.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
   _add_quiet_arg(p)
   p.set_defaults(fn="paper")
+
+
+def _run_command(add):
+  """`hipexo run`'s arguments."""
   p = add(
     "run",
     f"a population study (resumable) into --out: the protocol for every subject, with the "
@@ -165,6 +175,10 @@ def parser():
   _add_lanes_arg(p)
   _add_cluster_args(p)
   p.set_defaults(fn="run")
+
+
+def _compare_command(add):
+  """`hipexo compare`'s arguments."""
   p = add(
     "compare",
     "the personalizers on the same subjects (one resumable study each): by default LSPI, Bayesian "
@@ -186,6 +200,10 @@ def parser():
   _add_lanes_arg(p)
   _add_cluster_args(p)
   p.set_defaults(fn="compare")
+
+
+def _bench_command(add):
+  """`hipexo bench`'s arguments."""
   p = add(
     "bench", "steps/s of the bare MJX step and of the full stack (heavy on a CPU: try --subjects 64 --seconds 0.5)"
   )
@@ -231,6 +249,18 @@ def parser():
   p.add_argument("--out", help="with --population: also write the result to this JSON file")
   p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
   p.set_defaults(fn="bench")
+
+
+def parser():
+  ap = argparse.ArgumentParser(prog="hipexo", description=__doc__, formatter_class=_Help)
+  sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+  add = lambda name, help: sub.add_parser(name, help=help, description=help, formatter_class=_Help)
+  _simulate_command(add)
+  _landscape_command(add)
+  _paper_command(add)
+  _run_command(add)
+  _compare_command(add)
+  _bench_command(add)
   return ap
 
 

@@ -162,6 +162,58 @@ POPULATION_MAX = 200_000  # subjects the population benchmark holds (and its res
 POPULATION_MODES = ("chunked", "compacted", "streamed", "streamed_compacted")
 
 
+def _population_mode(mode: str, subs: list, cfg, lanes: int, seed: int) -> tuple[dict, dict]:
+  """One mode of `population_throughput`: its row and every subject's results (arrays over subjects)."""
+  n = len(subs)
+  t0 = time.perf_counter()
+  got, stats = {}, []
+
+  def on_done(idx, r, first=0):
+    for j, i in enumerate(idx):
+      got[first + int(i)] = {key: v[j] for key, v in r.items()}
+  compact = stream.compact_default() if mode.endswith("compacted") else None
+  if mode in ("chunked", "compacted"):
+    for first in range(0, n, lanes):
+      chunk = subs[first:first + lanes]
+      k = len(chunk)
+      ids = list(range(first, first + k)) + [first + k - 1] * (lanes - k)  # one compiled width
+      jobs = [(s, i, None) for s, i in zip(batch_lib.pad(chunk, lanes), ids)]
+      stats.append(
+        stream.stream(
+          jobs,
+          cfg,
+          lanes,
+          seed=seed,
+          compact=compact,
+          on_done=lambda idx, r, f=first: on_done(idx[idx < k], {key: v[idx < k] for key, v in r.items()}, f),
+        )
+      )
+  else:
+    stats.append(stream.stream([(s, i, None) for i, s in enumerate(subs)], cfg, lanes, seed=seed, on_done=on_done,
+                               compact=compact))
+  wall = time.perf_counter() - t0
+  flat = {key: np.stack([got[i][key] for i in range(n)]) for key in got[0]}
+  # the real subjects' blocks (not a padding lane's)
+  busy = float(flat["sim_time_s"].sum()) / (sim.BLOCK_STEPS * 0.001)
+  spent = sum(st.lane_blocks for st in stats)
+  row = {
+    "wall_s": wall,
+    "start_up_s": stats[0].compile_s,
+    "start_up_s_all_loops": float(sum(st.compile_s for st in stats)),
+    "work_efficiency": busy / max(spent, 1),
+    "lane_steps_computed": int(spent * sim.BLOCK_STEPS),
+    "lane_steps_needed": int(round(busy * sim.BLOCK_STEPS)),
+    "segments": int(sum(st.segments for st in stats)),
+    "widths": [list(st.widths) for st in stats],
+    "compact_s": float(sum(st.compact_s for st in stats)),
+  }
+  sim_total = float(flat["sim_time_s"].sum())
+  row["run_s"] = wall - row["start_up_s"]  # after the first compile
+  row.update({"subjects_per_min": 60.0 * n / wall, "subject_steps_per_s": sim_total / 0.001 / wall,
+              "success_rate": float(flat["converged"].mean())})
+  return row, flat
+
+
 def population_throughput(n: int, lanes: int, modes=("chunked", "streamed"), preset: str = "adults",
                           seed: int = 0, cfg: protocol.ProtocolConfig | None = None) -> dict:
   """The real job for `n` subjects of `preset` through `lanes` lanes, each mode one after the other
@@ -189,54 +241,7 @@ def population_throughput(n: int, lanes: int, modes=("chunked", "streamed"), pre
          "compact_at": stream.compact_default()}
   results = {}
   for mode in modes:
-    t0 = time.perf_counter()
-    got, stats = {}, []
-
-    def on_done(idx, r, first=0):
-      for j, i in enumerate(idx):
-        got[first + int(i)] = {key: v[j] for key, v in r.items()}
-    compact = stream.compact_default() if mode.endswith("compacted") else None
-    if mode in ("chunked", "compacted"):
-      for first in range(0, n, lanes):
-        chunk = subs[first:first + lanes]
-        k = len(chunk)
-        ids = list(range(first, first + k)) + [first + k - 1] * (lanes - k)  # one compiled width
-        jobs = [(s, i, None) for s, i in zip(batch_lib.pad(chunk, lanes), ids)]
-        stats.append(
-          stream.stream(
-            jobs,
-            cfg,
-            lanes,
-            seed=seed,
-            compact=compact,
-            on_done=lambda idx, r, f=first: on_done(idx[idx < k], {key: v[idx < k] for key, v in r.items()}, f),
-          )
-        )
-    else:
-      stats.append(stream.stream([(s, i, None) for i, s in enumerate(subs)], cfg, lanes, seed=seed, on_done=on_done,
-                                 compact=compact))
-    wall = time.perf_counter() - t0
-    flat = {key: np.stack([got[i][key] for i in range(n)]) for key in got[0]}
-    # the real subjects' blocks (not a padding lane's)
-    busy = float(flat["sim_time_s"].sum()) / (sim.BLOCK_STEPS * 0.001)
-    spent = sum(st.lane_blocks for st in stats)
-    row = {
-      "wall_s": wall,
-      "start_up_s": stats[0].compile_s,
-      "start_up_s_all_loops": float(sum(st.compile_s for st in stats)),
-      "work_efficiency": busy / max(spent, 1),
-      "lane_steps_computed": int(spent * sim.BLOCK_STEPS),
-      "lane_steps_needed": int(round(busy * sim.BLOCK_STEPS)),
-      "segments": int(sum(st.segments for st in stats)),
-      "widths": [list(st.widths) for st in stats],
-      "compact_s": float(sum(st.compact_s for st in stats)),
-    }
-    sim_total = float(flat["sim_time_s"].sum())
-    row["run_s"] = wall - row["start_up_s"]  # after the first compile
-    row.update({"subjects_per_min": 60.0 * n / wall, "subject_steps_per_s": sim_total / 0.001 / wall,
-                "success_rate": float(flat["converged"].mean())})
-    out[mode] = row
-    results[mode] = flat
+    out[mode], results[mode] = _population_mode(mode, subs, cfg, lanes, seed)
   if len(results) >= 2:
     first = next(iter(results.values()))
     out["same_results"] = all(

@@ -162,149 +162,226 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
   subjects up where they stood (in a loop of the saved width, or of `lanes` where that is wider,
   queued jobs filling the rest), each still with the result it gets alone, and removes the file
   once every job has finished."""
-  jobs = list(jobs)
+  jobs, compact = list(jobs), _checked_compact(compact)
   if not jobs:
     raise ValueError("jobs: need at least one")
   if checkpoint is not None and (job_keys is None or len(job_keys) != len(jobs)):
     raise ValueError("job_keys: one per job is needed with a checkpoint")
   saved = inflight.load(checkpoint, job_keys) if checkpoint is not None else None
-  order = np.arange(len(jobs))  # this run's job i is the caller's order[i]
-  if saved is not None:  # the saved lanes' jobs first, in lane order; the rest queue behind them
-    at = {k: i for i, k in enumerate(job_keys)}
-    held = [at[k] for k in saved["lane_keys"] if k]
-    order = np.array(held + sorted(set(range(len(jobs))) - set(held)))
-    jobs = [jobs[i] for i in order]
-    if on_done is not None:
-      caller_done = on_done
-      on_done = lambda idx, r: caller_done(order[idx], r)
-  if compact == "default":
-    compact = compact_default()
-  if compact is not None and not (isinstance(compact, (int, float)) and 0 < compact < 1):
-    raise ValueError(f"compact={compact!r} is not allowed: a fraction in (0, 1), or None for never")
+  jobs, order, on_done = _resumed_order(jobs, saved, job_keys, on_done)
   lanes = int(min(lanes, len(jobs)))
   refill = int(max(1, min(refill or max(1, lanes // 4), lanes)))
   static = cfg.static()
   pp = lambda js: [j[2] if j[2] is not None else cfg.traced() for j in js]
   build = lambda js: trials.prepare([j[0] for j in js], cfg, seed, protocol_params=pp(js),
-                             subject_ids=[j[1] for j in js])
+                                    subject_ids=[j[1] for j in js])
   bound_s = trials.max_time_s(cfg, [j[0] for j in jobs], pp(jobs))
   t0 = time.perf_counter()
-  restored = None
-  if saved is not None:  # the saved lanes first (stopped ones padded with the first job), then new ones
-    n_held = len(held)  # the held jobs are this run's first, in lane order
+  st, restored = _restore(saved, jobs, lanes, build, static, bound_s)
+  lanes = st.width if restored else lanes
+  with interrupt.Deferred() as intr:  # a Ctrl-C is taken between segments
+    _first_advance(st, static)  # compiled here; a restored loop's lanes run no block
+    intr.check()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    idle = list(np.flatnonzero(st.job_of < 0)) if restored else []  # restored stopped lanes: refilled
+    block_s = sim.BLOCK_STEPS * st.b.sim.dt
+    step = segments.first_step(block_s, st.total)
+    acc = _Account(widths=[st.width])
+    job_t, job_running = np.zeros(len(jobs)), np.ones(len(jobs), bool)  # each job's simulated time; still walking
+    try:
+      while True:
+        done, ended_s, seg_wall, seg_width = _segment(st, acc, step, static, len(jobs), job_t, job_running)
+        if done.any():
+          _hand_over(st, acc, done, on_done, static)
+        intr.check()  # after the finished subjects are handed over, before the refill's dispatch
+        free, idle = list(np.flatnonzero(done)) + idle, []
+        _refill(st, free, jobs, refill, build, static)
+        if compact is not None:
+          _compact(st, acc, compact, len(jobs), static)
+        walking = st.job_of >= 0
+        if progress is not None:
+          progress(StreamProgress(
+              jobs=len(jobs), finished=acc.finished, walking=int(walking.sum()), lanes=lanes, compile_s=compile_s,
+              wall_s=time.perf_counter() - t0, occupancy=acc.busy / max(acc.spent, 1), queued=len(jobs) - st.queued,
+              loop_s=acc.loop_s, walking_s=st.t[walking & (st.blocks > 0)].tolist(), ended_s=ended_s,
+              bound_s=bound_s, width=st.width, segment_wall_s=seg_wall, segment_loop_s=step * block_s,
+              job_time_s=job_t.copy(), job_running=job_running.copy(), compactions=len(acc.widths) - 1,
+              compact_s=acc.compact_s, segment_width=seg_width))
+        if acc.finished == len(jobs):
+          break
+        step = segments.next_step(seg_wall / step, st.total)
+    except KeyboardInterrupt:
+      if checkpoint is not None and (st.job_of >= 0).any():
+        inflight.save(checkpoint, static, st.loop, [job_keys[order[j]] if j >= 0 else "" for j in st.job_of],
+                      st.blocks, st.total)
+      raise
+    if checkpoint is not None:
+      inflight.remove(checkpoint)
+    return acc.stats(lanes, compile_s, time.perf_counter() - t0)
+
+
+def _resumed_order(jobs: list, saved, job_keys, on_done):
+  """A resumed stream's jobs: the saved lanes' first, in lane order, the rest queued behind them;
+  `order[i]` is this run's job i's index in the caller's list, and `on_done` is told the caller's
+  indices. Without a checkpoint, all as given."""
+  order = np.arange(len(jobs))
+  if saved is None:
+    return jobs, order, on_done
+  at = {k: i for i, k in enumerate(job_keys)}
+  held = [at[k] for k in saved["lane_keys"] if k]
+  order = np.array(held + sorted(set(range(len(jobs))) - set(held)))
+  caller_done = on_done
+  return [jobs[i] for i in order], order, None if on_done is None else (lambda idx, r: caller_done(order[idx], r))
+
+
+@dataclasses.dataclass
+class _Lanes:
+  """A stream's loop between segments: the batch `b` and loop state, the job each lane walks
+  (`job_of`, -1: none), its blocks run and simulated time, the width (lanes plus device padding),
+  the jobs given a lane so far (`queued`) and the loop's bound in blocks."""
+  b: object
+  loop: object
+  job_of: np.ndarray
+  blocks: np.ndarray
+  t: np.ndarray
+  width: int
+  queued: int
+  total: int
+
+
+@dataclasses.dataclass
+class _Account:
+  """A stream's counts: segments, lane-blocks on a walking subject (`busy`) of those computed
+  (`spent`), the same while jobs were queued, subjects finished, simulated loop time, widths run
+  and the compactions' wall time."""
+  widths: list
+  segments: int = 0
+  busy: int = 0
+  spent: int = 0
+  busy_q: int = 0
+  spent_q: int = 0
+  finished: int = 0
+  loop_s: float = 0.0
+  compact_s: float = 0.0
+
+  def stats(self, lanes: int, compile_s: float, wall_s: float) -> StreamStats:
+    return StreamStats(lanes, self.segments, compile_s, wall_s, self.busy / max(self.spent, 1),
+                       self.busy_q / self.spent_q if self.spent_q else float("nan"), tuple(self.widths),
+                       self.compact_s, self.spent)
+
+
+def _checked_compact(compact):
+  """The compaction threshold: "default" the backend's; a fraction in (0, 1) or None, else an error."""
+  if compact == "default":
+    compact = compact_default()
+  if compact is not None and not (isinstance(compact, (int, float)) and 0 < compact < 1):
+    raise ValueError(f"compact={compact!r} is not allowed: a fraction in (0, 1), or None for never")
+  return compact
+
+
+def _restore(saved, jobs, lanes: int, build, static, bound_s: float) -> tuple[_Lanes, bool]:
+  """The loop's first lanes: a checkpoint's saved lanes (stopped ones padded with the first job,
+  a wider loop than the saved one filled with queued jobs) where one is given and its batch
+  fits, else the first `lanes` jobs. Returns (the lanes, whether restored)."""
+  restored = lane_job = None
+  if saved is not None:  # the held jobs are this run's first, in lane order
+    n_held = sum(bool(k) for k in saved["lane_keys"])
     rank = np.cumsum([bool(k) for k in saved["lane_keys"]]) - 1
     held_lanes = [int(r) if k else -1 for r, k in zip(rank, saved["lane_keys"])]
-    more = max(0, min(lanes, len(jobs)) - len(held_lanes))  # a wider loop than the saved one: queued jobs fill it
+    more = max(0, min(lanes, len(jobs)) - len(held_lanes))
     lane_job = held_lanes + list(range(n_held, n_held + more))
     b = build([jobs[j if j >= 0 else 0] for j in lane_job])
     if b.size == len(lane_job):
       restored = inflight.restore(saved, static, trials.start_batch(b, cfg=static))
-    if restored is None:
-      b = build(jobs[:lanes])
-  else:
+  if restored is None:
     b = build(jobs[:lanes])
   total = protocol.max_blocks(bound_s, b.sim.dt)
-  block_s = sim.BLOCK_STEPS * b.sim.dt
-  width = b.size  # lanes plus device padding
-  job_of = np.full(width, -1)
+  job_of, blocks = np.full(b.size, -1), np.zeros(b.size, np.int64)
   if restored is not None:
-    total = max(total, saved["total"])
     job_of[:] = lane_job
-    lanes = width
-    queued = n_held + more
-  else:
-    job_of[:lanes] = np.arange(lanes)
-    queued = lanes
-  with interrupt.Deferred() as intr:  # a Ctrl-C is taken between segments
-    loop = restored if restored is not None else trials.start_batch(b, cfg=static)
-    start_blocks = np.zeros(width, np.int64)
-    if restored is not None:
-      start_blocks[:len(saved["blocks"])] = saved["blocks"]
-    loop, blocks, t, alive = trials.advance_batch(b, loop, jnp.asarray(start_blocks, jnp.int32), cfg=static)
-    jax.block_until_ready(alive)  # compiled here; a restored loop's lanes run no block
-    intr.check()
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    blocks, t = np.asarray(blocks).astype(np.int64), np.asarray(t)
-    idle = list(np.flatnonzero(job_of < 0)) if restored is not None else []  # restored stopped lanes: refilled
-    step = segments.first_step(block_s, total)
-    n_segments, busy, spent, busy_q, spent_q = 0, 0, 0, 0, 0
-    finished, loop_s = 0, 0.0
-    widths, compact_s = [width], 0.0
-    job_t, job_running = np.zeros(len(jobs)), np.ones(len(jobs), bool)  # each job's simulated time; still walking
-    try:
-      while True:
-        active = job_of >= 0
-        until = np.where(active, np.minimum(blocks + step, total), blocks)
-        ts = time.perf_counter()
-        loop, blk, t, alive = trials.advance_batch(b, loop, jnp.asarray(until, jnp.int32), cfg=static)
-        blk, alive, t = np.asarray(blk).astype(np.int64), np.asarray(alive), np.asarray(t)
-        seg_wall, seg_width = time.perf_counter() - ts, width
-        n_segments += 1
-        loop_s += step * block_s
-        ran = blk - blocks
-        busy += int(ran[active].sum())
-        spent += int(step * width)
-        if queued < len(jobs):
-          busy_q, spent_q = busy_q + int(ran[active].sum()), spent_q + int(step * width)
-        blocks = blk
-        done = active & (~alive | (blocks >= total))
-        ended_s = t[done].tolist()
-        job_t[job_of[active]] = t[active]
-        job_running[job_of[done]] = False
-        if done.any():
-          r = trials.flatten(trials.finish_batch(loop, cfg=static), width)
-          idx = np.flatnonzero(done)
-          if on_done is not None:
-            on_done(job_of[idx].copy(), {k: v[idx] for k, v in r.items()})
-          finished += len(idx)
-          job_of[idx] = -1
-        intr.check()  # after the finished subjects are handed over, before the refill's dispatch
-        free, idle = list(np.flatnonzero(done)) + idle, []
-        while free and queued < len(jobs):  # refill, `refill` lanes per call (one compiled shape)
-          take, free = free[:refill], free[refill:]
-          take = take[:len(jobs) - queued]
-          new = jobs[queued:queued + len(take)]
-          nb = build(batch_lib.pad(new, refill))  # one jit signature: see model.stack_models
-          nl = trials.start_batch(nb, cfg=static)
-          dest = np.full(nb.size, width)  # padding entries: dropped
-          dest[:len(take)] = take
-          b, loop = _put_lanes(b, loop, nb, nl, jnp.asarray(dest))
-          job_of[take] = np.arange(queued, queued + len(take))
-          blocks[take] = 0
-          queued += len(take)
-        walking = job_of >= 0
-        if compact is not None and queued == len(jobs) and 0 < walking.sum() <= compact * width:
-          new_width = compacted_width(int(walking.sum()), width, jax.device_count())
-          if new_width < width:  # gather the walking lanes, padded with stopped ones (at their bound: idle)
-            tc = time.perf_counter()
-            keep = np.concatenate([np.flatnonzero(walking), np.flatnonzero(~walking)])[:new_width]
-            b, loop = _take_lanes(b, loop, jnp.asarray(keep))
-            job_of, blocks, width = job_of[keep], blocks[keep], new_width
-            # the new width's loop compiled here (no lane runs a block), not in the next segment's time
-            loop, _, _, _ = trials.advance_batch(b, loop, jnp.asarray(blocks, jnp.int32), cfg=static)
-            jax.block_until_ready(loop)
-            t = t[keep]
-            widths.append(width)
-            walking = job_of >= 0
-            compact_s += time.perf_counter() - tc
-        if progress is not None:
-          progress(StreamProgress(len(jobs), finished, int(walking.sum()), lanes, compile_s, time.perf_counter() - t0,
-                                  busy / max(spent, 1), len(jobs) - queued, loop_s, t[walking & (blocks > 0)].tolist(),
-                                  ended_s, bound_s, width, seg_wall, step * block_s, job_t.copy(), job_running.copy(),
-                                  len(widths) - 1, compact_s, seg_width))
-        if finished == len(jobs):
-          break
-        step = segments.next_step(seg_wall / step, total)
-    except KeyboardInterrupt:
-      if checkpoint is not None and (job_of >= 0).any():
-        inflight.save(checkpoint, static, loop, [job_keys[order[j]] if j >= 0 else "" for j in job_of],
-                      blocks, total)
-      raise
-    if checkpoint is not None:
-      inflight.remove(checkpoint)
-    return StreamStats(lanes, n_segments, compile_s, time.perf_counter() - t0, busy / max(spent, 1),
-                       busy_q / spent_q if spent_q else float("nan"), tuple(widths), compact_s, spent)
+    blocks[:len(saved["blocks"])] = saved["blocks"]
+    return _Lanes(b, restored, job_of, blocks, np.zeros(b.size), b.size, n_held + more,
+                  max(total, saved["total"])), True
+  job_of[:lanes] = np.arange(lanes)
+  return _Lanes(b, trials.start_batch(b, cfg=static), job_of, blocks, np.zeros(b.size), b.size, lanes, total), False
+
+
+def _first_advance(st: _Lanes, static):
+  """The loop advanced to where its lanes stand (no block run): its compile, and each lane's time."""
+  st.loop, blocks, t, alive = trials.advance_batch(st.b, st.loop, jnp.asarray(st.blocks, jnp.int32), cfg=static)
+  jax.block_until_ready(alive)
+  st.blocks, st.t = np.asarray(blocks).astype(np.int64), np.asarray(t)
+
+
+def _segment(st: _Lanes, acc: _Account, step: int, static, n_jobs: int, job_t, job_running):
+  """One segment: every walking lane `step` blocks further (at most to the bound), counted, and
+  each walking job's simulated time (`job_t`) and whether it still walks (`job_running`) updated.
+  Returns (the lanes whose subject stopped in it, their end times, its wall time, its width)."""
+  active = st.job_of >= 0
+  until = np.where(active, np.minimum(st.blocks + step, st.total), st.blocks)
+  ts = time.perf_counter()
+  st.loop, blk, t, alive = trials.advance_batch(st.b, st.loop, jnp.asarray(until, jnp.int32), cfg=static)
+  blk, alive, st.t = np.asarray(blk).astype(np.int64), np.asarray(alive), np.asarray(t)
+  seg_wall = time.perf_counter() - ts
+  acc.segments += 1
+  acc.loop_s += step * sim.BLOCK_STEPS * st.b.sim.dt
+  ran = int((blk - st.blocks)[active].sum())
+  acc.busy += ran
+  acc.spent += int(step * st.width)
+  if st.queued < n_jobs:
+    acc.busy_q, acc.spent_q = acc.busy_q + ran, acc.spent_q + int(step * st.width)
+  st.blocks = blk
+  done = active & (~alive | (st.blocks >= st.total))
+  job_t[st.job_of[active]] = st.t[active]
+  job_running[st.job_of[done]] = False
+  return done, st.t[done].tolist(), seg_wall, st.width
+
+
+def _hand_over(st: _Lanes, acc: _Account, done, on_done, static):
+  """The stopped lanes' results to `on_done` (their jobs' indices, flat arrays); the lanes freed."""
+  r = trials.flatten(trials.finish_batch(st.loop, cfg=static), st.width)
+  idx = np.flatnonzero(done)
+  if on_done is not None:
+    on_done(st.job_of[idx].copy(), {k: v[idx] for k, v in r.items()})
+  acc.finished += len(idx)
+  st.job_of[idx] = -1
+
+
+def _refill(st: _Lanes, free: list, jobs: list, refill: int, build, static):
+  """Queued jobs into the `free` lanes, `refill` lanes per call (one compiled shape)."""
+  while free and st.queued < len(jobs):
+    take, free = free[:refill], free[refill:]
+    take = take[:len(jobs) - st.queued]
+    new = jobs[st.queued:st.queued + len(take)]
+    nb = build(batch_lib.pad(new, refill))  # one jit signature: see model.stack_models
+    nl = trials.start_batch(nb, cfg=static)
+    dest = np.full(nb.size, st.width)  # padding entries: dropped
+    dest[:len(take)] = take
+    st.b, st.loop = _put_lanes(st.b, st.loop, nb, nl, jnp.asarray(dest))
+    st.job_of[take] = np.arange(st.queued, st.queued + len(take))
+    st.blocks[take] = 0
+    st.queued += len(take)
+
+
+def _compact(st: _Lanes, acc: _Account, compact: float, n_jobs: int, static):
+  """Once nothing is queued and at most `compact` of the lanes walk: the walking lanes gathered
+  into a narrower loop (`compacted_width`), padded with stopped ones (at their bound: idle), and
+  the new width's loop compiled here (no lane runs a block), not in the next segment's time."""
+  walking = st.job_of >= 0
+  if not (st.queued == n_jobs and 0 < walking.sum() <= compact * st.width):
+    return
+  new_width = compacted_width(int(walking.sum()), st.width, jax.device_count())
+  if new_width >= st.width:
+    return
+  tc = time.perf_counter()
+  keep = np.concatenate([np.flatnonzero(walking), np.flatnonzero(~walking)])[:new_width]
+  st.b, st.loop = _take_lanes(st.b, st.loop, jnp.asarray(keep))
+  st.job_of, st.blocks, st.width, st.t = st.job_of[keep], st.blocks[keep], new_width, st.t[keep]
+  st.loop, _, _, _ = trials.advance_batch(st.b, st.loop, jnp.asarray(st.blocks, jnp.int32), cfg=static)
+  jax.block_until_ready(st.loop)
+  acc.widths.append(st.width)
+  acc.compact_s += time.perf_counter() - tc
 
 
 @dataclasses.dataclass(frozen=True)

@@ -108,12 +108,16 @@ def study(ds, out_dir) -> list[pathlib.Path]:
   over their runs scaled to each one's stop, beside those of the others over their whole run
   (every subject of a group in every bin: no panel is made of survivors). population.png: success by body mass, speed
   and adaptation model (95 %
-  intervals, n on each bar), time to converge per model (n on each box), the final timings of
-  converged and not converged subjects."""
+  intervals, n on each bar), the final timings of converged and not converged subjects."""
   plt = pyplot()
   if plt is None:
     return []
   out = pathlib.Path(out_dir)
+  return [_convergence_figure(plt, ds, out / "convergence.png"), _population_figure(plt, ds, out / "population.png")]
+
+
+def _convergence_figure(plt, ds, path: pathlib.Path) -> pathlib.Path:
+  """`study`'s convergence.png."""
   proto = _protocol(ds)
   eta_t, tol, cap = proto["eta_target"], proto["stop_tol"], float(proto["max_assist_s"])
   conv = ds["converged"].values.astype(bool)
@@ -154,8 +158,12 @@ def study(ds, out_dir) -> list[pathlib.Path]:
     a.legend(fontsize=8, loc="upper right")
   fig.suptitle(f"Convergence: {summary.title(ds)}; success {conv.mean():.2f} ({int(conv.sum())}/{n_all}) "
                f"within the {cap:g} s cap (10 windows in η_t ± {tol:g})", fontsize=10)
-  paths = [save(fig, out / "convergence.png")]
+  return save(fig, path)
 
+
+def _population_figure(plt, ds, path: pathlib.Path) -> pathlib.Path:
+  """`study`'s population.png."""
+  conv = ds["converged"].values.astype(bool)
   fig, ax = plt.subplots(2, 2, figsize=(11, 8))
   for a, v, label in (
     (ax[0, 0], "body_mass_kg", "body mass (kg), quartiles"),
@@ -169,7 +177,6 @@ def study(ds, out_dir) -> list[pathlib.Path]:
   models = _by_model(ds)
   _rate_bars(ax[1, 0], [m["converged"].values.astype(bool) for m in models.values()], list(models))
   ax[1, 0].set_xlabel("adaptation model")
-  times = [m["assisted_time_s"].values[m["converged"].values.astype(bool)] for m in models.values()]
   for j, (name, m) in enumerate(models.items()):
     c = m["converged"].values.astype(bool)
     ax[1, 1].scatter(m["final_t_offset"].values[c], m["final_t_peak"].values[c], s=10, color=f"C{j}",
@@ -179,10 +186,8 @@ def study(ds, out_dir) -> list[pathlib.Path]:
   ax[1, 1].set_xlabel("final t_offset (% of gait cycle)")
   ax[1, 1].set_ylabel("final t_peak (% of gait cycle)")
   ax[1, 1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
-  del times
   fig.suptitle(f"Population: {summary.title(ds)}; bars: success with 95 % Wilson intervals", fontsize=10)
-  paths.append(save(fig, out / "population.png"))
-  return paths
+  return save(fig, path)
 
 
 def _rate_bars(a, groups, labels):
