@@ -347,3 +347,41 @@ def test_select_gains_keeps_the_own_class_where_it_walks_else_the_nearest_that_w
   assert [c["name"] for c in chosen] == ["a", "a", "c"]
   assert rank.tolist() == [0, 2, 0] and found.tolist() == [True, True, False]
   assert seen["ids"] == [i for i in range(3) for _ in range(3 * 2)]
+
+
+def test_walker_gains_checked_is_refused_for_the_tracked_human():
+  """`[protocol] walker_gains = "checked"` chooses the walker's gains: with the tracked human it is
+  a one-line error naming the field; at its default it stays out of the manifest's table (the
+  committed studies' fingerprints hold)."""
+  from hipexo_jax.experiment.protocol import ProtocolConfig
+  with pytest.raises(ValueError, match=r"^walker_gains='checked' is not allowed with human='tracked'"):
+    ProtocolConfig(walker_gains="checked")
+  with pytest.raises(ValueError, match="walker_gains"):
+    ProtocolConfig(human="walker", walker_gains="best")
+  assert "walker_gains" not in ProtocolConfig(human="walker").as_dict()
+  assert ProtocolConfig(human="walker", walker_gains="checked").as_dict()["walker_gains"] == "checked"
+
+
+@pytest.mark.slow
+def test_a_protocol_with_checked_gains_walks_the_subject_its_class_drops(monkeypatch):
+  """Two shipped classes, the subject's own limp (it collapses within 2 s) and a neighbour with the
+  nominal gains: on its class's gains the subject's protocol ends at its fall; with
+  `walker_gains = "checked"` it takes the neighbour's, which walk it, and walks the whole protocol."""
+  from hipexo_jax.experiment import trials
+  from hipexo_jax.experiment import walker_tune as T
+  from hipexo_jax.experiment.protocol import ProtocolConfig
+  from hipexo_jax.people.subjects import Subject
+  from hipexo_jax.physics.walker import tuned
+  nominal = next(c for c in tuned.classes() if c["name"] == "nominal")
+  box = lambda m: {"mass_kg": m, "height_m": [1.6, 1.8], "speed_mps": [1.2, 1.4]}
+  limp = {"name": "limp", "box": box([60, 90]), "reflex": {k: 0.0 for k in reflex.FIELDS} | {"stance_load": 0.1},
+          "start": {k: 0.0 for k in tuned.START}}
+  monkeypatch.setattr(tuned, "classes", lambda: (limp, {**nominal, "box": box([90, 120])}))
+  T.checked_gains.cache_clear()
+  cfg = ProtocolConfig(zero_torque_s=3.0, ramp_cycles=1, window_cycles=2, stop_count=3, max_assist_s=3.0, capacity=8,
+                       metrics_cycles=2, human="walker")
+  subject = [Subject(body_mass_kg=80.0, height_m=1.72, speed_mps=1.3)]
+  assert trials.run(subject, cfg)["fell"].all()
+  r = trials.run(subject, cfg.replace(walker_gains="checked"))
+  assert not r["fell"].any() and float(r["sim_time_s"][0]) >= 6.0 - 0.06
+  T.checked_gains.cache_clear()

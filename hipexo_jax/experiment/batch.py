@@ -96,7 +96,8 @@ def check_size(n: int, what: str = "subjects"):
 
 
 def build(subjects: Sequence[subjects_lib.Subject], seed: int = 0, exo=None, ctrl=None,
-          subject_ids=None, protocol: Sequence | None = None, built=None, human: str = "tracked") -> SubjectBatch:
+          subject_ids=None, protocol: Sequence | None = None, built=None, human: str = "tracked",
+          walker_gains: Sequence | None = None) -> SubjectBatch:
   """The batch of `subjects`, padded to the device count and placed on the devices.
 
   `exo`, `ctrl`: override dicts of `defaults.exo_params` / `defaults.controller_params`, one for
@@ -104,7 +105,8 @@ def build(subjects: Sequence[subjects_lib.Subject], seed: int = 0, exo=None, ctr
   `protocol`: one traced protocol parameter set per subject (a list), or None. `built`: the
   result of `subjects.build(subjects)` if the caller already has it. `human`: "tracked", or
   "walker" (its `sim` is then a `walker.sim.WalkerParams`, each body with its class's shipped
-  reflex gains, `walker.tuned`; the tracked human's stride variability and adaptation do not apply).
+  reflex gains, `walker.tuned`, or `walker_gains`' (ReflexParams, start) per subject; the tracked
+  human's stride variability and adaptation do not apply).
   """
   n = len(subjects)
   if n < 1:
@@ -123,11 +125,12 @@ def build(subjects: Sequence[subjects_lib.Subject], seed: int = 0, exo=None, ctr
   if n_pad != n:
     subjects, exo, ctrl = pad(subjects, n_pad), pad(exo, n_pad), pad(ctrl, n_pad)
     protocol = pad(protocol, n_pad) if protocol is not None else None
+    walker_gains = pad(walker_gains, n_pad) if walker_gains is not None else None
     ids = np.concatenate([ids, ids.max() + 1 + np.arange(n_pad - n)])
     built = None  # the caller's models lack the padding subjects
   if human == "walker":
     bodies = [(s.body_mass_kg, s.height_m, s.speed_mps) for s in subjects]
-    gains = [walker_tuned.for_body(*b) for b in bodies]
+    gains = list(walker_gains) if walker_gains is not None else [walker_tuned.for_body(*b) for b in bodies]
     m, in_axes, params = walker_build.batch(bodies, stack([g[0] for g in gains]), stack([g[1] for g in gains]),
                                             exo=exo, ctrl=ctrl)
   else:

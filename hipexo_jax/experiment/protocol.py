@@ -95,6 +95,10 @@ class ProtocolConfig:
   respirometry: object = field(respirometry.RespirometryParams(), _respirometry)  # the lab's metabolic measurement
   # the wearer: torque-tracked legs, or the reflex walker (can fall)
   human: str = field("tracked", OneOf(limits.HUMANS))
+  # the walker's reflex gains: its class's, or checked on the subject before its protocol (each
+  # class's walked 10 s at zero torque and at the paper's timing, the first that walks kept;
+  # `walker_tune.select_gains`)
+  walker_gains: str = field("class", OneOf(("class", "checked")))
 
   def __post_init__(self):
     if isinstance(self.personalizer, str):  # a method's name: its default config
@@ -103,6 +107,9 @@ class ProtocolConfig:
     if self.offset_bounds_pct[1] - self.peak_bounds_pct[0] < self.min_gap_pct:
       raise ValueError("offset_bounds_pct is not allowed: no timing satisfies t_offset - t_peak >= "
                        f"min_gap_pct={self.min_gap_pct} inside the bounds (empty)")
+    if self.walker_gains != "class" and self.human != "walker":
+      raise ValueError(f"walker_gains={self.walker_gains!r} is not allowed with human={self.human!r}: "
+                       "it chooses the walker's gains (human = \"walker\")")
     try:
       self.personalizer.check_box(self.peak_bounds_pct, self.offset_bounds_pct, self.min_gap_pct)
     except ValueError as e:
@@ -166,7 +173,7 @@ class ProtocolConfig:
 
 FIELDS = tuple(f.name for f in dataclasses.fields(ProtocolConfig))
 _LATER_FIELDS = {"stop_after_s": 0.0, "final_hold_s": 0.0, "respirometry": respirometry.RespirometryParams(),
-                 "human": "tracked"}  # field: its default (see `as_dict`)
+                 "human": "tracked", "walker_gains": "class"}  # field: its default (see `as_dict`)
 TRACED_FIELDS = (
   "alpha",
   "eta_target",

@@ -110,7 +110,14 @@ def prepare(subjects, cfg: ProtocolConfig, seed: int = 0, exo=None, ctrl=None,
   for all)."""
   check_devices(cfg)
   pp = list(protocol_params or [cfg.traced()] * len(subjects))
-  return batch_lib.build(subjects, seed, exo, ctrl, subject_ids, protocol=pp, built=built, human=cfg.human)
+  gains = None
+  if cfg.human == "walker" and cfg.walker_gains == "checked":
+    from hipexo_jax.experiment import walker_tune  # the walker's own tooling: loaded only for it
+    ids = range(len(subjects)) if subject_ids is None else subject_ids
+    gains = [walker_tune.checked_gains((s.body_mass_kg, s.height_m, s.speed_mps), int(i), seed)
+             for s, i in zip(subjects, ids)]
+  return batch_lib.build(subjects, seed, exo, ctrl, subject_ids, protocol=pp, built=built, human=cfg.human,
+                         walker_gains=gains)
 
 
 _NESTED = ("records", "assisted", "zero_torque", "personalizer", "human")

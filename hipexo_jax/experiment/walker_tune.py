@@ -415,29 +415,40 @@ SELECT_CONDITIONS = (("zero-torque", (25.0, 35.0)), ("assist", (25.0, 35.0)))
 
 
 def select_gains(bodies, seconds: float = 10.0, seed: int = 0, conditions=SELECT_CONDITIONS,
-                 candidates: int | None = None) -> tuple[list, np.ndarray, np.ndarray]:
+                 candidates: int | None = None, ids=None) -> tuple[list, np.ndarray, np.ndarray]:
   """Each body's gains checked on the body itself: every shipped class's gains (the body's own
   first, then by distance; the nearest `candidates` of them, default all) walk the body for
   `seconds` in each of `conditions` (zero torque and the paper's timing), all in one batch; the
   body takes the first in that order that walks every condition, else its own class's. So a body
   its class carries keeps its class, and one it drops is walked by a neighbour's gains where one
   does (a fitting step per subject before its protocol, as the issue's "per class, with a check
-  that each subject walks"; each walk is the body's own key, fold_in(seed, i)).
+  that each subject walks"; body i's walks take the key fold_in(seed, ids[i]), default ids[i] = i).
 
   Returns (the chosen class per body, its index in the body's ranking (0: its own class), and
   whether any candidate walked (n,) bool)."""
   ranks = [tuned.ranked(*b) for b in bodies]
   k = min(len(r) for r in ranks) if candidates is None else candidates
-  lanes, params, modes, timings, ids = [], [], [], [], []
+  ids = np.arange(len(bodies)) if ids is None else np.asarray(ids)
+  lanes, params, modes, timings, lane_ids = [], [], [], [], []
   for i, (b, r) in enumerate(zip(bodies, ranks)):
     for c in r[:k]:
       g = tuned.gains(c)
       for mode, t in conditions:
-        lanes.append(tuple(b)), params.append(g), modes.append(mode), timings.append(t), ids.append(i)
-  w = simulate(lanes, modes, np.asarray(timings, np.float32), seconds, seed, params=params, ids=ids)
+        lanes.append(tuple(b)), params.append(g), modes.append(mode), timings.append(t), lane_ids.append(ids[i])
+  w = simulate(lanes, modes, np.asarray(timings, np.float32), seconds, seed, params=params, ids=lane_ids)
   ok = (~np.asarray(w.fallen, bool)).reshape(len(bodies), k, len(conditions)).all(2)
   rank = np.where(ok.any(1), np.argmax(ok, 1), 0)
   return [r[j] for r, j in zip(ranks, rank)], rank, ok.any(1)
+
+
+@functools.lru_cache(maxsize=4096)
+def checked_gains(body: tuple, subject_id: int, seed: int, seconds: float = 10.0):
+  """One subject's checked gains (`select_gains`), the subject walked alone: one batch width for
+  every subject, so a subject's choice is the same in any chunk, stream or refill (a walk's last
+  bits depend on the width it is compiled at, and a chaotic walk can turn on them). (ReflexParams,
+  start offsets); cached per (body, id, seed, seconds) in the process."""
+  cs, _, _ = select_gains([tuple(body)], seconds, seed, ids=[subject_id])
+  return tuned.gains(cs[0])
 
 
 def summary(r: WalkScore, body_mass_kg: float, worn: bool = True) -> dict:
