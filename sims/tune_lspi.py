@@ -29,7 +29,7 @@ def make_trial(cfg: protocol.ProtocolConfig, n_windows: int):
 
   def trial(p: protocol.ProtocolParams, key):
     s, _ = surrogate.windows(cfg, p, key, n_windows, eta_of)
-    return s.converged, s.n_updates
+    return s.learner.converged, s.learner.n_updates
   return trial
 
 

@@ -39,7 +39,7 @@ def run_surrogate(method, n, cap_s, opt, two_min_sd=resp.TWO_MIN_SD, hold_s=120.
   )
   s = f(jax.random.split(jax.random.key(0), n))
   report = jax.vmap(cfg.personalizer.make().report)(s.personalizer)
-  dist = np.abs((np.asarray(s.timing) - np.asarray(opt)) / RANGE_PCT).max(1)
+  dist = np.abs((np.asarray(s.learner.timing) - np.asarray(opt)) / RANGE_PCT).max(1)
   return cfg, s, report, dist, cost_of
 
 
@@ -89,11 +89,11 @@ def test_metabolic_bo_finds_the_known_optimum_within_the_cap():
   9-19 conditions. Asserted with room for another noise draw: >= 12/16 stop, median <= 0.15, worst
   <= 0.35, at most one condition per 2 min of the cap."""
   cfg, s, rep, dist, _ = run_surrogate("metabolic_bo", 16, 2400.0, (22.0, 45.0))
-  assert int(np.sum(s.converged)) >= 12
+  assert int(np.sum(s.learner.converged)) >= 12
   assert np.median(dist) <= 0.15 and dist.max() <= 0.35
   ev = np.asarray(rep["evaluations"])
   assert ev.min() >= metabolic.N_SEEDS + 3 and ev.max() <= 2400 // 120
-  stopped = np.asarray(s.t_stop - s.t_assist_start)[np.asarray(s.converged)]
+  stopped = np.asarray(s.stage.t_stop - s.stage.t_assist_start)[np.asarray(s.learner.converged)]
   assert stopped.max() < 2400.0
 
 
@@ -123,11 +123,11 @@ def test_metabolic_refine_starts_from_the_proxy_and_improves_on_it():
   _, s, rep, dist, _ = run_surrogate("metabolic_refine", 16, 2400.0, (22.0, 40.0), two_min_sd=0.0)
   proxy = np.stack([np.asarray(rep["proxy_t_peak"]), np.asarray(rep["proxy_t_offset"])], 1)
   d_proxy = np.abs((proxy - [22.0, 40.0]) / RANGE_PCT).max(1)
-  assert np.all(np.isfinite(d_proxy)) and np.all(np.asarray(s.converged))
+  assert np.all(np.isfinite(d_proxy)) and np.all(np.asarray(s.learner.converged))
   assert np.median(dist) <= np.median(d_proxy) - 0.05 and np.all(dist <= d_proxy + 0.02)
-  assert np.all(np.abs(np.asarray(s.timing) - proxy) <= 5.0 + 1e-4)
+  assert np.all(np.abs(np.asarray(s.learner.timing) - proxy) <= 5.0 + 1e-4)
   assert np.all(np.asarray(rep["evaluations"]) == 5)
-  stop = np.asarray(s.t_stop)
+  stop = np.asarray(s.stage.t_stop)
   assert np.all(stop <= np.asarray(rep["proxy_trial_time_s"]) + 5 * (120.0 + 10 * 1.1) + 1.0)
 
 
@@ -137,21 +137,21 @@ def test_when_the_cap_ends_a_metabolic_run():
   not the last candidate; then the 120-s hold at that timing, whose mean metabolic power is the
   landscape's cost there; the records hold every window, in time order."""
   cfg, s, rep, _, cost_of = run_surrogate("metabolic_cmaes", 4, 600.0, (22.0, 45.0))
-  assert not np.any(np.asarray(s.converged))
-  np.testing.assert_allclose(np.asarray(s.t_stop - s.t_assist_start), 600.0, atol=0.051)
+  assert not np.any(np.asarray(s.learner.converged))
+  np.testing.assert_allclose(np.asarray(s.stage.t_stop - s.stage.t_assist_start), 600.0, atol=0.051)
   pz = cfg.personalizer.make()
   p = cfg.traced()
   rec = jax.vmap(lambda st: pz.recommend(st, protocol.problem(p), jnp.zeros(2)))(s.personalizer)
-  np.testing.assert_allclose(np.asarray(s.timing), np.asarray(rec), atol=1e-5)
+  np.testing.assert_allclose(np.asarray(s.learner.timing), np.asarray(rec), atol=1e-5)
   assert np.all(np.asarray(rep["evaluations"]) == 4)  # 600 s / (120 s + a window): the 5th unfinished
-  hold = np.asarray(s.hold_sum / s.hold_n)
-  assert np.all(np.abs(np.asarray(s.hold_n) - 120.0 / 1.1) <= 1.5)
-  np.testing.assert_allclose(hold, np.asarray(jax.vmap(cost_of)(s.timing)), rtol=1e-5)
-  n = np.asarray(s.n_updates)
+  hold = np.asarray(s.hold.metabolic / s.hold.n)
+  assert np.all(np.abs(np.asarray(s.hold.n) - 120.0 / 1.1) <= 1.5)
+  np.testing.assert_allclose(hold, np.asarray(jax.vmap(cost_of)(s.learner.timing)), rtol=1e-5)
+  n = np.asarray(s.learner.n_updates)
   t = np.asarray(s.records.time_s)
   for i in range(4):
     assert np.all(np.diff(t[i, :n[i]]) > 0) and np.all(np.isnan(t[i, n[i]:]))
-  assert np.all(np.asarray(s.phase) == protocol.DONE)
+  assert np.all(np.asarray(s.stage.phase) == protocol.DONE)
 
 
 def test_the_eta_rule_stops_the_eta_methods_and_the_hold_keeps_their_timing():
@@ -161,11 +161,11 @@ def test_the_eta_rule_stops_the_eta_methods_and_the_hold_keeps_their_timing():
   p = cfg.traced()
   s, timings = jax.jit(lambda k: surrogate.trial(cfg, p, k, 120.0 + 900.0 + 120.0, bowl((22.0, 45.0)), 330.0))(
       jax.random.key(3))
-  assert bool(s.converged)
-  stop_block = int(np.ceil(float(s.t_stop) / 0.05))
+  assert bool(s.learner.converged)
+  stop_block = int(np.ceil(float(s.stage.t_stop) / 0.05))
   walked = np.asarray(timings)[stop_block:]
-  assert np.all(walked == walked[0]) and np.all(walked[0] == np.asarray(s.timing))
-  assert abs(int(s.hold_n) - 60.0 / 1.1) <= 1.5
+  assert np.all(walked == walked[0]) and np.all(walked[0] == np.asarray(s.learner.timing))
+  assert abs(int(s.hold.n) - 60.0 / 1.1) <= 1.5
 
 
 def test_config_reads_the_respirometry_and_refuses_bad_values(tmp_path):

@@ -53,8 +53,8 @@ def test_optimizers_find_the_known_optimum(name, landscape, tol_pct):
   cfg = dataclasses.replace(CFG, personalizer=VARIANTS.get(name, name))
   run = jax.jit(jax.vmap(lambda k: drive(cfg, landscape, k)))
   s, _ = run(jax.random.split(jax.random.key(0), 16))
-  conv = np.asarray(s.converged)
-  err = np.abs(np.asarray(s.timing) - np.asarray(OPT)).max(-1)
+  conv = np.asarray(s.learner.converged)
+  err = np.abs(np.asarray(s.learner.timing) - np.asarray(OPT)).max(-1)
   assert conv.mean() >= 0.8, (name, conv)
   assert np.all(err[conv] <= tol_pct), err
 
@@ -65,9 +65,9 @@ def test_lspi_reaches_the_target_contour():
   eta_of = surrogate.eta_function()
   run = jax.jit(jax.vmap(lambda k: surrogate.windows(CFG, CFG.traced(), k, 164, eta_of)))
   s, _ = run(jax.random.split(jax.random.key(1), 64))
-  conv = np.asarray(s.converged)
+  conv = np.asarray(s.learner.converged)
   assert conv.mean() >= 0.7  # tuning on this surrogate gave 0.88 (sims/tune_lspi.py)
-  eta = np.array([float(eta_of(t)) for t in np.asarray(s.timing)[conv]])
+  eta = np.array([float(eta_of(t)) for t in np.asarray(s.learner.timing)[conv]])
   assert np.all(np.abs(eta - CFG.eta_target) <= 0.012)  # tol 0.01 + window noise
 
 
@@ -171,7 +171,7 @@ def test_oracle_goes_straight_to_the_nearest_contour_point_and_holds():
   nearest = pts[np.argmin(np.sum((pts - start) ** 2, 1))]
   np.testing.assert_allclose(path[0], nearest, atol=1e-4)
   np.testing.assert_array_equal(path, np.tile(path[0], (30, 1)))
-  assert bool(s.converged) and int(s.n_updates) == CFG.stop_count
+  assert bool(s.learner.converged) and int(s.learner.n_updates) == CFG.stop_count
 
 
 def _numpy_nlml(x, y, ls, noise):
@@ -293,10 +293,10 @@ def test_a_new_personalizer_plugs_in_without_changing_the_protocol():
   cfg = CFG.replace(personalizer=StepDown())
   s, path = jax.jit(lambda k: drive(cfg, ramp, k, 120))(jax.random.key(4))
   path = np.asarray(path)
-  assert bool(s.converged)
+  assert bool(s.learner.converged)
   assert np.all(path[:, 0] == path[0, 0])  # it only moves t_offset
-  assert int(s.personalizer) == int(s.n_updates)  # its own state, stepped once per window
-  assert abs(float(ramp(s.timing)) - CFG.eta_target) <= 0.012
+  assert int(s.personalizer) == int(s.learner.n_updates)  # its own state, stepped once per window
+  assert abs(float(ramp(s.learner.timing)) - CFG.eta_target) <= 0.012
 
 
 def test_only_if_under_vmap():

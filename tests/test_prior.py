@@ -87,7 +87,7 @@ def test_the_personalizers_start_at_the_prior():
     assert cfg.static().personalizer.prior is None  # one compiled loop with or without a prior
     pp = cfg.traced().replace(personalizer=cfg_pz.traced().replace(init_timing=t))
     s = protocol.init(cfg, pp, jax.random.key(0))
-    np.testing.assert_array_equal(s.timing, t)
+    np.testing.assert_array_equal(s.learner.timing, t)
     if isinstance(cfg_pz, lspi.LSPIConfig):
       np.testing.assert_array_equal(s.personalizer.learner.gain, np.float32(p.gain))
     else:
@@ -96,4 +96,4 @@ def test_the_personalizers_start_at_the_prior():
     none = protocol.init(cfg, cfg.traced(), jax.random.key(0))
     plain = protocol.init(protocol.ProtocolConfig(personalizer=type(cfg_pz)()), protocol.ProtocolConfig(
         personalizer=type(cfg_pz)()).traced(), jax.random.key(0))
-    np.testing.assert_array_equal(none.timing, plain.timing)
+    np.testing.assert_array_equal(none.learner.timing, plain.learner.timing)

@@ -19,9 +19,10 @@ def scripted(cfg, etas, timing=(25.0, 40.0), gain=(0.0, 0.0), explore=(0.0, 0.0)
       explore_std_pct=np.asarray(explore, np.float32)))
   s = protocol.init(cfg, p, jax.random.key(0))
   pz = s.personalizer
-  s = s.replace(phase=jnp.asarray(protocol.ASSIST), timing=jnp.asarray(timing, jnp.float32),
+  s = s.replace(stage=s.stage.replace(phase=jnp.asarray(protocol.ASSIST)),
+                learner=s.learner.replace(timing=jnp.asarray(timing, jnp.float32)),
                 personalizer=pz.replace(learner=pz.learner.replace(gain=jnp.asarray(gain, jnp.float32))))
-  step = jax.jit(lambda s, e, t, k: protocol.on_window(cfg, p, s, e, t, k, do=s.phase != protocol.DONE))
+  step = jax.jit(lambda s, e, t, k: protocol.on_window(cfg, p, s, e, t, k, do=s.stage.phase != protocol.DONE))
   out = []
   for i, e in enumerate(etas):
     s = step(s, jnp.float32(e), jnp.float32(i), jax.random.key(i))
@@ -33,10 +34,10 @@ def test_stops_after_ten_consecutive_in_tolerance():
   # 3 inside, 1 outside (resets), then 10 inside: stop at update 14, not before.
   etas = [0.165, 0.155, 0.16, 0.19] + [0.161] * 12
   states = scripted(CFG, etas)
-  stopped = [bool(s.converged) for s in states]
+  stopped = [bool(s.learner.converged) for s in states]
   assert stopped.index(True) == 13
-  assert int(states[-1].n_updates) == 14  # no action updates after the stop
-  assert int(states[12].in_tol) == 9
+  assert int(states[-1].learner.n_updates) == 14  # no action updates after the stop
+  assert int(states[12].learner.in_tol) == 9
 
 
 @pytest.mark.slow  # 7 s; the stop rule's own tests (test_tolerance_edge, ...) stay in the default run
@@ -48,16 +49,19 @@ def test_stop_after_counts_only_the_updates_from_that_time():
   etas = [0.161] * 20
   on = scripted(CFG.replace(stop_after_s=5.0), etas, explore=(2.0, 2.0))
   off = scripted(CFG.replace(stop_count=10 ** 6), etas, explore=(2.0, 2.0))
-  assert [bool(s.converged) for s in on].index(True) == 14 and not any(bool(s.converged) for s in off)
+  assert [bool(s.learner.converged) for s in on].index(True) == 14 and not any(bool(s.learner.converged) for s in off)
   hold = stats.hold_time(np.asarray(off[-1].records.time_s)[None], np.asarray(off[-1].records.eta)[None],
                           CFG.eta_target, CFG.stop_tol, CFG.stop_count, after_s=5.0)
-  assert float(hold[0]) == float(on[-1].t_stop) == 14.0
-  np.testing.assert_array_equal(np.asarray(on[14].timing), np.asarray(on[13].timing))  # held at the stop
+  assert float(hold[0]) == float(on[-1].stage.t_stop) == 14.0
+  # held at the stop
+  np.testing.assert_array_equal(np.asarray(on[14].learner.timing), np.asarray(on[13].learner.timing))
   for i in range(14):
-    np.testing.assert_array_equal(np.asarray(on[i].timing), np.asarray(off[i].timing))
-  assert float(np.abs(np.asarray(off[13].timing) - np.asarray(off[0].timing)).max()) > 0  # it did explore
-  assert [bool(s.converged) for s in scripted(CFG, etas)].index(True) == 9
-  assert not any(bool(s.converged) for s in scripted(CFG.replace(stop_after_s=10800.0), etas))  # the top of the range
+    np.testing.assert_array_equal(np.asarray(on[i].learner.timing), np.asarray(off[i].learner.timing))
+  # it did explore
+  assert float(np.abs(np.asarray(off[13].learner.timing) - np.asarray(off[0].learner.timing)).max()) > 0
+  assert [bool(s.learner.converged) for s in scripted(CFG, etas)].index(True) == 9
+  # the top of the range
+  assert not any(bool(s.learner.converged) for s in scripted(CFG.replace(stop_after_s=10800.0), etas))
 
 
 def test_stop_after_is_in_a_manifest_only_when_set():
@@ -69,32 +73,32 @@ def test_stop_after_is_in_a_manifest_only_when_set():
 
 def test_tolerance_edge():
   # |η − η_t| <= 0.01 counts (0.0099 either side), 0.0102 does not (float32 blurs the exact edge).
-  assert int(scripted(CFG, [0.1699])[0].in_tol) == 1
-  assert int(scripted(CFG, [0.1501])[0].in_tol) == 1
-  assert int(scripted(CFG, [0.1702])[0].in_tol) == 0
+  assert int(scripted(CFG, [0.1699])[0].learner.in_tol) == 1
+  assert int(scripted(CFG, [0.1501])[0].learner.in_tol) == 1
+  assert int(scripted(CFG, [0.1702])[0].learner.in_tol) == 0
 
 
 def test_out_of_bounds_keeps_old_timing():
   # gain 100 %/unit x and x = 7 (0.2 − 0.16) = 0.28: u = +28 % → offset 68 % > 55 %: kept.
   s = scripted(CFG, [0.2], timing=(25.0, 40.0), gain=(0.0, 100.0))[0]
-  np.testing.assert_allclose(np.asarray(s.timing), [25.0, 40.0])
+  np.testing.assert_allclose(np.asarray(s.learner.timing), [25.0, 40.0])
   np.testing.assert_allclose(np.asarray(s.records.u[0]), [0.0, 0.0])
   # A small in-bounds action is applied.
   s = scripted(CFG, [0.2], timing=(25.0, 40.0), gain=(0.0, 10.0))[0]
-  np.testing.assert_allclose(np.asarray(s.timing), [25.0, 42.8], rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(s.learner.timing), [25.0, 42.8], rtol=1e-5)
 
 
 def test_out_of_bounds_clip_option():
   cfg = protocol.ProtocolConfig().replace(out_of_bounds="clip")
   s = scripted(cfg, [0.2], timing=(25.0, 40.0), gain=(-100.0, 100.0))[0]
-  np.testing.assert_allclose(np.asarray(s.timing), [15.0, 55.0])
+  np.testing.assert_allclose(np.asarray(s.learner.timing), [15.0, 55.0])
   np.testing.assert_allclose(np.asarray(s.records.u[0]), [-10.0, 15.0], rtol=1e-5)
 
 
 def test_min_gap_is_an_out_of_bound():
   # peak 30 → 34, offset 38 → 37: gap 3 % < 5 %: kept.
   s = scripted(CFG, [0.2], timing=(30.0, 38.0), gain=(4 / 0.28, -1 / 0.28))[0]
-  np.testing.assert_allclose(np.asarray(s.timing), [30.0, 38.0])
+  np.testing.assert_allclose(np.asarray(s.learner.timing), [30.0, 38.0])
 
 
 def test_policy_updates_every_fifteen_samples():

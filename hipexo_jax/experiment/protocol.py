@@ -219,30 +219,66 @@ class Records:
 
 
 @pytree
-class ProtocolState:
+class Stage:
+  """Where a subject's protocol stands: its phase (`ZERO_TORQUE`, `ASSIST`, `HOLD`, `DONE`), the
+  detected cycles in it, when assistance began and the learning stopped (NaN: not yet), and when
+  the timing now walked began, s of trial time."""
   phase: jax.Array
+  cycles: jax.Array
   t_assist_start: jax.Array
   t_stop: jax.Array
-  cycles_in_phase: jax.Array
-  window_sum: jax.Array
-  window_n: jax.Array
-  window_metabolic: jax.Array  # the window's sums of metabolic power and gluteus RMS
-  window_gluteus: jax.Array
-  timing: jax.Array  # (2,) t_peak, t_offset, %: the only owner of the assist timing
-  in_tol: jax.Array  # consecutive action updates inside the tolerance
+  condition_t0: jax.Array
+
+
+@pytree
+class Learner:
+  """The timing the protocol walks (its only owner: (2,) t_peak, t_offset, %) and the stopping
+  rule's count: consecutive action updates inside the tolerance, updates so far, whether it
+  stopped, the last window's η̄."""
+  timing: jax.Array
+  in_tol: jax.Array
   n_updates: jax.Array
   converged: jax.Array
   last_eta: jax.Array
+
+
+@pytree
+class WindowSums:
+  """The learning window's running sums over its cycles: η, the cycle count, metabolic power (W)
+  and gluteus RMS (the last two for the records only)."""
+  eta: jax.Array
+  n: jax.Array
+  metabolic: jax.Array
+  gluteus: jax.Array
+
+
+@pytree
+class Rings:
+  """The last `metrics_cycles` zero-torque and assisted cycles' metrics (rings) and their counts."""
+  zero_torque: metrics.CycleMetrics
+  assisted: metrics.CycleMetrics
+  n_zero_torque: jax.Array
+  n_assisted: jax.Array
+
+
+@pytree
+class Hold:
+  """The final hold: when it ends (trial time, s), the sum and count of its cycles' metabolic power."""
+  until: jax.Array
+  metabolic: jax.Array
+  n: jax.Array
+
+
+@pytree
+class ProtocolState:
+  """A subject's protocol state: each part its own pytree."""
+  stage: Stage
+  learner: Learner
+  window: WindowSums
   records: Records
   personalizer: object  # the personalizer's state
-  ring_zt: metrics.CycleMetrics  # (metrics_cycles,) each: the last zero-torque cycles
-  ring_as: metrics.CycleMetrics  # the same for assisted cycles
-  n_zt: jax.Array
-  n_as: jax.Array
-  hold_until: jax.Array  # trial time at which the final hold ends, s
-  hold_sum: jax.Array  # the hold's sum and count of cycle metabolic power
-  hold_n: jax.Array
-  condition_t0: jax.Array  # trial time at which the walked timing began, s
+  rings: Rings
+  hold: Hold
   resp: "Breathing"  # the respirometry (a ring of one, unused, without it)
 
 
@@ -277,12 +313,14 @@ def init(cfg: ProtocolConfig, p: ProtocolParams, key) -> ProtocolState:
   resp = Breathing(y=nan0, x=nan0, t=z, next_breath=jnp.asarray(cfg.respirometry.breath_s, jnp.float32),
                    breath_t=jnp.full((ring_b,), jnp.nan), breath_y=jnp.full((ring_b,), jnp.nan), n=zi)
   return ProtocolState(
-      phase=jnp.asarray(ZERO_TORQUE), t_assist_start=z, t_stop=jnp.asarray(jnp.nan, jnp.float32),
-      cycles_in_phase=zi, window_sum=z, window_n=zi, window_metabolic=z, window_gluteus=z, timing=timing, in_tol=zi,
-      n_updates=zi, converged=jnp.zeros((), bool), last_eta=jnp.asarray(jnp.nan, jnp.float32),
+      stage=Stage(phase=jnp.asarray(ZERO_TORQUE), cycles=zi, t_assist_start=z, t_stop=jnp.asarray(jnp.nan, jnp.float32),
+                  condition_t0=z),
+      learner=Learner(timing=timing, in_tol=zi, n_updates=zi, converged=jnp.zeros((), bool),
+                      last_eta=jnp.asarray(jnp.nan, jnp.float32)),
+      window=WindowSums(eta=z, n=zi, metabolic=z, gluteus=z),
       records=Records(nan, nan, nan, jnp.full((cap, 2), jnp.nan), nan, nan, nan, nan), personalizer=pz_state,
-      ring_zt=ring(), ring_as=ring(), n_zt=zi, n_as=zi, hold_until=nan0, hold_sum=z, hold_n=zi,
-      condition_t0=z, resp=resp)
+      rings=Rings(zero_torque=ring(), assisted=ring(), n_zero_torque=zi, n_assisted=zi),
+      hold=Hold(until=nan0, metabolic=z, n=zi), resp=resp)
 
 
 def on_window(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, eta_bar, time_s, key,
@@ -298,18 +336,19 @@ def on_window(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, eta_bar,
   window_in_tol = jnp.abs(eta_bar - p.eta_target) <= p.stop_tol
   # The stopping rule's count: only updates at or after `stop_after_s` (0: all, the paper's rule; a
   # change run sets the event's time, so it stops once it re-holds: `report.hold_time`'s test).
-  in_tol = jnp.where(window_in_tol & (time_s >= p.stop_after_s), s.in_tol + 1, 0)
+  ln, st = s.learner, s.stage
+  in_tol = jnp.where(window_in_tol & (time_s >= p.stop_after_s), ln.in_tol + 1, 0)
   window = Window(do=do, eta_bar=eta_bar, x=x, cost=((eta_bar - p.eta_target) / p.stop_tol) ** 2,
-                  in_tol=window_in_tol, timing=s.timing, time_s=jnp.asarray(time_s, jnp.float32),
-                  condition_t0=s.condition_t0, breath_t=s.resp.breath_t, breath_y=s.resp.breath_y)
+                  in_tol=window_in_tol, timing=ln.timing, time_s=jnp.asarray(time_s, jnp.float32),
+                  condition_t0=st.condition_t0, breath_t=s.resp.breath_t, breath_y=s.resp.breath_y)
   pz = cfg.personalizer.make()
   pz_state, new_timing = pz.tell_ask(p.personalizer, problem(p), s.personalizer, window, key)
   stop = in_tol >= p.stop_count if pz.stop is None else pz.stop(pz_state)
-  applied = new_timing - s.timing
+  applied = new_timing - ln.timing
   if pz.stop is None:  # the η̄ rule stops at the timing that held; a method's own rule at its answer
-    new_timing = jnp.where(stop, s.timing, new_timing)
+    new_timing = jnp.where(stop, ln.timing, new_timing)
     applied = jnp.where(stop, 0.0, applied)
-  k = s.n_updates
+  k = ln.n_updates
   r = s.records
   kk = jnp.clip(k, 0, cfg.capacity - 1)
   put = lambda arr, v: arr.at[kk].set(jnp.where(do & (k < cfg.capacity), v, arr[kk]))
@@ -318,9 +357,10 @@ def on_window(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, eta_bar,
       t_peak=put(r.t_peak, new_timing[0]), t_offset=put(r.t_offset, new_timing[1]),
       metabolic_w=put(r.metabolic_w, effort[0]), gluteus_rms=put(r.gluteus_rms, effort[1]))
   new = s.replace(
-      timing=new_timing, in_tol=in_tol, n_updates=k + 1, converged=stop, last_eta=eta_bar,
-      records=records, personalizer=pz_state, t_stop=jnp.where(stop, time_s, s.t_stop),
-      condition_t0=jnp.where(jnp.any(new_timing != s.timing), time_s, s.condition_t0))
+      learner=Learner(timing=new_timing, in_tol=in_tol, n_updates=k + 1, converged=stop, last_eta=eta_bar),
+      records=records, personalizer=pz_state,
+      stage=st.replace(t_stop=jnp.where(stop, time_s, st.t_stop),
+                       condition_t0=jnp.where(jnp.any(new_timing != ln.timing), time_s, st.condition_t0)))
   new = _end(cfg, new, stop, time_s)
   return jax.tree.map(lambda a, b: jnp.where(do, a, b), new, s)
 
@@ -328,9 +368,9 @@ def on_window(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, eta_bar,
 def _end(cfg: ProtocolConfig, s: ProtocolState, end, time_s) -> ProtocolState:
   """The learning's end where `end`: the final hold (`final_hold_s` > 0) or done."""
   if cfg.final_hold_s > 0:
-    return s.replace(phase=jnp.where(end, HOLD, s.phase),
-                     hold_until=jnp.where(end, time_s + cfg.final_hold_s, s.hold_until))
-  return s.replace(phase=jnp.where(end, DONE, s.phase))
+    return s.replace(stage=s.stage.replace(phase=jnp.where(end, HOLD, s.stage.phase)),
+                     hold=s.hold.replace(until=jnp.where(end, time_s + cfg.final_hold_s, s.hold.until)))
+  return s.replace(stage=s.stage.replace(phase=jnp.where(end, DONE, s.stage.phase)))
 
 
 def _breathe(cfg: ProtocolConfig, r: Breathing, event, cycle_metabolic_w, time_s, key) -> Breathing:
@@ -358,46 +398,72 @@ def _push(ring: metrics.CycleMetrics, n, row: metrics.CycleMetrics, do):
 
 def on_cycle(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, event, cycle: metrics.CycleMetrics,
              time_s, key) -> ProtocolState:
-  """Bookkeeping at a detected, complete gait cycle of the learner side (masked by `event`)."""
-  in_zt, in_as = event & (s.phase == ZERO_TORQUE), event & (s.phase == ASSIST)
+  """Bookkeeping at a detected, complete gait cycle of the learner side (masked by `event`): the
+  respirometry, the rings and the hold, the phase's start, the learning window, the cap."""
+  in_zt, in_as = event & (s.stage.phase == ZERO_TORQUE), event & (s.stage.phase == ASSIST)
   if cfg.measures_metabolic:
     s = s.replace(resp=_breathe(cfg, s.resp, event, cycle.metabolic_w, time_s, jax.random.fold_in(key, 1)))
-  ring_zt, n_zt = _push(s.ring_zt, s.n_zt, cycle, in_zt)
-  if cfg.final_hold_s > 0:  # the hold's cycles are assisted cycles too; its cost is summed apart
-    in_hold = event & (s.phase == HOLD)
-    ring_as, n_as = _push(s.ring_as, s.n_as, cycle, in_as | in_hold)
-    s = s.replace(hold_sum=s.hold_sum + jnp.where(in_hold, cycle.metabolic_w, 0.0),
-                  hold_n=s.hold_n + in_hold.astype(jnp.int32))
-  else:
-    ring_as, n_as = _push(s.ring_as, s.n_as, cycle, in_as)
-  s = s.replace(ring_zt=ring_zt, n_zt=n_zt, ring_as=ring_as, n_as=n_as,
-                cycles_in_phase=s.cycles_in_phase + event.astype(jnp.int32))
-  # Zero-torque → assisted at the first cycle start after zero_torque_s.
-  start = in_zt & (time_s >= p.zero_torque_s)
-  s = s.replace(phase=jnp.where(start, ASSIST, s.phase),
-                t_assist_start=jnp.where(start, time_s, s.t_assist_start),
-                cycles_in_phase=jnp.where(start, 0, s.cycles_in_phase),
-                condition_t0=jnp.where(start, time_s, s.condition_t0))
-  # Learning windows once the ramp is complete.
-  eta = cycle.eta
-  learning = in_as & (s.cycles_in_phase > cfg.ramp_cycles)
-  wsum = s.window_sum + jnp.where(learning, eta, 0.0)
-  wn = s.window_n + learning.astype(jnp.int32)
-  wmet = s.window_metabolic + jnp.where(learning, cycle.metabolic_w, 0.0)
-  wglu = s.window_gluteus + jnp.where(learning, cycle.gluteus_rms, 0.0)
-  closes = learning & (wn >= p.window_cycles)
-  s = s.replace(window_sum=jnp.where(closes, 0.0, wsum), window_n=jnp.where(closes, 0, wn),
-                window_metabolic=jnp.where(closes, 0.0, wmet), window_gluteus=jnp.where(closes, 0.0, wglu))
-  wnf = jnp.maximum(wn, 1)
-  s = on_window(cfg, p, s, wsum / wnf, time_s, key, do=closes, effort=(wmet / wnf, wglu / wnf))
-  # The cap on assisted walking.
-  over = (s.phase == ASSIST) & (time_s - s.t_assist_start >= p.max_assist_s)
-  recommend = cfg.personalizer.make().recommend
-  if recommend is not None:  # the method's answer, not its last candidate, is walked after the cap
-    s = s.replace(timing=jnp.where(over, recommend(s.personalizer, problem(p), s.timing), s.timing))
-  s = _end(cfg, s.replace(t_stop=jnp.where(over, time_s, s.t_stop)), over, time_s)
+  s = _count_cycle(cfg, s, event, in_zt, in_as, cycle)
+  s = _start_assistance(p, s, in_zt, time_s)
+  s = _learn(cfg, p, s, in_as, cycle, time_s, key)
+  return _cap(cfg, p, s, time_s)
+
+
+def _count_cycle(cfg: ProtocolConfig, s: ProtocolState, event, in_zt, in_as, cycle) -> ProtocolState:
+  """The cycle into its ring (the hold's cycles are assisted cycles too; its cost is summed apart)
+  and the phase's cycle count."""
+  r = s.rings
+  ring_zt, n_zt = _push(r.zero_torque, r.n_zero_torque, cycle, in_zt)
   if cfg.final_hold_s > 0:
-    s = s.replace(phase=jnp.where((s.phase == HOLD) & (time_s >= s.hold_until), DONE, s.phase))
+    in_hold = event & (s.stage.phase == HOLD)
+    ring_as, n_as = _push(r.assisted, r.n_assisted, cycle, in_as | in_hold)
+    s = s.replace(hold=s.hold.replace(metabolic=s.hold.metabolic + jnp.where(in_hold, cycle.metabolic_w, 0.0),
+                                      n=s.hold.n + in_hold.astype(jnp.int32)))
+  else:
+    ring_as, n_as = _push(r.assisted, r.n_assisted, cycle, in_as)
+  return s.replace(rings=Rings(zero_torque=ring_zt, assisted=ring_as, n_zero_torque=n_zt, n_assisted=n_as),
+                   stage=s.stage.replace(cycles=s.stage.cycles + event.astype(jnp.int32)))
+
+
+def _start_assistance(p: ProtocolParams, s: ProtocolState, in_zt, time_s) -> ProtocolState:
+  """Zero torque → assisted at the first cycle start after `zero_torque_s`."""
+  start = in_zt & (time_s >= p.zero_torque_s)
+  st = s.stage
+  return s.replace(stage=st.replace(phase=jnp.where(start, ASSIST, st.phase),
+                                    t_assist_start=jnp.where(start, time_s, st.t_assist_start),
+                                    cycles=jnp.where(start, 0, st.cycles),
+                                    condition_t0=jnp.where(start, time_s, st.condition_t0)))
+
+
+def _learn(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, in_as, cycle, time_s, key) -> ProtocolState:
+  """The learning window (once the ramp is complete): the cycle summed in, and where the window
+  closes, its action update (`on_window`) and the sums reset."""
+  w = s.window
+  learning = in_as & (s.stage.cycles > cfg.ramp_cycles)
+  wsum = w.eta + jnp.where(learning, cycle.eta, 0.0)
+  wn = w.n + learning.astype(jnp.int32)
+  wmet = w.metabolic + jnp.where(learning, cycle.metabolic_w, 0.0)
+  wglu = w.gluteus + jnp.where(learning, cycle.gluteus_rms, 0.0)
+  closes = learning & (wn >= p.window_cycles)
+  s = s.replace(window=WindowSums(eta=jnp.where(closes, 0.0, wsum), n=jnp.where(closes, 0, wn),
+                                  metabolic=jnp.where(closes, 0.0, wmet), gluteus=jnp.where(closes, 0.0, wglu)))
+  wnf = jnp.maximum(wn, 1)
+  return on_window(cfg, p, s, wsum / wnf, time_s, key, do=closes, effort=(wmet / wnf, wglu / wnf))
+
+
+def _cap(cfg: ProtocolConfig, p: ProtocolParams, s: ProtocolState, time_s) -> ProtocolState:
+  """The cap on assisted walking (the method's answer, not its last candidate, walked after it),
+  and the final hold's end."""
+  over = (s.stage.phase == ASSIST) & (time_s - s.stage.t_assist_start >= p.max_assist_s)
+  recommend = cfg.personalizer.make().recommend
+  if recommend is not None:
+    timing = s.learner.timing
+    s = s.replace(learner=s.learner.replace(timing=jnp.where(over, recommend(s.personalizer, problem(p), timing),
+                                                             timing)))
+  s = _end(cfg, s.replace(stage=s.stage.replace(t_stop=jnp.where(over, time_s, s.stage.t_stop))), over, time_s)
+  if cfg.final_hold_s > 0:
+    phase = s.stage.phase
+    s = s.replace(stage=s.stage.replace(phase=jnp.where((phase == HOLD) & (time_s >= s.hold.until), DONE, phase)))
   return s
 
 
@@ -423,10 +489,19 @@ class TrialResult:
 def inputs(cfg: ProtocolConfig, s: ProtocolState) -> sim.SimInputs:
   """What the protocol sets for the next block of steps: the mode of its phase, the timing it owns,
   its sides and ramp."""
-  return sim.SimInputs(mode=jnp.where((s.phase == ASSIST) | (s.phase == HOLD), sim.ASSIST, sim.ZERO_TORQUE),
+  phase = s.stage.phase
+  return sim.SimInputs(mode=jnp.where((phase == ASSIST) | (phase == HOLD), sim.ASSIST, sim.ZERO_TORQUE),
                        assist_sides=jnp.asarray(cfg.assist_sides),
-                       timing_pct=jnp.broadcast_to(s.timing, (2, 2)),
+                       timing_pct=jnp.broadcast_to(s.learner.timing, (2, 2)),
                        ramp_cycles=jnp.asarray(cfg.ramp_cycles, jnp.float32))
+
+
+@pytree
+class CycleEvent:
+  """What a block of steps carries for the protocol: whether a learner-side cycle completed in it,
+  and the last completed cycle's metrics (`on_cycle`'s input)."""
+  seen: jax.Array
+  cycle: metrics.CycleMetrics
 
 
 @pytree
@@ -461,7 +536,7 @@ def start(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams, 
   k_sim, k_proto, k_loop = jax.random.split(key, 3)
   ps = init(cfg, p, k_proto)
   ss = plant(cfg).init(m, sim_params, inputs(cfg, ps), k_sim)
-  return Loop(ss=ss, ps=ps, blocks=jnp.zeros((), jnp.int32), key=k_loop, initial=ps.timing)
+  return Loop(ss=ss, ps=ps, blocks=jnp.zeros((), jnp.int32), key=k_loop, initial=ps.learner.timing)
 
 
 def advance(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams, loop: Loop,
@@ -485,25 +560,25 @@ def advance(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams
       ss, out = step(m, sim_params, ss, u, k)
       cyc = out.cycle
       hit = cyc.complete[side]
-      new_ev = (
-        ev[0] | hit,
-        jnp.where(hit, cyc.eta[side], ev[1]),
-        jnp.where(hit, cyc.peak_power_w[side], ev[2]),
-        jnp.where(hit, out.effort_rms_nm[side], ev[3]),
-      ) + tuple(jnp.where(hit, getattr(out.muscle, f)[side], ev[4 + j]) for j, f in enumerate(metrics.MUSCLE_FIELDS))
-      return (ss, new_ev, u), None
-    ev0 = (jnp.zeros((), bool),) + tuple(jnp.zeros(()) for _ in range(3 + len(metrics.MUSCLE_FIELDS)))
+      now = metrics.CycleMetrics(cyc.eta[side], cyc.peak_power_w[side], out.effort_rms_nm[side],
+                                 *(getattr(out.muscle, f)[side] for f in metrics.MUSCLE_FIELDS))
+      ev = CycleEvent(seen=ev.seen | hit, cycle=jax.tree.map(lambda v, old: jnp.where(hit, v, old), now, ev.cycle))
+      return (ss, ev, u), None
+    n_fields = len(dataclasses.fields(metrics.CycleMetrics))
+    ev0 = CycleEvent(seen=jnp.zeros((), bool), cycle=metrics.CycleMetrics(*(jnp.zeros(()) for _ in range(n_fields))))
     (ss, ev, _), _ = jax.lax.scan(body, (ss, ev0, inputs(cfg, ps)), jax.random.split(k_steps, sim.BLOCK_STEPS),
                                   unroll=sim.scan_unroll())
-    ps = on_cycle(cfg, p, ps, ev[0] & (ps.phase != DONE), metrics.CycleMetrics(*ev[1:]), ss.time_s, k_learn)
+    ps = on_cycle(cfg, p, ps, ev.seen & (ps.stage.phase != DONE), ev.cycle, ss.time_s, k_learn)
     if cfg.human == "walker":  # a walker that fell ends its protocol there (its fall is in the results)
-      fell = _fallen(cfg, ss) & (ps.phase != DONE)
-      ps = ps.replace(phase=jnp.where(fell, DONE, ps.phase), t_stop=jnp.where(fell, ss.time_s, ps.t_stop))
+      st = ps.stage
+      fell = _fallen(cfg, ss) & (st.phase != DONE)
+      ps = ps.replace(stage=st.replace(phase=jnp.where(fell, DONE, st.phase),
+                                       t_stop=jnp.where(fell, ss.time_s, st.t_stop)))
     return ss, ps, i + 1, key
 
   def cond(carry):
     _, ps, i, _ = carry
-    return (ps.phase != DONE) & (i < until_blocks)
+    return (ps.stage.phase != DONE) & (i < until_blocks)
 
   ss, ps, i, key = jax.lax.while_loop(cond, block, (loop.ss, loop.ps, loop.blocks, loop.key))
   return Loop(ss=ss, ps=ps, blocks=i, key=key, initial=loop.initial)
@@ -511,7 +586,7 @@ def advance(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams
 
 def running(loop: Loop) -> jax.Array:
   """Whether the subject's protocol has not stopped (it goes on in the next `advance`, if any)."""
-  return loop.ps.phase != DONE
+  return loop.ps.stage.phase != DONE
 
 
 def run(cfg: ProtocolConfig, m, sim_params: sim.SimParams, p: ProtocolParams, key,
@@ -526,13 +601,14 @@ def finish(cfg: ProtocolConfig, loop: Loop) -> TrialResult:
   ss, ps, initial = loop.ss, loop.ps, loop.initial
   pz = cfg.personalizer.make()
   mean = lambda ring: jax.tree.map(lambda r: jnp.nanmean(r, 0), ring)
+  st, ln, hold = ps.stage, ps.learner, ps.hold
   return TrialResult(
-      records=ps.records, converged=ps.converged, action_updates=ps.n_updates,
-      assisted_time_s=jnp.where((ps.phase == DONE) | (ps.phase == HOLD), ps.t_stop, ss.time_s) - ps.t_assist_start,
-      t_peak=ps.timing[0], t_offset=ps.timing[1], eta_final=ps.last_eta, initial_timing=initial,
-      assisted=mean(ps.ring_as), zero_torque=mean(ps.ring_zt), sim_time_s=ss.time_s,
-      hold_metabolic_w=jnp.where(ps.hold_n > 0, ps.hold_sum / jnp.maximum(ps.hold_n, 1), jnp.nan),
-      t_assist_start_s=ps.t_assist_start,
+      records=ps.records, converged=ln.converged, action_updates=ln.n_updates,
+      assisted_time_s=jnp.where((st.phase == DONE) | (st.phase == HOLD), st.t_stop, ss.time_s) - st.t_assist_start,
+      t_peak=ln.timing[0], t_offset=ln.timing[1], eta_final=ln.last_eta, initial_timing=initial,
+      assisted=mean(ps.rings.assisted), zero_torque=mean(ps.rings.zero_torque), sim_time_s=ss.time_s,
+      hold_metabolic_w=jnp.where(hold.n > 0, hold.metabolic / jnp.maximum(hold.n, 1), jnp.nan),
+      t_assist_start_s=st.t_assist_start,
       personalizer=pz.report(ps.personalizer), human=_human_report(cfg, ss))
 
 

@@ -53,12 +53,14 @@ def windows(cfg: protocol.ProtocolConfig, p: protocol.ProtocolParams, key, n_win
   landscape). Returns (final ProtocolState, (n_windows, 2) timings walked)."""
   eta_of = eta_of or eta_function()
   k0, key = jax.random.split(key)
-  s = protocol.init(cfg, p, k0).replace(phase=jnp.asarray(protocol.ASSIST))
+  s = protocol.init(cfg, p, k0)
+  s = s.replace(stage=s.stage.replace(phase=jnp.asarray(protocol.ASSIST)))
   def body(s, k):
     k1, k2 = jax.random.split(k)
-    walked = s.timing
+    walked = s.learner.timing
     eta = eta_of(walked) + noise * jax.random.normal(k1)
-    s = protocol.on_window(cfg, p, s, eta, s.n_updates.astype(jnp.float32) * WINDOW_S, k2, do=s.phase != protocol.DONE)
+    s = protocol.on_window(cfg, p, s, eta, s.learner.n_updates.astype(jnp.float32) * WINDOW_S, k2,
+                           do=s.stage.phase != protocol.DONE)
     return s, walked
   return jax.lax.scan(body, s, jax.random.split(key, n_windows))
 
@@ -83,12 +85,12 @@ def trial(cfg: protocol.ProtocolConfig, p: protocol.ProtocolParams, key, duratio
     k1, k2 = jax.random.split(k)
     t = (i + 1).astype(jnp.float32) * block_s
     event = (i + 1) % every == 0  # in whole blocks: float floors of t / stride miss cycles under jit
-    assisted = (s.phase == protocol.ASSIST) | (s.phase == protocol.HOLD)
-    cycle = metrics.CycleMetrics(eta=jnp.where(assisted, eta_of(s.timing) + noise * jax.random.normal(k1), 0.0),
+    assisted = (s.stage.phase == protocol.ASSIST) | (s.stage.phase == protocol.HOLD)
+    cycle = metrics.CycleMetrics(eta=jnp.where(assisted, eta_of(s.learner.timing) + noise * jax.random.normal(k1), 0.0),
                                  peak_positive_power_w=nan, human_effort_nm=nan,
-                                 metabolic_w=jnp.where(assisted, cost_of(s.timing), zero_torque_w),
+                                 metabolic_w=jnp.where(assisted, cost_of(s.learner.timing), zero_torque_w),
                                  gluteus_rms=nan, gluteus_peak=nan, activation_sq=nan, flexor_rms_nm=nan,
                                  reserve_rms_nm=nan)
-    s = protocol.on_cycle(cfg, p, s, event & (s.phase != protocol.DONE), cycle, t, k2)
-    return s, s.timing
+    s = protocol.on_cycle(cfg, p, s, event & (s.stage.phase != protocol.DONE), cycle, t, k2)
+    return s, s.learner.timing
   return jax.lax.scan(body, s, (jnp.arange(n), jax.random.split(key, n)))
