@@ -7,7 +7,7 @@ its subjects stop, `experiment.stream`), from two measured things only:
   256 adults under BO, the main job's personalizer: results/heldout256/test/bayesopt/study.nc),
 
 plus one compile per loop width (`--compile-s`, measured: `hipexo bench`'s full_compile_s). The
-model is `core.progress`'s (the ETA's): `_loop_wall` of each chunk, Monte Carlo over which
+model is `core.progress`'s (the ETA's): `loop_wall` of each chunk, Monte Carlo over which
 subjects land in which chunk.
 
   python sims/chunk_choice.py --subjects 48 --out results/chunk_choice.json
@@ -53,7 +53,7 @@ def main(argv=None):
           size = len(part)
           if size not in compiled:
             wall, compiled = wall + a.compile_s, compiled | {size}
-          wall += progress._loop_wall(part, size, us(size), sched, 0.0, compiled)
+          wall += progress.loop_wall(part, size, us(size), sched, 0.0, compiled)
           # widths compiled during the chunk (the compaction's): counted once over the study
           w = size
           for k in range(size - 1, 0, -1):

@@ -15,13 +15,13 @@ def test_a_compacting_loop_is_costed_width_by_width():
   0.25), then 1 (width 1: 1 s at 0.125) = 5.375 s; without compaction 8 s; each new width's
   compile added once."""
   finish = np.arange(1.0, 9.0)
-  assert progress._loop_wall(finish, 8, 1.0, HALVING, 0.0, set()) == pytest.approx(4 + 2 * 0.5 + 0.25 + 0.125)
-  assert progress._loop_wall(finish, 8, 1.0, progress.Schedule(), 0.0, set()) == pytest.approx(8.0)
+  assert progress.loop_wall(finish, 8, 1.0, HALVING, 0.0, set()) == pytest.approx(4 + 2 * 0.5 + 0.25 + 0.125)
+  assert progress.loop_wall(finish, 8, 1.0, progress.Schedule(), 0.0, set()) == pytest.approx(8.0)
   with_compile = progress.Schedule(HALVING.width_of, HALVING.relative_cost, 0.5, compile_s=10.0)
   # widths 2 and 1
-  assert progress._loop_wall(finish, 8, 1.0, with_compile, 0.0, {4}) == pytest.approx(5.375 + 2 * 10.0)
+  assert progress.loop_wall(finish, 8, 1.0, with_compile, 0.0, {4}) == pytest.approx(5.375 + 2 * 10.0)
   # nothing compacts while subjects are queued (before `open_at`)
-  assert progress._loop_wall(finish, 8, 1.0, HALVING, 8.0, set()) == pytest.approx(8.0)
+  assert progress.loop_wall(finish, 8, 1.0, HALVING, 8.0, set()) == pytest.approx(8.0)
 
 
 def test_the_expected_remaining_time_of_chunks_to_come():

@@ -123,27 +123,6 @@ def _ctrl_overrides(args) -> dict:
   return {"velocity_cutoff_hz": args.velocity_cutoff_hz}
 
 
-def _gap_summary(ds, measure: str, mask) -> dict:
-  """Medians over the subjects in `mask` of what a landscape dataset says of effort `measure`."""
-  def med(name, sel=None):
-    v = ds[f"{measure}_{name}"].values[mask if sel is None else mask & sel]
-    v = v[np.isfinite(v)]
-    return float(np.median(v)) if len(v) else None
-  with np.errstate(all="ignore"):
-    red = 1.0 - ds[f"{measure}_optimum"].values / ds[f"{measure}_zero"].values
-    red_c = 1.0 - ds[f"{measure}_contour"].values / ds[f"{measure}_zero"].values
-  finite = lambda v: v[mask & np.isfinite(v)]
-  return {
-    "median_optimum_reduction": float(np.median(finite(red))) if finite(red).size else None,
-    "median_contour_reduction": float(np.median(finite(red_c))) if finite(red_c).size else None,
-    "median_share_at_contour": med("share_contour"),
-    "median_share_at_best_contour_point": med("share_contour_best"),
-    "optimum_at_bound_fraction": float(ds[f"{measure}_optimum_at_bound"].values[mask].mean()) if mask.any() else None,
-    "median_optimum_t_peak": med("optimum_t_peak"),
-    "median_optimum_t_offset": med("optimum_t_offset"),
-  }
-
-
 def cmd_population_landscape(args):
   if args.cycles < 10:
     raise ValueError(f"cycles={args.cycles!r} is not allowed: must be >= 10 (two 5-cycle windows) for a population")
@@ -156,20 +135,9 @@ def cmd_population_landscape(args):
   dataset.write(ds, out / "landscapes.nc")
   plots.landscapes(ds, out / "landscapes.png")
   plots.proxy_gap(ds, out / "proxy_gap.png")
+  summary = {**effort.population_summary(ds, landscapes.EFFORTS), "adapted": bool(args.adapted),
+             "warmup_cycles": warmup}
   reach = ds["reachable"].values.astype(bool)
-  everyone = np.ones_like(reach)
-  mass = ds["body_mass_kg"].values
-  summary = {
-    "subjects": int(ds.sizes["subject"]),
-    "reachable_fraction": float(reach.mean()),
-    "median_p_hold_reachable": float(np.nanmedian(ds["p_hold"].values[reach])) if reach.any() else None,
-    "median_window_sd_reachable": float(np.nanmedian(ds["window_sd_near"].values[reach])) if reach.any() else None,
-    "median_distance_from_generic_pct": float(np.nanmedian(ds["distance_pct"].values[reach])) if reach.any() else None,
-    "median_zero_torque_metabolic_w_kg": float(np.median(ds["zero_metabolic_w"].values / mass)),
-    **{measure: _gap_summary(ds, measure, everyone) for measure in landscapes.EFFORTS},
-    "adapted": bool(args.adapted),
-    "warmup_cycles": warmup,
-  }
   if _write_result(args, "landscapes.json", summary):
     return
   print(f"{summary['subjects']} subjects ({args.preset}, seed {args.seed}, adaptation "
@@ -192,19 +160,6 @@ def cmd_population_landscape(args):
   print(f"wrote {out}/landscapes.nc, landscapes.png, proxy_gap.png, landscapes.json")
 
 
-def _landscape_effort(land, eta_target: float = 0.16) -> dict:
-  """One subject's effort analysis of `evaluate.landscape`'s grids (`report.effort`): per measure
-  its zero-torque value, optimum (grid and refined) and the value at the eta_t contour point
-  nearest (25, 35) %."""
-  out = {}
-  for measure, key, zkey in (("metabolic", "metabolic_w", "metabolic_w"), ("extensor", "human_effort", "human_effort")):
-    one = {k: np.asarray(v)[None] for k, v in land.items() if k not in ("peak_pct", "offset_pct", "zero_torque")}
-    one.update(peak_pct=np.asarray(land["peak_pct"], float), offset_pct=np.asarray(land["offset_pct"], float))
-    g = effort.proxy_gap(one, key, [land["zero_torque"][zkey]], eta_target)
-    out[measure] = {k: (bool(v[0]) if v.dtype == bool else float(v[0])) for k, v in g.items()}
-  return out
-
-
 def cmd_landscape(args):
   if args.cycles is None:
     args.cycles = 20 if args.preset else 10
@@ -214,7 +169,7 @@ def cmd_landscape(args):
     raise ValueError("adapted, warmup, first: allowed only with --preset")
   subject = _subject(args)
   land = evaluate.landscape(subject, n_cycles=args.cycles, seed=args.seed, ctrl=_ctrl_overrides(args))
-  gap = _landscape_effort(land)
+  gap = effort.landscape_effort(land)
   out = {
     k: (np.asarray(v).tolist() if k not in ("peak_pct", "offset_pct", "zero_torque") else v) for k, v in land.items()
   }

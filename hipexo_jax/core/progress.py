@@ -190,7 +190,7 @@ class Schedule:
     return float(np.clip(rate / self.reference_rate(width), 0.5, 4.0))
 
 
-def _loop_wall(finish, width: int, rate: float, sched: Schedule, open_at: float, compiled: set) -> float:
+def loop_wall(finish, width: int, rate: float, sched: Schedule, open_at: float, compiled: set) -> float:
   """Wall time of a loop of `width` lanes whose lanes finish at loop times `finish` (s from now),
   at `rate` wall s per loop s at `width`; past `open_at` (nothing queued) it compacts by `sched`."""
   finish = np.sort(np.asarray(finish, float))
@@ -235,9 +235,9 @@ def expected_remaining_s(ends: EndTimes, walking_t, queued: int, lanes: int, chu
   for _ in range(draws):
     res = ends.sample(rng, len(walking_t), walking_t, walking_t) - walking_t if len(walking_t) else np.zeros(0)
     if chunked:
-      wall = _loop_wall(res, width, rate, sched, 0.0, set(compiled))
+      wall = loop_wall(res, width, rate, sched, 0.0, set(compiled))
       for size in chunks_left:
-        wall += _loop_wall(ends.sample(rng, size, 0.0, walking_t), lanes, full_rate, sched, 0.0, set(compiled))
+        wall += loop_wall(ends.sample(rng, size, 0.0, walking_t), lanes, full_rate, sched, 0.0, set(compiled))
     else:
       free = np.sort(np.concatenate([res, np.zeros(max(width - len(res), 0))]))[:max(width, 1)]
       open_at = 0.0
@@ -245,7 +245,7 @@ def expected_remaining_s(ends: EndTimes, walking_t, queued: int, lanes: int, chu
         open_at = free[0]  # the last job is given a lane when the queue empties
         free[0] += d
         free.sort()
-      wall = _loop_wall(free[free > 0] if queued or len(res) else free, width, rate, sched, open_at, set(compiled))
+      wall = loop_wall(free[free > 0] if queued or len(res) else free, width, rate, sched, open_at, set(compiled))
     walls.append(wall)
   return float(np.quantile(walls, quantile))
 

@@ -9,7 +9,7 @@ Timeline, per subject and asynchronous across subjects (each follows its own det
    sample (x, u, U, x′) and one action update (u = K x + exploration, I ← I + u); every
    `update_period` samples a policy update (LSPI, `lspi.py`); an action that leaves the timing
    bounds keeps the old timings (paper, Trial 3) or, with `out_of_bounds="clip"`, is clipped.
-   The personalizer is pluggable (`personalizer.py`): at every window it gets the same η̄ and
+   The personalizer is pluggable (`personalize/base.py`): at every window it gets the same η̄ and
    sets the next timing; LSPI is the paper's;
 3. stop when |η̄ − η_t| <= `stop_tol` for `stop_count` consecutive action updates (converged; a
    personalizer with a stopping rule of its own, `Personalizer.stop`, decides instead), or
@@ -74,7 +74,7 @@ def _method(name, value):
 class ProtocolConfig:
   """The experiment's settings, each with its allowed range. Defaults are the paper's where it
   gives them. The personalizer (default: the paper's LSPI) is a config of its own
-  (`personalizers.py`), with its own settings."""
+  (`personalize/registry.py`), with its own settings."""
   alpha: float = field(7.0, Range(0.0, 1e3, lo_open=True))  # eq. 3
   eta_target: float = field(0.16, Range(0.0, 1.0, lo_open=True, hi_open=True))  # η_t, eq. 3
   window_cycles: int = field(5, Integer(1))  # cycles averaged per state / action update

@@ -52,7 +52,7 @@ class CMAState:
   generation: jax.Array
 
 
-def _repair(bounds, min_gap, u):
+def repair(bounds, min_gap, u):
   """Clips a normalized candidate into the bounds and the minimum gap."""
   lo, hi = bounds[:, 0], bounds[:, 1]
   t = lo + jnp.clip(u, 0.0, 1.0) * (hi - lo)
@@ -65,7 +65,7 @@ def sample(bounds, min_gap, mean, sigma, cov, key):
   vals, vecs = jnp.linalg.eigh(cov)
   z = jax.random.normal(key, (LAMBDA, N))
   y = (z * jnp.sqrt(jnp.maximum(vals, 1e-12))) @ vecs.T
-  return jax.vmap(lambda c: _repair(bounds, min_gap, c))(mean + sigma * y)
+  return jax.vmap(lambda c: repair(bounds, min_gap, c))(mean + sigma * y)
 
 
 def init(bounds, min_gap, timing0, sigma0, key) -> CMAState:

@@ -240,7 +240,7 @@ def policy_update(params: LSPIParams, state: LearnerState, window=False,
       rejected_in_row=keep(in_row, state.rejected_in_row)), do & accepted
 
 
-# --- LSPI as a personalizer (`personalizer.py`): the paper's learner on the protocol's windows.
+# --- LSPI as a personalizer (`personalize/base.py`): the paper's learner on the protocol's windows.
 
 @pytree
 class PersonalizerState:

@@ -226,7 +226,7 @@ class MetabolicCMAESConfig(_MetabolicConfig):
 
     def recommend(s: MetCMAState, problem: Problem, timing=None):
       lo, hi = problem.bounds[:, 0], problem.bounds[:, 1]
-      return lo + cmaes._repair(problem.bounds, problem.min_gap_pct, s.es.mean) * (hi - lo)
+      return lo + cmaes.repair(problem.bounds, problem.min_gap_pct, s.es.mean) * (hi - lo)
 
     def update(a):
       s, problem, w, key = a

@@ -204,3 +204,56 @@ def predictability(y, features: dict, folds: int = 10, seed: int = 0) -> dict:
   r2 = lambda p, ref: 1 - sse(p) / sse(ref) if sse(ref) > 0 else np.nan  # undefined where y does not vary
   return {"subjects": int(n), "cv_r2": r2(pred, base), "r2": r2(A @ coef, np.full(n, y.mean())),
           "coefficients": {k: float(c) for k, c in zip(features, coef[1:])}, "cv_predictions": held_out}
+
+
+def gap_summary(ds, measure: str, mask) -> dict:
+  """Medians over the subjects in `mask` of what a landscape dataset says of effort `measure`."""
+  def med(name, sel=None):
+    v = ds[f"{measure}_{name}"].values[mask if sel is None else mask & sel]
+    v = v[np.isfinite(v)]
+    return float(np.median(v)) if len(v) else None
+  with np.errstate(all="ignore"):
+    red = 1.0 - ds[f"{measure}_optimum"].values / ds[f"{measure}_zero"].values
+    red_c = 1.0 - ds[f"{measure}_contour"].values / ds[f"{measure}_zero"].values
+  finite = lambda v: v[mask & np.isfinite(v)]
+  return {
+    "median_optimum_reduction": float(np.median(finite(red))) if finite(red).size else None,
+    "median_contour_reduction": float(np.median(finite(red_c))) if finite(red_c).size else None,
+    "median_share_at_contour": med("share_contour"),
+    "median_share_at_best_contour_point": med("share_contour_best"),
+    "optimum_at_bound_fraction": float(ds[f"{measure}_optimum_at_bound"].values[mask].mean()) if mask.any() else None,
+    "median_optimum_t_peak": med("optimum_t_peak"),
+    "median_optimum_t_offset": med("optimum_t_offset"),
+  }
+
+
+def population_summary(ds, measures) -> dict:
+  """What a population's landscape dataset (`experiment.landscapes.population`) says, as medians:
+  how many can reach eta_t inside the bounds, how steady a window is there, how far the contour lies
+  from the paper's timing, the zero-torque cost, and per effort measure in `measures` its
+  `gap_summary` over everyone."""
+  reach = ds["reachable"].values.astype(bool)
+  everyone = np.ones_like(reach)
+  mass = ds["body_mass_kg"].values
+  return {
+    "subjects": int(ds.sizes["subject"]),
+    "reachable_fraction": float(reach.mean()),
+    "median_p_hold_reachable": float(np.nanmedian(ds["p_hold"].values[reach])) if reach.any() else None,
+    "median_window_sd_reachable": float(np.nanmedian(ds["window_sd_near"].values[reach])) if reach.any() else None,
+    "median_distance_from_generic_pct": float(np.nanmedian(ds["distance_pct"].values[reach])) if reach.any() else None,
+    "median_zero_torque_metabolic_w_kg": float(np.median(ds["zero_metabolic_w"].values / mass)),
+    **{measure: gap_summary(ds, measure, everyone) for measure in measures},
+  }
+
+
+def landscape_effort(land, eta_target: float = 0.16) -> dict:
+  """One subject's effort analysis of `evaluate.landscape`'s grids: per measure
+  its zero-torque value, optimum (grid and refined) and the value at the eta_t contour point
+  nearest (25, 35) %."""
+  out = {}
+  for measure, key, zkey in (("metabolic", "metabolic_w", "metabolic_w"), ("extensor", "human_effort", "human_effort")):
+    one = {k: np.asarray(v)[None] for k, v in land.items() if k not in ("peak_pct", "offset_pct", "zero_torque")}
+    one.update(peak_pct=np.asarray(land["peak_pct"], float), offset_pct=np.asarray(land["offset_pct"], float))
+    g = proxy_gap(one, key, [land["zero_torque"][zkey]], eta_target)
+    out[measure] = {k: (bool(v[0]) if v.dtype == bool else float(v[0])) for k, v in g.items()}
+  return out

@@ -111,7 +111,7 @@ class ChunkStore(Store):
 
   def own_path(self, index: int) -> pathlib.Path:
     """The per-subject parameters of unfinished chunk `index` that cost a computation of their own
-    (the oracle's measured landscapes: `execute.subject_params`), kept until the chunk is written."""
+    (the oracle's measured landscapes: `execute.own_params_of_chunks`), kept until the chunk is written."""
     return self.chunks / "own" / f"chunk_{index:05d}.npz"
 
   # -- the manifest --------------------------------------------------------------------------
