@@ -79,3 +79,20 @@ def test_the_main_job_and_the_notebook_run_as_written(tmp_path):
   assert r.returncode == 0, r.stderr[-3000:]
   assert (root / "out" / "run" / "convergence.ipynb").is_file()
   shutil.rmtree(root / "out")
+
+
+def test_the_docs_keep_commit_hashes_in_measurements_only():
+  """History lives in docs/measurements.md and the results' metadata: the other docs name no
+  commit (a 7–12-character hex word with digits and letters) outside a results path (a folder or
+  file named for the commit that wrote it); at most 10 such paths."""
+  import re
+  word = r"(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,12}"
+  bare, in_paths = [], 0
+  for f in sorted((ROOT / "docs").glob("*.md")):
+    if f.name == "measurements.md":
+      continue
+    text = f.read_text()
+    bare += [f"{f.name}: {m.group()}" for m in re.finditer(rf"(?<![\w/.-]){word}(?![\w/-])", text)]
+    in_paths += len(re.findall(rf"(?<=[_/]){word}(?=[_/.])", text))
+  assert not bare, bare
+  assert in_paths <= 10, in_paths
