@@ -44,8 +44,11 @@ def main(argv=None):
                   help="assisted timings (%%; default the paper's 25 35)")
   ap.add_argument("--corners", action="store_true", help="the paper's subject and the box's corners instead")
   ap.add_argument("--select", type=float, default=0.0, metavar="SECONDS",
-                  help="first choose each subject's gains by walking every class's for SECONDS at zero torque and "
-                       "the paper's timing (walker_tune.select_gains); 0: each subject's class (default)")
+                  help="first choose each subject's gains by walking every class's for SECONDS in each check "
+                       "condition (walker_tune.select_gains); 0: each subject's class (default)")
+  ap.add_argument("--select-conditions", type=int, default=4, choices=(1, 2, 3, 4),
+                  help="with --select: walk the first N of walker_tune.CONDITIONS (zero torque, the paper's timing, "
+                       "the box's earliest and latest profiles; default all four, as the protocol's check)")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
   import jax
@@ -66,10 +69,11 @@ def main(argv=None):
   chosen, params = own, None
   if args.select > 0:
     t0 = time.time()
-    cs, rank, found = T.select_gains(bodies, args.select, args.seed)
+    cs, rank, found = T.select_gains(bodies, args.select, args.seed, T.CONDITIONS[:args.select_conditions])
     chosen, params = [c["name"] for c in cs], [tuned.gains(c) for c in cs]
-    res["selection"] = {"seconds": args.select, "own_class": int((rank == 0).sum()),
-                        "other_class": int((rank > 0).sum()), "none_walked": int((~found).sum()),
+    res["selection"] = {"seconds": args.select, "conditions": args.select_conditions,
+                        "own_class": int((rank == 0).sum()), "other_class": int((rank > 0).sum()),
+                        "none_walked": int((~found).sum()),
                         "wall_s": round(time.time() - t0, 1)}
     print("selection", json.dumps(res["selection"]), flush=True)
   # Every condition's walkers in one batch (a GPU's width; a CPU walks it in calls of

@@ -346,7 +346,7 @@ def test_select_gains_keeps_the_own_class_where_it_walks_else_the_nearest_that_w
   chosen, rank, found = T.select_gains([(50.0, 1.7, 1.3), (90.0, 1.7, 1.3), (150.0, 1.7, 1.3)], seconds=1.0)
   assert [c["name"] for c in chosen] == ["a", "a", "c"]
   assert rank.tolist() == [0, 2, 0] and found.tolist() == [True, True, False]
-  assert seen["ids"] == [i for i in range(3) for _ in range(3 * 2)]
+  assert seen["ids"] == [i for i in range(3) for _ in range(3 * len(T.SELECT_CONDITIONS))]
 
 
 def test_walker_gains_checked_is_refused_for_the_tracked_human():

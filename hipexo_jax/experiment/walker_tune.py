@@ -411,14 +411,17 @@ def simulate(bodies, mode="zero-torque", timing_pct=(25.0, 35.0), seconds: float
   return jax.tree.map(np.asarray, f(m, p, inputs, keys))
 
 
-SELECT_CONDITIONS = (("zero-torque", (25.0, 35.0)), ("assist", (25.0, 35.0)))
+# The check's walks: the tuning's four conditions (zero torque, the paper's timing, the box's earliest
+# and latest profiles). With the first two only, 94.5 % of 256 adults walked 60 s at the paper's
+# timing, but 21 of 48 fell in the main job, most once BO had moved to the latest timing (40, 55).
+SELECT_CONDITIONS = CONDITIONS
 
 
 def select_gains(bodies, seconds: float = 10.0, seed: int = 0, conditions=SELECT_CONDITIONS,
                  candidates: int | None = None, ids=None) -> tuple[list, np.ndarray, np.ndarray]:
   """Each body's gains checked on the body itself: every shipped class's gains (the body's own
   first, then by distance; the nearest `candidates` of them, default all) walk the body for
-  `seconds` in each of `conditions` (zero torque and the paper's timing), all in one batch; the
+  `seconds` in each of `conditions` (`SELECT_CONDITIONS`), all in one batch; the
   body takes the first in that order that walks every condition, else its own class's. So a body
   its class carries keeps its class, and one it drops is walked by a neighbour's gains where one
   does (a fitting step per subject before its protocol, as the issue's "per class, with a check
