@@ -96,7 +96,7 @@ class ProtocolConfig:
   # the wearer: torque-tracked legs, or the reflex walker (can fall)
   human: str = field("tracked", OneOf(limits.HUMANS))
   # the walker's reflex gains: its class's, or checked on the subject before its protocol (each
-  # class's walked 10 s at zero torque and at the paper's timing, the first that walks kept;
+  # class's walked 10 s in the tuning's four conditions, the first that walks them all kept;
   # `walker_tune.select_gains`)
   walker_gains: str = field("class", OneOf(("class", "checked")))
 
