@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hipexo_jax.experiment import batch as batch_lib, oracle, protocol
+from hipexo_jax.experiment import batch as batch_lib, oracle, protocol, walker_tune
 from hipexo_jax.physics import metrics, sim
 from hipexo_jax.core import runtime, segments, sharding
 from hipexo_jax.core.progress import Progress
@@ -112,7 +112,6 @@ def prepare(subjects, cfg: ProtocolConfig, seed: int = 0, exo=None, ctrl=None,
   pp = list(protocol_params or [cfg.traced()] * len(subjects))
   gains = None
   if cfg.human == "walker" and cfg.walker_gains == "checked":
-    from hipexo_jax.experiment import walker_tune  # the walker's own tooling: loaded only for it
     ids = range(len(subjects)) if subject_ids is None else subject_ids
     gains = [walker_tune.checked_gains((s.body_mass_kg, s.height_m, s.speed_mps), int(i), seed)
              for s, i in zip(subjects, ids)]
