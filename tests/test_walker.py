@@ -385,3 +385,15 @@ def test_a_protocol_with_checked_gains_walks_the_subject_its_class_drops(monkeyp
   r = trials.run(subject, cfg.replace(walker_gains="checked"))
   assert not r["fell"].any() and float(r["sim_time_s"][0]) >= 6.0 - 0.06
   T.checked_gains.cache_clear()
+
+
+def test_the_walker_main_job_config_is_what_it_says():
+  """`studies/walker.toml` (docs/walker.md's main job on the walker) reads as a study of the 48
+  default adults on the walker with checked gains and BO."""
+  import pathlib
+
+  from hipexo_jax.study import config
+  sp = config.study_spec(pathlib.Path(__file__).resolve().parents[1] / "studies" / "walker.toml")
+  assert (sp.preset, sp.subjects, sp.seed) == ("adults", 48, 0)
+  assert sp.protocol.human == "walker" and sp.protocol.walker_gains == "checked"
+  assert sp.protocol.personalizer.name == "bayesopt"
