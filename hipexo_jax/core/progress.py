@@ -306,6 +306,15 @@ def _traced(bar, kind: str, init: dict):
   return _Trace(bar, kind, init) if os.environ.get("HIPEXO_ETA_TRACE") else bar
 
 
+def _subjects_bar(total: int, desc: str, initial: int = 0):
+  """The tqdm bar every bar draws: subjects done of `total` (forced on, and slow to redraw, where
+  `_forced`: a log, not a terminal)."""
+  from tqdm import tqdm
+  return tqdm(total=total, initial=initial, unit="subject", desc=desc, disable=False if _forced() else None,
+              mininterval=10.0 if _forced() else 0.1,
+              bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} subjects [{elapsed}{postfix}]")
+
+
 def _fmt(s: float) -> str:
   s = max(0, int(round(s)))
   return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60:02d}:{s % 60:02d}"
@@ -331,15 +340,12 @@ class StudyBar(Bar):
 
   def __init__(self, chunks: int, done: int = 0, desc: str = "study", subjects: int | None = None,
                chunk_size: int | None = None, sched: "Schedule | None" = None, prior=None, finish_s: float = 0.0):
-    from tqdm import tqdm
     self.sched, self.prior, self.finish_s = sched or Schedule(), prior, float(finish_s)
     self.compiled: set = set()
     self.chunks, self.done, self.chunk_size = chunks, done, chunk_size
     self.subjects = subjects if subjects is not None else chunks
     self.finished = min(done * (chunk_size or 1), self.subjects)
-    self.bar = tqdm(total=self.subjects, initial=self.finished, unit="subject", desc=desc,
-                    disable=False if _forced() else None, mininterval=10.0 if _forced() else 0.1,
-                    bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} subjects [{elapsed}{postfix}]")
+    self.bar = _subjects_bar(self.subjects, desc, initial=self.finished)
     self.ends: EndTimes | None = None
     self.t_chunk = self.startup_s = None
     self.last_startup_s = 0.0
@@ -428,13 +434,10 @@ class StreamBar(Bar):
   _compile_estimate = _compile_estimate
 
   def __init__(self, jobs: int, desc: str, sched: Schedule | None = None, prior=None):
-    from tqdm import tqdm
     self.sched, self.prior = sched or Schedule(), prior
     self.rate = _Rate(self.sched)
     self.compiled: set = set()
-    self.bar = tqdm(total=jobs, unit="subject", desc=desc, disable=False if _forced() else None,
-                    mininterval=10.0 if _forced() else 0.1,
-                    bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} subjects [{elapsed}{postfix}]")
+    self.bar = _subjects_bar(jobs, desc)
     self.bar.set_postfix_str("building and compiling", refresh=True)
     self.ends: EndTimes | None = None
     self.last = {"wall": 0.0, "loop": 0.0, "compact": 0.0}
@@ -487,7 +490,6 @@ class ClusterBar(Bar):
 
   def __init__(self, sizes: list, desc: str, workers: int, sched: Schedule | None = None, prior=None,
                finish_s: float = 0.0):
-    from tqdm import tqdm
     self.sizes, self.workers = [int(x) for x in sizes], max(int(workers), 1)
     self.sched, self.prior, self.finish_s = sched or Schedule(), prior, float(finish_s)
     self.rate = _Rate(self.sched)  # `_compile_estimate`'s; each task has its own rate
@@ -496,9 +498,7 @@ class ClusterBar(Bar):
     self.ends: EndTimes | None = None
     self.startups: list = []
     self.last_eta_s, self._eta_at = None, -np.inf
-    self.bar = tqdm(total=sum(self.sizes), unit="subject", desc=desc, disable=False if _forced() else None,
-                    mininterval=10.0 if _forced() else 0.1,
-                    bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} subjects [{elapsed}{postfix}]")
+    self.bar = _subjects_bar(sum(self.sizes), desc)
     self.bar.set_postfix_str(f"starting {self.workers} workers", refresh=True)
 
   def task_started(self, j: int, lanes: int):
