@@ -195,6 +195,15 @@ def make_evaluator(bodies, n_steps: int, conditions=CONDITIONS):
   return evaluate
 
 
+def _lane_inputs(lane_conditions, assist_sides=(True, False)) -> tracked.SimInputs:
+  """SimInputs with a leading lane axis for lanes' (mode, (t_peak, t_offset)): one per distinct
+  condition, stacked on the host and gathered to the lanes (thousands of lanes, a few conditions)."""
+  uniq = sorted(set(lane_conditions))
+  at = np.asarray([uniq.index(u) for u in lane_conditions])
+  return jax.tree.map(lambda *x: jnp.asarray(np.stack([np.asarray(v) for v in x])[at]),
+                      *[tracked.inputs(mode, t, assist_sides) for mode, t in uniq])
+
+
 def make_class_evaluator(class_bodies, popsize: int, n_steps: int, conditions=CONDITIONS,
                          lane_batch: int | None = None):
   """Many classes in one compiled call: f(xs (K, pop, dim), bases (K, dim), key) -> (WalkScore per
@@ -217,10 +226,7 @@ def make_class_evaluator(class_bodies, popsize: int, n_steps: int, conditions=CO
         lane_cand.append(j)
         lane_pair.append(q)
   m, axes, p = build.batch(lane_body)
-  uniq = sorted(set(lane_input))
-  at = np.asarray([uniq.index(u) for u in lane_input])
-  inputs = jax.tree.map(lambda *x: jnp.asarray(np.stack([np.asarray(v) for v in x])[at]),
-                        *[tracked.inputs(*u) for u in uniq])
+  inputs = _lane_inputs(lane_input)
   lane_class, lane_cand, lane_pair = (np.asarray(a, np.int32) for a in (lane_class, lane_cand, lane_pair))
   n_pairs = max(len(b) for b in class_bodies) * len(conditions)
 
@@ -401,8 +407,7 @@ def simulate(bodies, mode="zero-torque", timing_pct=(25.0, 35.0), seconds: float
   start = jnp.stack([c[1] for c in classes])
   m, axes, p = build.batch(bodies, rp, start)
   if per_lane:
-    inputs = jax.tree.map(lambda *x: jnp.stack(x),
-                          *[tracked.inputs(mo, t, assist_sides) for mo, t in zip(modes, timings)])
+    inputs = _lane_inputs([(mo, tuple(float(v) for v in t)) for mo, t in zip(modes, timings)], assist_sides)
   else:
     inputs = tracked.inputs(mode, timing_pct, assist_sides)
   keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.asarray(ids))
