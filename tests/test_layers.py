@@ -96,15 +96,31 @@ def test_the_checker_sees_an_upward_import(tmp_path, monkeypatch):
     raise AssertionError("an upward import passed")
 
 
-TREE_LIMIT_BYTES = 48 * 2 ** 20  # the checkout a device call carries (its limit 64 MiB), with room
+TREE_LIMIT_BYTES = 48 * 10 ** 6  # 48 MB: the checkout a device call carries (its limit 64 MiB), with room
 
 
 def test_the_tracked_tree_travels():
-  """Every file git tracks, together, under 48 MiB: a device call sends the working tree (limit
+  """Every file git tracks, together, under 48 MB: a device call sends the working tree (limit
   64 MiB), and every clone carries it; studies keep their sealed study.nc, not their chunk files
   (results/README.md)."""
   import subprocess
   root = PKG.parent
   files = subprocess.run(["git", "ls-files", "-z"], cwd=root, capture_output=True, check=True).stdout.split(b"\0")
   total = sum((root / f.decode()).stat().st_size for f in files if f and (root / f.decode()).is_file())
-  assert total < TREE_LIMIT_BYTES, f"{total / 2 ** 20:.1f} MiB tracked"
+  assert total < TREE_LIMIT_BYTES, f"{total / 1e6:.1f} MB tracked"
+
+
+def test_functions_stay_short_and_the_protocol_state_in_parts():
+  """No function or method in the package longer than 80 lines, and `ProtocolState` of at most 8
+  direct fields (issue 49: a body one can read, a state in named parts)."""
+  import ast
+  long = []
+  for path in sorted(PKG.rglob("*.py")):
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):
+      if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > 80:
+        long.append(f"{path.relative_to(PKG.parent)}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1})")
+      if isinstance(node, ast.ClassDef) and node.name == "ProtocolState":
+        fields = [x for x in node.body if isinstance(x, ast.AnnAssign)]
+        assert 0 < len(fields) <= 8, [ast.unparse(x.target) for x in fields]
+  assert not long, long

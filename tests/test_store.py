@@ -232,13 +232,14 @@ def test_a_streamed_group_reruns_only_its_missing_chunks(tmp_path, monkeypatch):
       np.testing.assert_array_equal(after[k], before[k], err_msg=k)
 
 
-def _flip_data_byte(path, value):
-  """One bit of a variable's values, wherever the file puts them: the float64 `value` (netCDF3
-  stores big-endian) becomes another number, its last bit flipped."""
+def _flip_data_byte(path, name):
+  """One bit inside variable `name`'s stored (compressed) data, found through HDF5's own index of
+  its chunks: the file still opens, and that variable reads as other numbers or not at all."""
+  import h5py
+  with h5py.File(path, "r") as f:
+    info = f[name].id.get_chunk_info(0)
   b = bytearray(path.read_bytes())
-  i = b.find(np.array([value], ">f8").tobytes())
-  assert i > 0
-  b[i + 7] ^= 0x01
+  b[info.byte_offset + info.size // 2] ^= 0x01
   path.write_bytes(bytes(b))
 
 
@@ -256,8 +257,7 @@ def test_stored_study_is_trusted_only_if_intact_and_the_same(finished, reference
   with pytest.raises(ValueError, match="different study") as e:
     runner.stored(dataclasses.replace(sp, seed=9), out)
   assert "\n" not in str(e.value)
-  mass = float(reference["body_mass_kg"].values[1])
-  for name, damage in (("truncated", _truncate), ("flipped", lambda p: _flip_data_byte(p, mass))):
+  for name, damage in (("truncated", _truncate), ("flipped", lambda p: _flip_data_byte(p, "body_mass_kg"))):
     bad = tmp_path / name
     shutil.copytree(out, bad)
     damage(bad / "study.nc")

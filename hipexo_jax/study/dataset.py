@@ -109,13 +109,23 @@ def digest(ds) -> str:
   return h.hexdigest()
 
 
+# NetCDF-4 with zlib (level 4) and the shuffle filter on every numeric variable: lossless, read by
+# any NetCDF-4 tool, and 2.5-3.7x smaller than the NetCDF-3 files written before (issue 51: a
+# checkout that travels; measured on results/hilo256's LSPI and metabolic BO datasets). Files
+# written before as NetCDF-3 still read (xarray picks the engine by the file's magic number), and
+# `digest` is of the content, so a file re-encoded keeps its `data_sha256`.
+COMPRESSION = {"zlib": True, "complevel": 4, "shuffle": True}
+
+
 def write(ds, path, sealed: bool = False) -> pathlib.Path:
-  """Writes an xarray dataset as NetCDF atomically (a temporary file, then `os.replace`);
-  `sealed`: with its `digest` as the attribute `data_sha256` first."""
+  """Writes an xarray dataset as compressed NetCDF-4 (`COMPRESSION`) atomically (a temporary file,
+  then `os.replace`); `sealed`: with its `digest` as the attribute `data_sha256` first."""
+  import h5netcdf  # noqa: F401  -- xarray's engine below; imported here so its absence reads plainly
   path = pathlib.Path(path)
   if sealed:
     ds.attrs["data_sha256"] = digest(ds)
-  return storage.atomic_write(path, lambda p: ds.to_netcdf(p, engine="scipy"))
+  encoding = {k: dict(COMPRESSION) for k in ds.variables if np.asarray(ds[k].values).dtype.kind in "fiub"}
+  return storage.atomic_write(path, lambda p: ds.to_netcdf(p, engine="h5netcdf", encoding=encoding))
 
 
 def study_file(path) -> pathlib.Path:
