@@ -5,11 +5,11 @@
 Walks the body `--seconds` at zero torque and assisted at the paper's timing (25, 35) % with the
 shipped gains of its class (or a tuning checkpoint, `--from`), keeps the 1 kHz traces of the second
 half, cuts them at the left leg's heel strikes (stance onsets) and reports, each beside its source:
-hip and knee angle over the cycle against Winter's (2009, App. A) normative curves (`physics.gait`:
-correlation and RMS error), stride time and length, the vertical ground force's two peaks (body
-weights), the muscles' metabolic power, when in the cycle GLU, HFL, SOL and TA are most active, and
-what the assistance changes (metabolic power, gluteus RMS, the exo's peak positive power, hip range,
-stride).
+hip and knee angle over the cycle against Winter's (2009, App. A) normative curves and the ankle
+against OpenSim's tutorial normal gait (`physics.gait`: correlation and RMS error), stride time and
+length, the vertical ground force's two peaks (body weights), the muscles' metabolic power, when in
+the cycle GLU, HFL, SOL and TA are most active, and what the assistance changes (metabolic power,
+gluteus RMS, the exo's peak positive power, hip range, stride).
 """
 
 import argparse
@@ -76,14 +76,14 @@ def summarize(tr, cyc, mass, speed):
   mean_j = deg(joints.mean(0))
   ph = np.arange(N_PHASE) / N_PHASE
   ref = {"hip": np.interp(ph, np.arange(20) / 20, gait.HIP_DEG, period=1.0),
-         "knee": np.interp(ph, np.arange(20) / 20, gait.KNEE_DEG, period=1.0)}
+         "knee": np.interp(ph, np.arange(20) / 20, gait.KNEE_DEG, period=1.0),
+         "ankle": np.interp(ph, np.arange(50) / 50, gait.ANKLE_DEG, period=1.0)}
   kin = {}
-  for j, name in enumerate(("hip", "knee")):
+  for j, name in enumerate(("hip", "knee", "ankle")):  # Winter's hip and knee; OpenSim's normal ankle
     kin[name] = {"r": float(np.corrcoef(mean_j[:, j], ref[name])[0, 1]),
                  "rms_deg": float(np.sqrt(np.mean((mean_j[:, j] - ref[name]) ** 2))),
-                 "range_deg": float(np.ptp(mean_j[:, j])), "winter_range_deg": float(np.ptp(ref[name]))}
-  kin["ankle"] = {"range_deg": float(np.ptp(mean_j[:, 2])), "min_deg": float(mean_j[:, 2].min()),
-                  "max_deg": float(mean_j[:, 2].max())}
+                 "range_deg": float(np.ptp(mean_j[:, j])), "reference_range_deg": float(np.ptp(ref[name])),
+                 "min_deg": float(mean_j[:, j].min()), "max_deg": float(mean_j[:, j].max())}
   g = grf.mean(0)
   stance_end = int(np.argmax(g < 0.05)) if (g < 0.05).any() else N_PHASE
   first = g[: max(stance_end // 2, 1)]

@@ -138,21 +138,31 @@ def test_compaction_narrows_by_halvings_to_the_least_width_that_holds_the_walker
   assert stream.compacted_width(13, 24) == 24  # more than half walk: no narrower halving holds them
 
 
-def test_relative_cost_follows_the_measured_table():
-  """A loop-second's cost against width (`STEP_US`, measured): the table's ratios at its widths,
-  between its neighbours' in between (the measured curve need not rise: XLA spreads some widths
-  over both cores better than others), proportional to the lanes past its end."""
+def test_relative_cost_follows_the_measured_table(monkeypatch):
+  """A loop-second's cost against width (`STEP_US`): SciPy's log-log linear interpolation of the
+  table between its widths, the first row's below it, proportional to the lanes past its end, on
+  each backend's row; and the GPU row is the committed measurement's (results/gpu_cost_h100/, µs a
+  step = 10⁶ · lanes / the full stack's subject-steps/s), not typed by hand."""
+  import json
+  import pathlib
   import jax
-  table = stream.STEP_US.get(jax.default_backend())
-  if not table:
-    assert stream.relative_cost(1) == stream.relative_cost(1024) == 1.0
-    return
-  for (w0, u0), (w1, u1) in zip(table, table[1:]):
-    assert stream.relative_cost(w1) / stream.relative_cost(w0) == pytest.approx(u1 / u0, rel=1e-9)
-    lo, hi = sorted((stream.relative_cost(w0), stream.relative_cost(w1)))
-    assert lo <= stream.relative_cost((w0 + w1) / 2) <= hi
-  w, u = table[-1]
-  assert stream.relative_cost(4 * w) == pytest.approx(4 * u)
+  from scipy.interpolate import interp1d
+  for backend, table in stream.STEP_US.items():
+    monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
+    stream.relative_cost.cache_clear()
+    try:
+      w, u = np.array(table, float).T
+      ref = interp1d(np.log(w), np.log(u))
+      for x in np.unique(np.geomspace(w[0], w[-1], 40).round()):
+        assert stream.relative_cost(int(x)) == pytest.approx(float(np.exp(ref(np.log(x)))), rel=1e-9), (backend, x)
+      assert stream.relative_cost(max(int(w[0]) // 2, 1)) == pytest.approx(u[0])
+      assert stream.relative_cost(int(4 * w[-1])) == pytest.approx(4 * u[-1])
+    finally:
+      stream.relative_cost.cache_clear()
+  root = pathlib.Path(__file__).resolve().parents[1] / "results" / "gpu_cost_h100"
+  for lanes, us in stream.STEP_US["gpu"]:
+    b = json.loads((root / f"bench_{lanes}.json").read_text())
+    assert b["subjects"] == lanes and us == pytest.approx(1e6 * lanes / b["full_steps_per_s"], abs=0.05)
 
 
 @pytest.mark.parametrize("text,want", [("", "backend"), ("0.25", 0.25), ("off", None), ("OFF", None)])
@@ -274,3 +284,14 @@ def test_a_saved_narrow_loop_is_taken_up_in_a_wider_one(tmp_path):
   for k in ref:
     for i in range(CHUNK):
       np.testing.assert_array_equal(got[i][k], ref[k][i], err_msg=f"{k}[{i}]")
+
+
+def test_the_walker_never_compacts_by_default():
+  """The walker's loop is not width-invariant, and compaction happens at a wall-time-sized
+  segment's end, so its default is never (a compacting walker run did not repeat itself); the
+  tracked human keeps its backend's, and an explicit threshold stands for either."""
+  import jax
+  from hipexo_jax.experiment.protocol import ProtocolConfig
+  assert stream._checked_compact("default", ProtocolConfig(human="walker")) is None
+  assert stream._checked_compact("default", ProtocolConfig()) == stream.COMPACT_AT.get(jax.default_backend())
+  assert stream._checked_compact(0.25, ProtocolConfig(human="walker")) == 0.25

@@ -397,3 +397,76 @@ def test_the_walker_main_job_config_is_what_it_says():
   assert (sp.preset, sp.subjects, sp.seed) == ("adults", 48, 0)
   assert sp.protocol.human == "walker" and sp.protocol.walker_gains == "checked"
   assert sp.protocol.personalizer.name == "bayesopt"
+
+
+def _adapt_case(model, n_base=3.0, base=0.02, hip=-0.03, u_glu=0.3, x=(0.01, 0.002)):
+  """A lift-off of the left leg (in stance last step, not now) after a stance whose averages are
+  `hip` rad and `u_glu`, with `n_base` zero-torque stances averaged at `base` rad."""
+  from hipexo_jax.physics.walker import build
+  from hipexo_jax.physics.walker import sim as W
+  p = build.walker_params(80.0, 1.72, 1.3, adapt=dict(model=model, two_state=(0.92, 0.03, 0.996, 0.004),
+                                                       effort_fg=(0.98, 0.10)))
+  t = 0.6
+  s = W.AdaptState(x_fast=jnp.array([x[0], x[0]]), x_slow=jnp.array([x[1], x[1]]),
+                   base_rad=jnp.full(2, base), n_base=jnp.full(2, n_base),
+                   acc=jnp.array([[hip * t, u_glu * t, t], [0.0, 0.0, 0.0]]), was_stance=jnp.array([True, True]))
+  u = jnp.full((2, 7), 0.2)
+  qpos = jnp.zeros(B.NQ)
+  return p, s, u, jnp.array([False, True]), qpos
+
+
+@pytest.mark.parametrize("model", ["none", "error_based", "error_effort"])
+def test_walker_adaptation_is_the_stated_update_at_a_lift_off(model):
+  """At the left leg's lift-off while assisted, its gluteus correction takes one stride of the
+  tracked human's update (Smith et al. 2006's two states; Emken et al. 2007's retention of the
+  total drive) with e = G (h − h₀), by hand; the right leg, still in stance, keeps its state and
+  gets the correction added to its gluteus excitation; `none` adds exactly nothing."""
+  from hipexo_jax.physics.walker import sim as W
+  p, s, u, stance, qpos = _adapt_case(model)
+  u2, new, c = W._adapt(p, s, u, stance, qpos, jnp.asarray(W.ASSIST))
+  e = W.ADAPT_GAIN * (-0.03 - 0.02)
+  want = {"none": (0.0, 0.0), "error_based": (0.92 * 0.01 + 0.03 * e, 0.996 * 0.002 + 0.004 * e),
+          "error_effort": (0.98 * 0.01 + 0.10 * e - 0.02 * 0.3, 0.0)}[model]
+  np.testing.assert_allclose([float(new.x_fast[0]), float(new.x_slow[0])], want, rtol=1e-5, atol=1e-7)
+  f32 = np.float32
+  assert new.x_fast[1] == f32(0.01) and float(new.acc[0, 2]) == 0.0 and float(new.acc[1, 2]) == pytest.approx(1e-3)
+  np.testing.assert_allclose(np.asarray(c), [0.012, 0.012], rtol=1e-6)  # the state before this lift-off's update
+  assert float(u2[1, mtu.GLU]) == pytest.approx(0.2 + 0.012) and u2[0, mtu.GLU] == f32(0.2)  # left now in swing
+  if model == "none":
+    p0, s0, u0, st0, q0 = _adapt_case("none", x=(0.0, 0.0))
+    u3, new0, c0 = W._adapt(p0, s0, u0, st0, q0, jnp.asarray(W.ASSIST))
+    assert np.array_equal(np.asarray(u3), np.asarray(u0)) and not np.any(np.asarray(c0))
+
+
+def test_walker_adaptation_learns_its_baseline_at_zero_torque_and_waits_for_it():
+  """At zero torque a lift-off adds the stance's mean hip angle to the running baseline and does not
+  adapt; while assisted, nothing is learned before a baseline exists."""
+  from hipexo_jax.physics.walker import sim as W
+  p, s, u, stance, qpos = _adapt_case("error_based", n_base=3.0, base=0.02, hip=-0.06)
+  _, new, _ = W._adapt(p, s, u, stance, qpos, jnp.asarray(W.ZERO_TORQUE))
+  assert float(new.base_rad[0]) == pytest.approx(0.02 + (-0.06 - 0.02) / 4) and float(new.n_base[0]) == 4.0
+  assert new.x_fast[0] == np.float32(0.01) and new.x_slow[0] == np.float32(0.002)
+  p, s, u, stance, qpos = _adapt_case("error_based", n_base=0.0)
+  _, new, _ = W._adapt(p, s, u, stance, qpos, jnp.asarray(W.ASSIST))
+  assert new.x_fast[0] == np.float32(0.01) and float(new.n_base[0]) == 0.0
+
+
+def test_walker_adaptation_needs_its_rates():
+  from hipexo_jax.physics.walker import sim as W
+  with pytest.raises(ValueError, match="two_state"):
+    W.adapt_params("error_effort")
+
+
+@pytest.mark.slow  # ~90 s of walking, three compiles
+def test_on_the_walker_an_adapting_wearer_gives_up_extensor_drive_to_the_exo():
+  """The paper's subject, 30 s at zero torque then 60 s assisted at (25, 35) % on its left side
+  (`walker_tune.adaptation_walk`): with either adaptation model the assisted leg's gluteus
+  correction ends negative (the walker answers the exo's extension with less drive of its own),
+  with none it stays exactly zero, and the error–effort model (whose retention gives up drive) ends
+  with a lower metabolic cost than no adaptation. None of them falls."""
+  from hipexo_jax.experiment import walker_tune as T
+  out = {m: T.adaptation_walk((80.0, 1.72, 1.3), m) for m in ("none", "error_based", "error_effort")}
+  assert not any(r["fell"] for r in out.values())
+  assert out["none"]["glu_correction_end"] == [0.0, 0.0]
+  assert out["error_based"]["glu_correction_end"][0] < 0.0 and out["error_effort"]["glu_correction_end"][0] < 0.0
+  assert out["error_effort"]["metabolic_w_kg_assisted"] < out["none"]["metabolic_w_kg_assisted"]

@@ -21,6 +21,16 @@ def git_commit() -> str:
 _COMMIT = None
 
 
+def provenance(argv) -> dict:
+  """What a script's result file records of its run: the command (`argv`, as `sys.argv`), the
+  commit (`git_commit`), the machine (host name and JAX's backend) and the UTC date."""
+  import platform
+  import time
+  import jax
+  return {"command": "python " + " ".join(argv), "git_commit": git_commit(),
+          "machine": f"{platform.node()}, {jax.default_backend()}", "date": time.strftime("%Y-%m-%d", time.gmtime())}
+
+
 def _read_commit() -> str:
   here = pathlib.Path(__file__).parent
   try:

@@ -131,8 +131,9 @@ def build(subjects: Sequence[subjects_lib.Subject], seed: int = 0, exo=None, ctr
   if human == "walker":
     bodies = [(s.body_mass_kg, s.height_m, s.speed_mps) for s in subjects]
     gains = list(walker_gains) if walker_gains is not None else [walker_tuned.for_body(*b) for b in bodies]
+    adapt = [dict(model=s.adaptation, two_state=tuple(s.two_state), effort_fg=tuple(s.effort_fg)) for s in subjects]
     m, in_axes, params = walker_build.batch(bodies, stack([g[0] for g in gains]), stack([g[1] for g in gains]),
-                                            exo=exo, ctrl=ctrl)
+                                            exo=exo, ctrl=ctrl, adapt=adapt)
   else:
     m, in_axes, hp = built if built is not None else subjects_lib.build(subjects)
     params = sim.SimParams(

@@ -53,10 +53,21 @@ COMPACT_AT = {"cpu": 0.5}
 COMPACT_MIN_WIDTH = 8  # a loop narrower than this is not compacted: its compile would cost more than it saves
 
 
-def compact_default() -> float | None:
-  """The compaction threshold: $HIPEXO_COMPACT_AT if set (a fraction in (0, 1), or "off"), else
-  the backend's (`COMPACT_AT`), None where it does not pay. Compaction never changes a result,
+# The wearers whose loop gives every lane the same bits at any width (docs/throughput.md: the
+# tracked human's, since the YNNPACK fix). The walker's does not (a walk's last bits depend on the
+# width it is compiled at, `walker_tune.checked_gains`), and a loop compacts at the end of a segment
+# sized by wall time, so a compacting walker run did not repeat itself (8 adults run twice gave
+# different assisted arrays; docs/walker.md): it never compacts by default.
+WIDTH_INVARIANT_HUMANS = ("tracked",)
+
+
+def compact_default(cfg: ProtocolConfig | None = None) -> float | None:
+  """The compaction threshold: None for a protocol whose wearer is not in `WIDTH_INVARIANT_HUMANS`;
+  else $HIPEXO_COMPACT_AT if set (a fraction in (0, 1), or "off"), else the backend's
+  (`COMPACT_AT`), None where it does not pay. For those wearers compaction never changes a result,
   only the wall time, so it is a setting of the machine, not of the study (no fingerprint holds it)."""
+  if cfg is not None and cfg.human not in WIDTH_INVARIANT_HUMANS:
+    return None
   text = os.environ.get("HIPEXO_COMPACT_AT")
   if text is None or text == "":
     return COMPACT_AT.get(jax.default_backend())
@@ -78,16 +89,21 @@ def compact_default() -> float | None:
 # 1-4 lanes and the curve had another shape): the ETA's cost of a loop-second at a width it has not
 # run at yet, and why compaction pays here (a loop of 6 lanes costs a fifth of one of 48). The curve
 # is XLA's: past 16 lanes it spreads a step over both cores, at some widths better than others.
+# The GPU row: one H100, `hipexo bench --subjects N --seconds 1.0` (the full stack, 1,000 steps,
+# best of 3; results/gpu_cost_h100/, docs/measurements.md), 4.1 × 10⁶, 1.9 × 10⁷ and 3.2 × 10⁷
+# subject-steps/s at 1,024, 8,192 and 32,768 lanes: below 1,024 a step costs about what it costs
+# there (`relative_cost` holds the first row's value below the table).
 STEP_US = {"cpu": ((1, 83.0), (2, 100.7), (4, 147.9), (6, 174.0), (8, 234.7), (12, 234.0), (16, 378.4), (24, 486.0),
-                   (32, 353.2), (48, 848.0), (64, 867.9))}
+                   (32, 353.2), (48, 848.0), (64, 867.9)),
+           "gpu": ((1024, 247.6), (8192, 421.1), (32768, 1023.3))}
 STEPS_PER_S = round(1.0 / next(f.default for f in dataclasses.fields(sim.SimParams) if f.name == "dt"))  # 1 kHz
 
 
 @functools.lru_cache(maxsize=4096)
 def relative_cost(width: int) -> float:
   """A loop-second's wall time at `width` lanes relative to any other width's (log-log
-  interpolation of `STEP_US` for the backend; proportional to the lanes past the table, and 1
-  everywhere where the backend has none: a GPU's step costs about the same at any width)."""
+  interpolation of `STEP_US` for the backend; the first row's below the table, proportional to the
+  lanes past it, and 1 everywhere where the backend has none)."""
   table = STEP_US.get(jax.default_backend())
   if not table:
     return 1.0
@@ -98,9 +114,36 @@ def relative_cost(width: int) -> float:
   return float(np.exp(np.interp(np.log(x), np.log(w), np.log(us))))
 
 
-def schedule(compile_s: float = 0.0, compact: float | None | str = "default") -> progress_lib.Schedule:
-  """The ETA's model of how `stream` compacts on this backend (`core.progress.Schedule`)."""
-  compact = compact_default() if compact == "default" else compact
+def modelled_wall_s(width: int, n: int, mean_s: float, longest_s: float) -> float:
+  """Wall time (s) of `n` subjects streamed through `width` lanes on this backend, from the step
+  cost (`relative_cost`, µs per step at that width; `STEP_US`) and the subjects' simulated times: while
+  subjects are queued the lanes stay busy (measured 98-99 %; docs/throughput.md), so the stream
+  walks n / width subjects' mean time `mean_s` per lane, then its tail, the longest subject's
+  remainder (`longest_s` - `mean_s`), with most lanes idle; `width` >= n walks everyone at once, for
+  the longest. A model for choosing a width, not a measurement."""
+  if width >= n:
+    return relative_cost(n) * 1e-6 * STEPS_PER_S * longest_s
+  return relative_cost(width) * 1e-6 * STEPS_PER_S * (n / width * mean_s + max(longest_s - mean_s, 0.0))
+
+
+def best_width(n: int, mean_s: float, longest_s: float) -> int | None:
+  """The stream's width for `n` subjects on this backend that `modelled_wall_s` finds fastest, among
+  the powers of two inside the backend's measured `STEP_US` widths and `n` itself (everyone at
+  once, where that is inside them or below); None where the backend has no table."""
+  table = STEP_US.get(jax.default_backend())
+  if not table:
+    return None
+  lo, hi = table[0][0], table[-1][0]
+  cands = [w for w in (2 ** k for k in range(31)) if lo <= w <= hi and w < n] + ([n] if n <= hi else [])
+  if not cands:
+    cands = [lo]
+  return min(cands, key=lambda w: (modelled_wall_s(w, n, mean_s, longest_s), w))
+
+
+def schedule(compile_s: float = 0.0, compact: float | None | str = "default",
+             cfg: ProtocolConfig | None = None) -> progress_lib.Schedule:
+  """The ETA's model of how `stream` compacts on this backend for `cfg`'s wearer (`core.progress.Schedule`)."""
+  compact = compact_default(cfg) if compact == "default" else compact
   n = jax.device_count()
   reference = (lambda w: relative_cost(w) * STEPS_PER_S * 1e-6) if STEP_US.get(jax.default_backend()) else None
   return progress_lib.Schedule(width_of=lambda k, w: compacted_width(k, w, n), relative_cost=relative_cost,
@@ -162,7 +205,7 @@ def stream(jobs, cfg: ProtocolConfig, lanes: int, seed: int = 0, on_done=None, p
   subjects up where they stood (in a loop of the saved width, or of `lanes` where that is wider,
   queued jobs filling the rest), each still with the result it gets alone, and removes the file
   once every job has finished."""
-  jobs, compact = list(jobs), _checked_compact(compact)
+  jobs, compact = list(jobs), _checked_compact(compact, cfg)
   if not jobs:
     raise ValueError("jobs: need at least one")
   if checkpoint is not None and (job_keys is None or len(job_keys) != len(jobs)):
@@ -271,10 +314,11 @@ class _Account:
                        self.compact_s, self.spent)
 
 
-def _checked_compact(compact):
-  """The compaction threshold: "default" the backend's; a fraction in (0, 1) or None, else an error."""
+def _checked_compact(compact, cfg: ProtocolConfig | None = None):
+  """The compaction threshold: "default" `compact_default(cfg)`; a fraction in (0, 1) or None,
+  else an error."""
   if compact == "default":
-    compact = compact_default()
+    compact = compact_default(cfg)
   if compact is not None and not (isinstance(compact, (int, float)) and 0 < compact < 1):
     raise ValueError(f"compact={compact!r} is not allowed: a fraction in (0, 1), or None for never")
   return compact

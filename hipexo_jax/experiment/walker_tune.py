@@ -35,7 +35,7 @@ from hipexo_jax.people import subjects as subjects_lib
 from hipexo_jax.physics import model
 from hipexo_jax.physics import sim as tracked
 from hipexo_jax.physics.walker import body as B
-from hipexo_jax.physics.walker import build, contact, reflex, tuned
+from hipexo_jax.physics.walker import build, contact, mtu, reflex, tuned
 from hipexo_jax.physics.walker import sim as W
 
 SEARCH = tuple(f for f in reflex.FIELDS if f != "drift_max") + tuple(f"start_{s}" for s in W.START)
@@ -198,10 +198,7 @@ def make_evaluator(bodies, n_steps: int, conditions=CONDITIONS):
 def _lane_inputs(lane_conditions, assist_sides=(True, False)) -> tracked.SimInputs:
   """SimInputs with a leading lane axis for lanes' (mode, (t_peak, t_offset)): one per distinct
   condition, stacked on the host and gathered to the lanes (thousands of lanes, a few conditions)."""
-  uniq = sorted(set(lane_conditions))
-  at = np.asarray([uniq.index(u) for u in lane_conditions])
-  return jax.tree.map(lambda *x: jnp.asarray(np.stack([np.asarray(v) for v in x])[at]),
-                      *[tracked.inputs(mode, t, assist_sides) for mode, t in uniq])
+  return build.gathered(list(lane_conditions), tuple, lambda u: tracked.inputs(u[0], u[1], assist_sides))
 
 
 def make_class_evaluator(class_bodies, popsize: int, n_steps: int, conditions=CONDITIONS,
@@ -403,8 +400,10 @@ def simulate(bodies, mode="zero-torque", timing_pct=(25.0, 35.0), seconds: float
     return jax.tree.map(lambda *a: np.concatenate(a), *parts)
   classes = ([tuned.for_body(*b) for b in bodies] if params is None else params if per_body
              else [params] * n_b)
-  rp = jax.tree.map(lambda *x: jnp.stack(x), *[c[0] for c in classes])
-  start = jnp.stack([c[1] for c in classes])
+  # The distinct gain sets stacked once and gathered per body (a check walks thousands of lanes on a
+  # handful of classes' gains).
+  as_f32 = lambda c: jax.tree.map(lambda v: np.asarray(v, np.float32), c)
+  rp, start = build.gathered(classes, lambda c: tuple(v.tobytes() for v in jax.tree.leaves(as_f32(c))), as_f32)
   m, axes, p = build.batch(bodies, rp, start)
   if per_lane:
     inputs = _lane_inputs([(mo, tuple(float(v) for v in t)) for mo, t in zip(modes, timings)], assist_sides)
@@ -457,6 +456,42 @@ def checked_gains(body: tuple, subject_id: int, seed: int, seconds: float = 10.0
   start offsets); cached per (body, id, seed, seconds) in the process."""
   cs, _, _ = select_gains([tuple(body)], seconds, seed, ids=[subject_id])
   return tuned.gains(cs[0])
+
+
+def adaptation_walk(body, model: str, zero_torque_s: float = 30.0, assist_s: float = 60.0, timing_pct=(25.0, 35.0),
+                    measure_s: float = 20.0, seed: int = 0) -> dict:
+  """One body walking `zero_torque_s` at zero torque, then `assist_s` assisted at `timing_pct` on its
+  left side, with its class's gains and adaptation `model` (the `people.subjects` default rates):
+  the muscles' metabolic power and the left gluteus's activation RMS over the last `measure_s` of
+  each phase, the adaptation's final gluteus corrections, and whether it fell (W.sim's module
+  docstring says what the models do on the walker)."""
+  rp, start = tuned.for_body(*body)
+  m = build.single(*body[:2])
+  ad = dict(model=model, two_state=subjects_lib.TWO_STATE_SMITH_2006, effort_fg=subjects_lib.EFFORT_FG_DEFAULT)
+  p = build.walker_params(*body, reflex_params=rp, start=start, adapt=ad)
+  zt, on = tracked.inputs("zero-torque", timing_pct), tracked.inputs("assist", timing_pct)
+  key = jax.random.PRNGKey(seed)
+  n_zt, n_on, n_m = (int(round(t / 1e-3)) for t in (zero_torque_s, assist_s, measure_s))
+
+  def phase(s, u, n, k):
+    def one(s, kk):
+      s, o = W.step(m, p, s, u, kk)
+      return s, (o.metabolic_w, o.activation[0, mtu.GLU], o.glu_correction, o.fall.fallen)
+    return jax.lax.scan(one, s, jax.random.split(k, n))
+
+  @jax.jit
+  def walk():
+    s = W.init(m, p, zt, key)
+    s, a = phase(s, zt, n_zt, key)
+    _, b = phase(s, on, n_on, jax.random.fold_in(key, 1))
+    return a, b
+  a, b = jax.tree.map(np.asarray, walk())
+  rms = lambda x: float(np.sqrt(np.mean(x[-n_m:] ** 2)))
+  met_zt, met_on = float(a[0][-n_m:].mean()), float(b[0][-n_m:].mean())
+  return {"model": model, "fell": bool(b[3][-1]), "metabolic_w_kg_zero_torque": met_zt / body[0],
+          "metabolic_w_kg_assisted": met_on / body[0], "metabolic_change": met_on / met_zt - 1.0,
+          "gluteus_rms_zero_torque": rms(a[1]), "gluteus_rms_assisted": rms(b[1]),
+          "gluteus_rms_change": rms(b[1]) / rms(a[1]) - 1.0, "glu_correction_end": b[2][-1].tolist()}
 
 
 def summary(r: WalkScore, body_mass_kg: float, worn: bool = True) -> dict:

@@ -16,6 +16,15 @@ HARMONICS = 5
 # Hip flexion (+) and knee flexion (+), degrees, at 0, 5, ..., 95 % of the heel-strike cycle.
 HIP_DEG = np.array([21, 21, 19, 16, 12, 8, 4, 0, -3, -6, -9, -9.5, -6, 2, 11, 18, 23, 25.5, 25, 23])
 KNEE_DEG = np.array([4, 11, 17, 19, 17, 13, 9, 6, 5, 6, 10, 18, 30, 45, 57, 61, 55, 40, 20, 7])
+# Ankle dorsiflexion (+), degrees, at 0, 2, ..., 98 % of the heel-strike cycle: the normal gait of
+# OpenSim's "Intro to Musculoskeletal Modeling" tutorial (opensim-org/opensim-models,
+# Tutorials/Intro_to_Musculoskeletal_Modeling/normal.mot, column ankle_angle_r; one averaged cycle,
+# heel strike at 0). Used only to validate the walker (the tracked human has no ankle); a second
+# source beside Winter's hip and knee, not the same subjects.
+ANKLE_DEG = np.array([-1.7, -3.25, -4.68, -5.08, -4.17, -2.5, -0.83, 0.65, 1.92, 2.98, 3.88, 4.64, 5.25, 5.78,
+                      6.28, 6.78, 7.3, 7.86, 8.44, 9.05, 9.63, 10.16, 10.56, 10.75, 10.54, 9.81, 8.26, 5.52,
+                      1.11, -4.36, -9.73, -13.37, -14.07, -12.62, -10.16, -7.6, -5.28, -3.2, -1.34, 0.23,
+                      1.44, 2.24, 2.58, 2.39, 1.83, 1.16, 0.54, 0.18, 0.07, -0.01])
 
 # Stance-phase external hip load, N·m per kg of body mass, written as the net hip extensor moment
 # that body-weight support and propulsion demand on top of the swinging leg's own dynamics:

@@ -218,7 +218,7 @@ def stream_chunks(studies, todo, lanes: int, progress: bool = False, bar=None) -
       progress,
       len(jobs),
       desc=f"{len(jobs)} subject runs through {min(lanes, len(jobs))} lanes",
-      sched=stream.schedule(),
+      sched=stream.schedule(cfg=studies[0][1].protocol),
       prior=prior,
     )
 

@@ -62,6 +62,11 @@ def body_values(body_mass_kg: float, height_m: float) -> WalkerBody:
 
 def build_walker_model(body_mass_kg: float, height_m: float) -> mujoco.MjModel:
   """Compiles the template for one body (module docstring's segment values)."""
+  return walker_spec(body_mass_kg, height_m).compile()
+
+
+def walker_spec(body_mass_kg: float, height_m: float) -> mujoco.MjSpec:
+  """The template as an MjSpec sized for one body (what `build_walker_model` compiles)."""
   spec = mujoco.MjSpec.from_file(str(TEMPLATE))
   seg = anthropometry.leg_segments(body_mass_kg, height_m)
   b = body_values(body_mass_kg, height_m)
@@ -89,7 +94,7 @@ def build_walker_model(body_mass_kg: float, height_m: float) -> mujoco.MjModel:
     spec.site(f"toe_{s}").pos = [float(b.toe_m), 0.0, -float(b.sole_m)]
     spec.geom(f"foot_{s}").pos = [0.5 * (float(b.toe_m) - float(b.heel_m)), 0.0, -0.5 * float(b.sole_m)]
     spec.geom(f"foot_{s}").size = [0.5 * (float(b.toe_m) + float(b.heel_m)), 0.045, 0.5 * float(b.sole_m)]
-  return spec.compile()
+  return spec
 
 
 def _rot(theta, a, c):

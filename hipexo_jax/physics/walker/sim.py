@@ -6,6 +6,19 @@ moments; the ground pushes on the feet (`contact`); the exo's sensors and contro
 as on the tracked human (`physics.sim`: same `SimInputs`, `ExoParams`, controller, η); then MJX
 integrates. Nothing prescribes the motion: a walker that does not keep itself up falls, and a
 fall is recorded (`Fall`), never hidden.
+
+Human adaptation on the walker (`AdaptParams`, `AdaptState`; the tracked human's three models,
+`human.adapt_update`, acting on what the walker controls). Each leg carries a feed-forward
+correction c = x_f + x_s added to its gluteus (hip extensor) excitation in stance. What the walker
+senses is its gait: at each leg's lift-off, the stride's error is e = G (h − h₀), h the hip angle
+averaged over that stance (flexion +, rad) and h₀ its average over the zero-torque strides (the
+walker's own gait before assistance), G = `ADAPT_GAIN` excitation per rad. The person adapts to the
+assistance: c moves only while assisted. `none`: c = 0 (the walker's reflexes alone, bit for bit);
+`error_based` (Smith et al. 2006, two states): an exo that extends the hip (e < 0) is answered by
+less gluteus drive, learned fast then slowly, until the stance hip is back at h₀; `error_effort`
+(Emken et al. 2007): the same error term plus the retention f < 1 applied to the total drive
+u_nom + c (u_nom: the reflexes' gluteus excitation averaged over the stance), so the walker gives
+up extensor drive until the error it causes balances the effort it saves.
 """
 
 import jax
@@ -13,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hipexo_jax.core.pytrees import pytree, static
-from hipexo_jax.physics import controller, metabolics, sensors
+from hipexo_jax.physics import controller, human, metabolics, sensors
 from hipexo_jax.physics import sim as tracked
 from hipexo_jax.physics.model import mjx
 from hipexo_jax.physics.muscles import MuscleParams
@@ -36,6 +49,40 @@ HIP_RANGE = (-0.6, 1.6)
 LIMIT_NM_RAD_KG = 4.0  # per kg of body mass
 LIMIT_NMS_RAD_KG = 0.05
 START = ("pitch", "hip_l", "knee_l", "ankle_l", "hip_r", "knee_r", "ankle_r")
+# G of the adaptation's error (module docstring), gluteus excitation per rad of the stance-mean hip
+# angle: our choice, set so that G times the walker's measured sensitivity of that angle to a
+# stance gluteus offset is about 1 (docs/walker.md), as the two-state model's B is a share of the
+# error corrected per stride.
+ADAPT_GAIN = 1.0
+
+
+@pytree
+class AdaptParams:
+  model: jax.Array  # int32: index of `human.ADAPTATION_MODELS`
+  two_state: jax.Array  # (4,) A_f, B_f, A_s, B_s (error_based)
+  effort_fg: jax.Array  # (2,) f, g (error_effort)
+  gain: jax.Array  # G, excitation per rad
+
+
+def adapt_params(model: str = "none", two_state=None, effort_fg=None, gain: float = ADAPT_GAIN) -> AdaptParams:
+  """A subject's adaptation on the walker: its model and rates (a `people.subjects.Subject`'s
+  `adaptation`, `two_state`, `effort_fg`, which hold their defaults); no rates for `none`."""
+  if model != "none" and (two_state is None or effort_fg is None):
+    raise ValueError(f"adaptation={model!r} needs its two_state and effort_fg (a Subject's)")
+  return AdaptParams(model=np.int32(human.ADAPTATION_MODELS.index(model)),
+                     two_state=np.asarray(two_state if two_state is not None else (0.0,) * 4, np.float32),
+                     effort_fg=np.asarray(effort_fg if effort_fg is not None else (0.0, 0.0), np.float32),
+                     gain=np.float32(gain))
+
+
+@pytree
+class AdaptState:
+  x_fast: jax.Array  # (2 legs,) gluteus excitation correction in stance, fast (or single) state
+  x_slow: jax.Array  # (2,) slow state
+  base_rad: jax.Array  # (2,) h₀: the zero-torque strides' stance-mean hip angle, rad
+  n_base: jax.Array  # (2,) zero-torque stances averaged into it
+  acc: jax.Array  # (2, 3) over the leg's current stance: ∫ hip dt, ∫ u_GLU dt, ∫ dt
+  was_stance: jax.Array  # (2,) bool
 
 
 @pytree
@@ -48,6 +95,7 @@ class WalkerParams:
   ctrl: controller.ControllerParams
   belt_mps: jax.Array  # the treadmill's speed, the subject's walking speed
   start: jax.Array  # (7,) offsets of the start posture (`START`), rad: tuned with the reflexes
+  adapt: AdaptParams
   dt: float = static(0.001)
 
 
@@ -81,6 +129,7 @@ class WalkerState:
   sums: CycleSums
   fall: Fall
   time_s: jax.Array
+  adapt: AdaptState
 
 
 @pytree
@@ -101,6 +150,7 @@ class WalkerOutputs:
   stance: jax.Array  # (2,) bool
   slip_w: jax.Array  # power the feet's friction dissipates, W (`contact.ContactOut.slip_w`)
   fall: Fall
+  glu_correction: jax.Array  # (2,) the adaptation's c, gluteus excitation added in stance
 
 
 def signals(p: WalkerParams, qpos, qvel, legs: mtu.LegForces) -> reflex.Signals:
@@ -168,7 +218,9 @@ def init(m: mjx.Model, p: WalkerParams, inputs: tracked.SimInputs, key) -> Walke
                      reflex=reflex.init(signals(p, qpos, qvel, legs)), anchor=pts[..., 0], ctrl=ctrl,
                      sums=CycleSums(z, z, z, z, z, z, z),
                      fall=Fall(fallen=jnp.zeros((), bool), kind=jnp.zeros((), jnp.int32), time_s=jnp.full((), jnp.inf)),
-                     time_s=jnp.zeros(()))
+                     time_s=jnp.zeros(()),
+                     adapt=AdaptState(x_fast=z, x_slow=z, base_rad=z, n_base=z, acc=jnp.zeros((2, 3)),
+                                      was_stance=jnp.zeros(2, bool)))
 
 
 def _fall(p: WalkerParams, state: WalkerState, qpos) -> Fall:
@@ -200,6 +252,29 @@ def _cycles(p: WalkerParams, sums: CycleSums, a, hip_nm, metabolic_w, event):
   return new, cycle, extensor
 
 
+def _adapt(p: WalkerParams, s: AdaptState, u, stance, qpos, mode):
+  """The excitations with the adaptation's gluteus correction in stance, and the adaptation's next
+  state (module docstring): a leg's lift-off closes its stance's averages."""
+  c = s.x_fast + s.x_slow
+  u_glu = u[:, mtu.GLU]
+  u = u.at[:, mtu.GLU].set(jnp.clip(u_glu + jnp.where(stance, c, 0.0), 0.01, 1.0))
+  hip = qpos[jnp.array(B.HIP)]
+  acc = jnp.where(stance[:, None], s.acc + jnp.stack([hip, u_glu, jnp.ones(2)], -1) * p.dt, s.acc)
+  end = s.was_stance & ~stance
+  t = jnp.maximum(acc[:, 2], p.dt)
+  mean_hip, u_nom = acc[:, 0] / t, acc[:, 1] / t
+  zt = end & (mode == ZERO_TORQUE)
+  n_base = s.n_base + zt
+  base = jnp.where(zt, s.base_rad + (mean_hip - s.base_rad) / jnp.maximum(n_base, 1.0), s.base_rad)
+  a = p.adapt
+  xf, xs = human.adapt_update(a.model, a.two_state, a.effort_fg, s.x_fast, s.x_slow,
+                              a.gain * (mean_hip - s.base_rad), u_nom)
+  learn = end & (mode == ASSIST) & (s.n_base > 0)
+  new = AdaptState(x_fast=jnp.where(learn, xf, s.x_fast), x_slow=jnp.where(learn, xs, s.x_slow), base_rad=base,
+                   n_base=n_base, acc=jnp.where(end[:, None], 0.0, acc), was_stance=stance)
+  return u, new, c
+
+
 def step(m: mjx.Model, p: WalkerParams, state: WalkerState, inputs: tracked.SimInputs, key):
   """One 1 kHz step of one walker under the caller's `inputs`. Returns (state, WalkerOutputs)."""
   noise = jax.random.normal(key, (4,))
@@ -226,6 +301,7 @@ def step(m: mjx.Model, p: WalkerParams, state: WalkerState, inputs: tracked.SimI
   pts = B.contact_points(p.body, qpos)
   stance, liftoff = reflex.gait_states(p.reflex, load, pts[:, 0, 0])
   u = reflex.excitations(p.reflex, state.reflex, stance, liftoff, qpos[B.ROOT_X], qvel[B.ROOT_X])
+  u, adapt, glu_c = _adapt(p, state.adapt, u, stance, qpos, inputs.mode)
   a, fiber, legs = jax.vmap(lambda a_, f, u_, q, qd: mtu.step_leg(p.muscles, a_, f, u_, q, qd, p.dt))(
       state.muscle.activation, state.muscle.fiber_m, u, _leg_angles(qpos), _leg_angles(qvel))
   # Umberger (2003): A = u where u > a, else (u + a) / 2
@@ -244,11 +320,11 @@ def step(m: mjx.Model, p: WalkerParams, state: WalkerState, inputs: tracked.SimI
   sums, muscle_cycle, extensor = _cycles(p, state.sums, a, legs.torque_nm[:, 0], metabolic, cycle.event)
   new = WalkerState(d=d, muscle=mtu.MuscleState(activation=a, fiber_m=fiber),
                     reflex=reflex.push(state.reflex, signals(p, qpos, qvel, legs)), anchor=ground.anchor,
-                    ctrl=ctrl, sums=sums, fall=_fall(p, state, qpos), time_s=state.time_s + p.dt)
+                    ctrl=ctrl, sums=sums, fall=_fall(p, state, qpos), time_s=state.time_s + p.dt, adapt=adapt)
   out = WalkerOutputs(cycle=cycle, effort_rms_nm=extensor, muscle=muscle_cycle, metabolic_w=metabolic, activation=a,
                       grf_n=jnp.sum(ground.force, 1),
                       tau_int_nm=tau_int, tau_motor_nm=tau_motor, muscle_torque_nm=legs.torque_nm, qpos=qpos,
-                      qvel=qvel, stance=stance, slip_w=ground.slip_w, fall=new.fall)
+                      qvel=qvel, stance=stance, slip_w=ground.slip_w, fall=new.fall, glu_correction=glu_c)
   return new, out
 
 

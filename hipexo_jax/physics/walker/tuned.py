@@ -48,9 +48,9 @@ def gains(c: dict | None):
   """(ReflexParams, start offsets (7,)) of a shipped class (None: the published gains, no offsets)."""
   if c is None:
     return reflex.published(), jnp.zeros(len(START), jnp.float32)
-  values = {**reflex.PUBLISHED, **c["reflex"]}
-  return (reflex.ReflexParams(**{k: jnp.float32(values[k]) for k in reflex.FIELDS}),
-          jnp.asarray(np.asarray([c["start"][k] for k in START]), jnp.float32))
+  values = {**reflex.PUBLISHED, **c["reflex"]}  # host arrays: a batch stacks thousands of them
+  return (reflex.ReflexParams(**{k: np.float32(values[k]) for k in reflex.FIELDS}),
+          np.asarray([c["start"][k] for k in START], np.float32))
 
 
 def for_body(body_mass_kg: float, height_m: float, speed_mps: float):
