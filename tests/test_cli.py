@@ -242,6 +242,64 @@ def test_run_uses_its_default_personalizer_only_where_the_config_names_none(tmp_
   assert config.study_spec(None).protocol.personalizer == registry.config("lspi")
 
 
+@pytest.mark.parametrize("accelerated,subjects,lanes,chunk", [
+    (True, 100_000, 32768, 1024),  # the issue's population: the widest measured width pays
+    (True, 2_000, 2_000, 1024),  # fewer than the widths' tail would cost: everyone at once
+    (True, 48, 48, 48),  # the main job: one pass, a chunk no larger than the population
+    (False, 48, None, 48)])  # the CPU: chunked as before (limits.STUDY)
+def test_run_on_an_accelerator_streams_at_the_measured_width_and_says_so(monkeypatch, tmp_path, capsys,
+                                                                         accelerated, subjects, lanes, chunk):
+  """With no --lanes on an accelerator, `hipexo run` streams through the width its measured step cost
+  (`stream.STEP_US['gpu']`) and the protocol's end times make fastest, in this one process (no
+  worker on the GPU), and its first line says so; on a CPU nothing changes. For 100,000 adults the
+  model (`stream.modelled_wall_s`) gives 32,768 lanes ~28.6 min against 8,192 lanes ~33 min."""
+  import jax
+  from hipexo_jax.experiment import stream
+  from hipexo_jax.study import cluster, runner
+  seen = {}
+
+  def no_run(spec, out, progress=True, lanes=None, **where):
+    seen.update(spec=spec, lanes=lanes, where=where)
+    raise ValueError("stop here")
+  monkeypatch.setattr(runner, "run_study", no_run)
+  monkeypatch.setattr(cluster, "accelerated", lambda: accelerated)
+  monkeypatch.setattr(cluster, "cores", lambda: 16)
+  monkeypatch.delenv("HIPEXO_WORKERS", raising=False)
+  if accelerated:
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    stream.relative_cost.cache_clear()
+  try:
+    assert cli.main(["run", "--subjects", str(subjects), "--out", str(tmp_path / "o")]) == 2
+  finally:
+    stream.relative_cost.cache_clear()
+  assert seen["lanes"] == lanes and seen["spec"].chunk_size == chunk
+  assert seen["where"]["workers"] == (1 if accelerated else 16 // cluster.CORES_PER_WORKER)
+  assert seen["where"]["scheduler"] is None
+  err = capsys.readouterr().err.splitlines()
+  if accelerated:
+    assert err[0].startswith(f"hipexo run: {subjects} subjects streamed through {lanes} lanes, chunks of {chunk}")
+  else:
+    assert not any("streamed through" in line for line in err)
+
+
+def test_the_stream_model_is_its_stated_arithmetic(monkeypatch):
+  """`modelled_wall_s` against its docstring's sum by hand, on the GPU row of `STEP_US`: 100,000
+  subjects of mean 330 s and longest 1,000 s through 8,192 lanes cost 421.1 µs a step for
+  100,000 / 8,192 × 330 + 670 simulated s; 48 subjects walk once, for the longest, at the first
+  row's cost."""
+  import jax
+  from hipexo_jax.experiment import stream
+  monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+  stream.relative_cost.cache_clear()
+  try:
+    by_hand = 421.1e-3 * (100_000 / 8192 * 330 + 670)
+    assert stream.modelled_wall_s(8192, 100_000, 330.0, 1000.0) == pytest.approx(by_hand)
+    assert stream.modelled_wall_s(64, 48, 330.0, 1000.0) == pytest.approx(247.6e-3 * 1000.0)
+    assert stream.best_width(48, 330.0, 1000.0) == 48
+  finally:
+    stream.relative_cost.cache_clear()
+
+
 @pytest.mark.p1
 def test_cli_run_writes_dataset_summary_and_plots(tmp_path):
   cfg = tmp_path / "study.toml"

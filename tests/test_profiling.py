@@ -125,3 +125,27 @@ def test_profile_bad_seconds_exit_2(seconds, capsys, monkeypatch):
   assert cli.main(["bench", "--profile", "--seconds", seconds]) == 2
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and err[0].startswith("hipexo: error: ") and "seconds" in err[0]
+
+
+def _events(host_pid=None):
+  meta = [{"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/device:GPU:0 (pid 2)"}}]
+  if host_pid is not None:
+    meta.append({"ph": "M", "name": "process_name", "pid": host_pid, "args": {"name": "/host:CPU"}})
+  return meta + [
+    {"ph": "X", "pid": host_pid, "name": "PjRtCApiLoadedExecutable::Execute", "dur": 100.0},
+    {"ph": "X", "pid": 2, "name": "fusion.1", "dur": 30.0},
+    {"ph": "X", "pid": 2, "name": "fusion.2", "dur": 10.0},
+  ]
+
+
+def test_leaf_times_count_only_a_devices_events_where_it_has_them():
+  """On a GPU's trace the host's launch events (which contain whole calls) are left out and the
+  device's kernels are attributed to their sources; a trace without device processes (the CPU's)
+  counts every leaf event, as before."""
+  src = {"fusion.1": ("/x/hipexo_jax/physics/muscles.py", "forces", 10)}
+  by_file, by_line = profiling.leaf_times(_events(host_pid=1), src)
+  assert by_file == {"physics/muscles.py": 30.0, "(no source: fusion)": 10.0}
+  assert by_line["physics/muscles.py:forces:10"] == 30.0
+  cpu = [e for e in _events(host_pid=1) if e["ph"] != "M"]
+  by_file, _ = profiling.leaf_times(cpu, src)
+  assert by_file["(no source: PjRtCApiLoadedExecutable::Execute)"] == 100.0 and sum(by_file.values()) == 140.0

@@ -448,8 +448,18 @@ def cmd_compare(args):
 
 
 def cmd_run(args):
-  spec = _study_spec(args, limits.RUN_PERSONALIZER)
-  path = runner.run_study(spec, args.out, progress=not (args.json or args.quiet), lanes=args.lanes, **_where(args))
+  where = _where(args)
+  lanes = args.lanes
+  if lanes is None and cluster.accelerated() and where["scheduler"] is None and where["workers"] == 1:
+    # On an accelerator, by default: streamed, at the width its measured step cost makes fastest
+    # (one process on the device; `cluster.default_workers`), said in the run's first line.
+    spec = _study_spec(args, limits.RUN_PERSONALIZER, chunk_size=runner.ACCELERATOR_CHUNK)
+    lanes, why = runner.stream_lanes(spec)
+    if lanes is not None:
+      print(f"hipexo run: {why} (--lanes, --chunk-size to choose)", file=sys.stderr, flush=True)
+  else:
+    spec = _study_spec(args, limits.RUN_PERSONALIZER)
+  path = runner.run_study(spec, args.out, progress=not (args.json or args.quiet), lanes=lanes, **where)
   ds = dataset.load(path)
   summary = summaries.summarize(ds)
   figures = plots.study(ds, args.out)

@@ -5,9 +5,11 @@
   batches a GPU step costs about its number of kernels times the launch gap.
 - `trace_profile`: runs the compiled full-stack loop once under `jax.profiler`, sums the time of
   every leaf operation (thunk) in the trace, and attributes each to the source line that produced
-  it (the HLO's stack-frame metadata), grouped by file: MJX's modules and ours. Written for and
-  run on the CPU, whose trace names each operation after its HLO instruction; events that match no
-  instruction are reported under "(no source: …)".
+  it (the HLO's stack-frame metadata), grouped by file: MJX's modules and ours. On the CPU the
+  trace names each operation after its HLO instruction; on a GPU only the device's events count
+  (`leaf_times`; measured there before that rule: the host's launch events dominated, and XLA's
+  command buffers hide the kernels unless `--xla_gpu_enable_command_buffer=` is set). Events that
+  match no instruction are reported under "(no source: …)".
 """
 
 import collections
@@ -119,6 +121,25 @@ def _full_stack(n_subjects: int, seconds: float):
   return built, fn.lower(*args).compile(), args
 
 
+def leaf_times(events: list, sources: dict) -> tuple[collections.Counter, collections.Counter]:
+  """Leaf-operation time (µs) of a trace's complete events by source file and by source line
+  (`sources`: `instruction_sources`). Where the trace has device processes (a GPU's, named
+  "/device:…"), only their events count: the host's threads there only launch and wait (on one
+  H200 its Execute events, each containing a whole call, were most of the "leaf" time), while on
+  the CPU the host's threads run the operations themselves."""
+  devices = {e.get("pid") for e in events if e.get("ph") == "M" and e.get("name") == "process_name"
+             and str(e.get("args", {}).get("name", "")).startswith("/device:")}
+  by_file, by_line = collections.Counter(), collections.Counter()
+  for e in events:
+    if e.get("ph") != "X" or e["name"].startswith(_CONTAINERS) or (devices and e.get("pid") not in devices):
+      continue
+    src = sources.get(e["name"])
+    f = _short(src[0]) if src else f"(no source: {e['name'].split('.')[0]})"
+    by_file[f] += e.get("dur", 0.0)
+    by_line[f"{f}:{src[1]}:{src[2]}" if src else f] += e.get("dur", 0.0)
+  return by_file, by_line
+
+
 def trace_profile(n_subjects: int = 1024, seconds: float = 0.3) -> dict:
   """Leaf-operation time of one call of the compiled full-stack benchmark loop, by source file
   and by source line: shares of the leaf time summed over the runtime's threads. The runtime's own
@@ -134,15 +155,7 @@ def trace_profile(n_subjects: int = 1024, seconds: float = 0.3) -> dict:
       jax.block_until_ready(compiled(*args))
     with gzip.open(glob.glob(f"{tmp}/plugins/profile/*/perfetto_trace.json.gz")[0]) as f:
       trace = json.load(f)
-  events = trace["traceEvents"] if isinstance(trace, dict) else trace
-  by_file, by_line = collections.Counter(), collections.Counter()
-  for e in events:
-    if e.get("ph") != "X" or e["name"].startswith(_CONTAINERS):
-      continue
-    src = sources.get(e["name"])
-    f = _short(src[0]) if src else f"(no source: {e['name'].split('.')[0]})"
-    by_file[f] += e.get("dur", 0.0)
-    by_line[f"{f}:{src[1]}:{src[2]}" if src else f] += e.get("dur", 0.0)
+  by_file, by_line = leaf_times(trace["traceEvents"] if isinstance(trace, dict) else trace, sources)
   total = sum(by_file.values())
   share = lambda c, k: [{"where": w, "share": v / total} for w, v in c.most_common(k)]
   mjx_share = sum(v for f, v in by_file.items() if f.startswith("mjx/")) / total

@@ -38,10 +38,6 @@ def _describe(spec: StudySpec) -> str:
   return f"{spec.preset}, {spec.protocol.personalizer.name}"
 
 
-def _todo(store: ChunkStore, spec: StudySpec) -> list:
-  return [i for i in range(spec.n_chunks) if not store.verified(i, spec.fingerprint(i))]
-
-
 # The ETA's allowance for what follows a study's last chunk (assembling study.nc, the summary, the
 # figures, the process's exit): measured on this 2-core CPU on the day `stream.STEP_US` was, 5.3 s
 # after the main job's last segment (sims/eta_check.py's trace, 2026-12-21); a bar scales it by how
@@ -60,8 +56,9 @@ def run_study(spec: StudySpec, out_dir, progress: bool = True, lanes: int | None
   tests of the storage logic pass a cheap one, always in this process). `workers`, `scheduler`,
   `client`, `security`: where the chunks run (`cluster.connect`: 1, the default here, is this
   process; None `cluster.default_workers`; the same dataset bit for bit either way). `upto`:
-  compute only the chunks before this index (a long study in parts, each part's chunks finished
-  and kept; `partial_dataset` reads them); None is returned while chunks are left."""
+  compute only the chunks before this index, chunk after chunk in this process (a long study in
+  parts, each part's chunks finished and kept; `partial_dataset` reads them); None is returned
+  while chunks are left."""
   out = pathlib.Path(out_dir)
   if lanes is not None:
     Integer(1)("lanes", lanes)
@@ -72,37 +69,88 @@ def run_study(spec: StudySpec, out_dir, progress: bool = True, lanes: int | None
   if compute_chunk is not execute.compute_chunk:
     workers, scheduler, client = 1, None, None
   cluster.check_workers(workers)
-  with storage.locked(out):
-    store = ChunkStore(out)
-    store.open(spec.manifest(), spec.fingerprint)
-    todo = _todo(store, spec)
-    if upto is not None and any(i >= upto for i in todo):
-      todo = [i for i in todo if i < upto]
-      if not todo:
-        return None
-      for i in todo:
-        store.finish(i, compute_chunk(spec, i, None), spec.fingerprint(i))
+  with contextlib.ExitStack() as stack:
+    group, missing = _open_unit(stack, [(out, spec)])
+    if upto is not None and any(i >= upto for _, i in missing):
+      _in_process(group, [(s, i) for s, i in missing if i < upto], False, None, compute_chunk)
       return None
-    with cluster.connect(workers, scheduler, client, security, n_tasks=len(todo)) as c:
-      if c is not None:
-        cluster.run_tasks(c, _tasks([(store, spec)], todo, lanes, c), progress, _describe(spec),
-                          stream.schedule(), eta_prior.for_protocol(spec.protocol), ASSEMBLY_S)
-        return assemble(spec, store)
-    if lanes is not None:
-      if todo:
-        execute.stream_chunks([(store, spec)], [(0, i) for i in todo], lanes, progress)
-      return assemble(spec, store)
-    bar = progress_lib.study_bar(progress and bool(todo), spec.n_chunks, spec.n_chunks - len(todo),
-                                 desc=_describe(spec), subjects=spec.subjects, chunk_size=spec.chunk_size,
-                                 sched=stream.schedule(), prior=eta_prior.for_protocol(spec.protocol),
-                                 finish_s=ASSEMBLY_S)
-    for i in todo:
-      store.finish(i, compute_chunk(spec, i, bar), spec.fingerprint(i))
-      if bar is not None:
-        bar.chunk_done()
+    _dispatch([(group, missing)], progress, lanes, (workers, scheduler, client, security), compute_chunk, ASSEMBLY_S)
+    return assemble(spec, group[0][0])
+
+
+# `hipexo run`'s chunk on an accelerator: the unit a chunk file holds. Streamed (`stream_lanes`), a
+# chunk's file is written when its last subject finishes and every finished subject's row is kept
+# before that, so the chunk bounds neither the loop's width nor what an interruption loses; 1,024
+# keeps a 100,000-subject study at ~100 files.
+ACCELERATOR_CHUNK = 1024
+
+
+def stream_lanes(spec: StudySpec) -> tuple[int | None, str]:
+  """The lanes to stream `spec`'s subjects through on this backend (`stream.best_width`: its
+  measured step cost, `stream.STEP_US`, and the protocol's end times, `eta_prior`, else its cap)
+  and a line that says so; None where the backend has no measured cost."""
+  import jax
+  q = eta_prior.for_protocol(spec.protocol)
+  cfg = spec.protocol
+  if q is not None:
+    mean_s, longest_s, source = float(np.mean(q)), float(np.max(q)), "the protocol's measured end times"
+  else:
+    mean_s = longest_s = cfg.zero_torque_s + cfg.max_assist_s + cfg.final_hold_s
+    source = "the protocol's cap (no measured end times)"
+  w = stream.best_width(spec.subjects, mean_s, longest_s)
+  if w is None:
+    return None, ""
+  t = stream.modelled_wall_s(w, spec.subjects, mean_s, longest_s)
+  return w, (f"{spec.subjects} subjects streamed through {w} lanes, chunks of {spec.chunk_size}: the fastest width "
+             f"modelled on {jax.default_backend()}'s measured step cost (stream.STEP_US) for {source} "
+             f"(mean {mean_s:.0f} s, longest {longest_s:.0f} s); modelled wall {t / 60:.1f} min")
+
+
+def _dispatch(plan: list, progress: bool, lanes: int | None, where: tuple, compute_chunk=execute.compute_chunk,
+              finish_s: float = 0.0) -> None:
+  """Computes the opened units of `plan` ((group, missing) pairs, `_open_unit`'s): the one place
+  where a run chooses how. On a cluster (`where`: `cluster.connect`'s workers, scheduler, client,
+  security), every unit's missing chunks are tasks of one run under one bar; where that is this
+  process alone, each unit here (`_in_process`). `finish_s`: the ETA's allowance for what follows."""
+  n_tasks = sum(len({i for _, i in missing}) for _, missing in plan)
+  with cluster.connect(*where, n_tasks=n_tasks) as c:
+    if c is not None:
+      tasks = [t for group, missing in plan if missing
+               for t in _tasks(group, sorted({i for _, i in missing}), lanes, c, set(missing))]
+      specs = [sp for group, _ in plan for _, sp in group]
+      cluster.run_tasks(c, tasks, progress, f"{len(specs)} studies" if len(specs) > 1 else _describe(specs[0]),
+                        stream.schedule(cfg=specs[0].protocol), eta_prior.for_protocols([sp.protocol for sp in specs]),
+                        finish_s)
+      return
+  for group, missing in plan:
+    _in_process(group, missing, progress, lanes, compute_chunk, finish_s)
+
+
+def _in_process(group: list, missing: list, progress: bool, lanes: int | None, compute_chunk=execute.compute_chunk,
+                finish_s: float = 0.0) -> None:
+  """One unit's missing (study, chunk) pairs in this process: streamed through `lanes` lanes; a
+  lane group's chunk by chunk as lanes of one loop; a study's chunk after chunk (`compute_chunk`)
+  under a study bar."""
+  if not missing:
+    return
+  if lanes is not None:
+    execute.stream_chunks(group, set(missing), lanes, progress)
+    return
+  todo = sorted({i for _, i in missing})
+  if len(group) > 1:
+    execute.lanes_of_settings(group, todo, progress)
+    return
+  store, spec = group[0]
+  bar = progress_lib.study_bar(progress, spec.n_chunks, spec.n_chunks - len(todo), desc=_describe(spec),
+                               subjects=spec.subjects, chunk_size=spec.chunk_size,
+                               sched=stream.schedule(cfg=spec.protocol), prior=eta_prior.for_protocol(spec.protocol),
+                               finish_s=finish_s)
+  for i in todo:
+    store.finish(i, compute_chunk(spec, i, bar), spec.fingerprint(i))
     if bar is not None:
-      bar.close()
-    return assemble(spec, store)
+      bar.chunk_done()
+  if bar is not None:
+    bar.close()
 
 
 def _tasks(group: list, todo: list, lanes: int | None, client, missing=None) -> list:
@@ -191,19 +239,6 @@ def lane_groups(settings, methods: bool = False) -> list:
   return [g for g in groups.values() if len(g) > 1]
 
 
-def _run_as_lanes(group, progress: bool, lanes: int | None = None):
-  """Every setting's missing chunks, as lanes of one loop (chunk by chunk) or streamed. `group`:
-  (folder, spec) pairs. Resumable per chunk index."""
-  _check_unit_size(group, lanes)
-  with contextlib.ExitStack() as stack:
-    stores, missing = _open_unit(stack, group)
-    if lanes is not None:  # settings × subjects streamed through `lanes` lanes: only the missing ones
-      if missing:
-        execute.stream_chunks(stores, set(missing), lanes, progress)
-      return
-    execute.lanes_of_settings(stores, sorted({i for _, i in missing}), progress)
-
-
 def _check_unit_size(unit: list, lanes: int | None):
   """A study's, or a lane group's, loop width within `batch.check_size`, before anything is built."""
   k, c = len(unit), unit[0][1].chunk_size
@@ -237,7 +272,8 @@ def compute(studies: list, progress: bool = True, lanes: int | None = None, meth
   (`personalize.lanes.Lanes`: every lane pays every method's per-window work; for a GPU).
   On a cluster (`workers`, `scheduler`, `client`: `run_study`'s) every study's and group's chunks
   are tasks of one run, so a sweep's settings run at once.
-  Each folder then holds what its own `run_study` would write there (which only assembles it)."""
+  Each folder then holds its finished chunk files (not `study.nc`: its own `run_study` assembles
+  them, computing nothing). One dispatch (`_dispatch`) for this and `run_study`."""
   if lanes is not None:
     Integer(1)("lanes", lanes)
   pairs = [(pathlib.Path(f), sp) for f, sp in studies]
@@ -254,35 +290,10 @@ def compute(studies: list, progress: bool = True, lanes: int | None = None, meth
       members = [i for i, _ in group_of[j]] if j in group_of else [j]
       units.append([pairs[i] for i in members])
       done.update(members)
-  if cluster.check_workers(workers) != 1 or scheduler is not None or client is not None:
-    if _compute_on_cluster(units, progress, lanes, workers, scheduler, client, security):
-      return
-  for unit in units:
-    if len(unit) > 1:
-      _run_as_lanes(unit, progress, lanes)
-    else:
-      run_study(unit[0][1], unit[0][0], progress=progress, lanes=lanes)
-
-
-def _compute_on_cluster(units: list, progress: bool, lanes, workers, scheduler, client, security) -> bool:
-  """`compute`'s units (lists of (folder, spec): a study, or a lane group) as tasks of one cluster
-  run; False (nothing done) where the cluster would be this process alone."""
   for unit in units:
     _check_unit_size(unit, lanes)
   with contextlib.ExitStack() as stack:
-    plan = []
-    for unit in units:
-      group, missing = _open_unit(stack, unit)
-      plan.append((group, sorted({i for _, i in missing}), set(missing)))
-    n_tasks = sum(len(todo) for _, todo, _ in plan)
-    with cluster.connect(workers, scheduler, client, security, n_tasks=n_tasks) as c:
-      if c is None:
-        return False
-      tasks = [t for group, todo, missing in plan if todo for t in _tasks(group, todo, lanes, c, missing)]
-      specs = [sp for group, _, _ in plan for _, sp in group]
-      cluster.run_tasks(c, tasks, progress, f"{len(specs)} studies" if len(specs) > 1 else _describe(specs[0]),
-                        stream.schedule(), eta_prior.for_protocols([sp.protocol for sp in specs]))
-  return True
+    _dispatch([_open_unit(stack, unit) for unit in units], progress, lanes, (workers, scheduler, client, security))
 
 
 def run_sweep(settings: list[tuple[str, StudySpec]], out_dir, progress: bool = True, lanes: int | None = None,
