@@ -121,8 +121,14 @@ def test_speed_and_load_events():
   assert abs(np.mean(dur[0]) / base.stride_s - 1) < 0.02
   assert abs(np.mean(dur[1]) / subs[1].stride_after_event_s - 1) < 0.02
   assert subs[1].stride_after_event_s < 0.95 * base.stride_s
+  # The load raises the effort by more than three standard errors of the cycles' noise, and by at
+  # most the load's own factor: only the stance term scales, by (m + L) / m (`human.py`), and it acts
+  # with the extensor effort in stance, so the RMS cannot grow faster (measured +7.5 % of 25 %).
   eff = r["effort_rms_nm"][:, 0]
-  assert np.mean(eff[2]) > 1.04 * np.mean(eff[0])  # a 20 kg load (25 % of body mass); measured +7.5 % over 20 cycles
+  a, b = eff[0], eff[2]
+  se = np.sqrt(np.var(a, ddof=1) / a.size + np.var(b, ddof=1) / b.size)
+  assert np.mean(b) - np.mean(a) > 3 * se
+  assert np.mean(b) <= (base.body_mass_kg + 20.0) / base.body_mass_kg * np.mean(a)
 
 
 @pytest.mark.parametrize("kw,field", [

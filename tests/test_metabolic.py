@@ -81,16 +81,42 @@ def test_the_masked_fit_and_mean_are_numpys():
   assert np.isnan(float(none))
 
 
+def excess_cost(timing, opt):
+  """The relative cost above the optimum of `bowl(opt)` at each answer (n, 2): 1.2 Σ d²."""
+  d = (np.asarray(timing) - np.asarray(opt)) / RANGE_PCT
+  return 1.2 * (d * d).sum(-1)
+
+
+def random_guess_excess(opt, n=200_000):
+  """The median `excess_cost` of a timing drawn uniformly inside the bounds (offset > peak): what an
+  answer must beat to be better than a guess."""
+  rng = np.random.default_rng(0)
+  t = np.stack([rng.uniform(15.0, 40.0, n), rng.uniform(30.0, 55.0, n)], 1)
+  return float(np.median(excess_cost(t[t[:, 1] > t[:, 0]], opt)))
+
+
+# The references of the metabolic tests below, none read off this code's output: the lab's noise, a
+# 2-min estimate's SD (`resp.TWO_MIN_SD`, Kutulakos & Slade 2024): an answer whose cost is within
+# it of the optimum's cannot be told from the optimum by one measurement; a uniform guess in the
+# bounds (`random_guess_excess`); and Ding et al. (2018, Sci Robot 3:eaar5438), whose BO stopped for
+# all 8 of their subjects (21.4 ± 1.0 min).
+DING_STOPPED = (8, 8)
+
+
 @pytest.mark.slow  # 17 s; its shared interface and the cap's records stay in the default run
 def test_metabolic_bo_finds_the_known_optimum_within_the_cap():
-  """Ding et al.'s BO on a known landscape with the lab's noise (a 2-min fit's error 7.5 % of the
-  rate): 16 subjects, 40-min cap. Measured at the commit: 15/16 stop by the rule, median 26 min
-  (Ding et al.: 21.4 ± 1.0 min), answers a median 0.10 of the range from the optimum (worst 0.28),
-  9-19 conditions. Asserted with room for another noise draw: >= 12/16 stop, median <= 0.15, worst
-  <= 0.35, at most one condition per 2 min of the cap."""
-  cfg, s, rep, dist, _ = run_surrogate("metabolic_bo", 16, 2400.0, (22.0, 45.0))
-  assert int(np.sum(s.learner.converged)) >= 12
-  assert np.median(dist) <= 0.15 and dist.max() <= 0.35
+  """Ding et al.'s BO on a known landscape with the lab's noise: 16 subjects, 40-min cap. Its stop
+  rate is not below Ding et al.'s 8 of 8 by Fisher's exact test (two-sided p >= 0.05); the median
+  answer costs less above the optimum than one 2-min estimate's noise, and the worst less than a
+  uniform guess's median; at most one condition per 2 min of the cap. (Measured at the commit: 15/16
+  stop, median 26 min; excess cost median 0.015, worst 0.12, the guess's median 0.19.)"""
+  from scipy.stats import fisher_exact
+  opt = (22.0, 45.0)
+  cfg, s, rep, dist, _ = run_surrogate("metabolic_bo", 16, 2400.0, opt)
+  k = int(np.sum(s.learner.converged))
+  assert fisher_exact([[k, 16 - k], [DING_STOPPED[0], DING_STOPPED[1] - DING_STOPPED[0]]])[1] >= 0.05, k
+  ex = excess_cost(s.learner.timing, opt)
+  assert np.median(ex) <= resp.TWO_MIN_SD and ex.max() <= random_guess_excess(opt)
   ev = np.asarray(rep["evaluations"])
   assert ev.min() >= metabolic.N_SEEDS + 3 and ev.max() <= 2400 // 120
   stopped = np.asarray(s.stage.t_stop - s.stage.t_assist_start)[np.asarray(s.learner.converged)]
@@ -99,16 +125,18 @@ def test_metabolic_bo_finds_the_known_optimum_within_the_cap():
 
 @pytest.mark.slow  # 20-30 s each; BO's sibling below the same protocol stays in the default run
 def test_metabolic_cmaes_converges_on_the_optimum_without_noise():
-  """Zhang et al.'s CMA-ES on the known landscape, noise-free breaths, 2-h cap: its mean ends a
-  median 0.02 of the range from the optimum (measured; worst 0.03), asserted <= 0.05 / 0.1;
-  with the lab's noise in 40 min it runs one condition per 2 min + a window (19, measured) and
-  its mean is a median 0.145 from the optimum (asserted <= 0.25)."""
-  _, s, rep, dist, _ = run_surrogate("metabolic_cmaes", 8, 7200.0, (22.0, 45.0), two_min_sd=0.0, hold_s=0.0)
-  assert np.median(dist) <= 0.05 and dist.max() <= 0.1
-  _, s, rep, dist, _ = run_surrogate("metabolic_cmaes", 8, 2400.0, (22.0, 45.0), hold_s=0.0)
+  """Zhang et al.'s CMA-ES on the known landscape. Noise-free breaths, 2-h cap: every answer's cost is
+  within a tenth of one 2-min estimate's noise of the optimum's (on a noise-free convex bowl an
+  evolution strategy converges; measured worst 0.0014 against 0.0046). With the lab's noise in 40
+  min it runs one condition per 2 min + a window (17-20: the cap's arithmetic) and its median answer
+  is within one estimate's noise (measured 0.032 against 0.046)."""
+  opt = (22.0, 45.0)
+  _, s, rep, dist, _ = run_surrogate("metabolic_cmaes", 8, 7200.0, opt, two_min_sd=0.0, hold_s=0.0)
+  assert excess_cost(s.learner.timing, opt).max() <= resp.TWO_MIN_SD / 10
+  _, s, rep, dist, _ = run_surrogate("metabolic_cmaes", 8, 2400.0, opt, hold_s=0.0)
   ev = np.asarray(rep["evaluations"])
   assert 17 <= ev.min() and ev.max() <= 20
-  assert np.median(dist) <= 0.25
+  assert np.median(excess_cost(s.learner.timing, opt)) <= resp.TWO_MIN_SD
 
 
 @pytest.mark.slow  # 20-30 s each; BO's sibling below the same protocol stays in the default run

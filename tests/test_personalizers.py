@@ -61,12 +61,17 @@ def test_optimizers_find_the_known_optimum(name, landscape, tol_pct):
 
 @pytest.mark.slow  # 10 s; LSPI's own pieces (LSTD-Q, the DARE gain, the policy rules) stay in test_lspi.py
 def test_lspi_reaches_the_target_contour():
-  """On the calibrated landscape the optimum is the η = η_t contour (no unique timing)."""
+  """On the calibrated landscape the optimum is the η = η_t contour (no unique timing). The reference
+  is the paper's: its LSPI succeeded in 3 of 4 trials; 64 runs whose success rate is more than three
+  binomial standard errors below 0.75 (0.75 − 3·sqrt(0.75·0.25/64) = 0.59) would be a learner worse
+  than the paper's (measured on this surrogate: 0.88 when the defaults were tuned, sims/tune_lspi.py).
+  Each converged timing's η within the stopping band ± 0.01 plus the window's noise."""
   eta_of = surrogate.eta_function()
   run = jax.jit(jax.vmap(lambda k: surrogate.windows(CFG, CFG.traced(), k, 164, eta_of)))
   s, _ = run(jax.random.split(jax.random.key(1), 64))
   conv = np.asarray(s.learner.converged)
-  assert conv.mean() >= 0.7  # tuning on this surrogate gave 0.88 (sims/tune_lspi.py)
+  paper_rate = 3 / 4
+  assert conv.mean() >= paper_rate - 3 * np.sqrt(paper_rate * (1 - paper_rate) / conv.size)
   eta = np.array([float(eta_of(t)) for t in np.asarray(s.learner.timing)[conv]])
   assert np.all(np.abs(eta - CFG.eta_target) <= 0.012)  # tol 0.01 + window noise
 

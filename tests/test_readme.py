@@ -81,18 +81,23 @@ def test_the_main_job_and_the_notebook_run_as_written(tmp_path):
   shutil.rmtree(root / "out")
 
 
-def test_the_docs_keep_commit_hashes_in_measurements_only():
-  """History lives in docs/measurements.md and the results' metadata: the other docs name no
-  commit (a 7–12-character hex word with digits and letters) outside a results path (a folder or
-  file named for the commit that wrote it); at most 10 such paths."""
+def test_the_docs_keep_commit_hashes_and_dates_in_measurements_only():
+  """History lives in docs/measurements.md and the results' metadata: the other docs (and the
+  README) name no commit (a 7–12-character hex word with digits and letters) and no date
+  (YYYY-MM-DD) outside a results path (a folder or file named for the commit or day that wrote
+  it); at most 10 commits in such paths."""
   import re
   word = r"(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,12}"
-  bare, in_paths = [], 0
-  for f in sorted((ROOT / "docs").glob("*.md")):
+  date = r"20\d\d-[01]\d-[0-3]\d"
+  bare, dates, in_paths = [], [], 0
+  for f in sorted((ROOT / "docs").glob("*.md")) + [ROOT / "README.md"]:
     if f.name == "measurements.md":
       continue
     text = f.read_text()
     bare += [f"{f.name}: {m.group()}" for m in re.finditer(rf"(?<![\w/.-]){word}(?![\w/-])", text)]
+    dates += [f"{f.name}: {m.group()}" for m in re.finditer(rf"(?<![\w/.-]){date}(?![\w/-]|[\w.-]*\.\w+`)", text)]
     in_paths += len(re.findall(rf"(?<=[_/]){word}(?=[_/.])", text))
   assert not bare, bare
+  assert not dates, dates
   assert in_paths <= 10, in_paths
+
