@@ -7,9 +7,10 @@ CMA-ES generation walked in one batch (a GPU's width), and ship them:
 The classes (`CLASSES`): the `adults` preset's range cut into speed (0.9-1.7 m/s, four bins) by
 height (1.40-1.95 m, two bins), each tuned on four bodies spread inside its box (BMI 22 and 30 at
 the quartiles of its height and speed bins), so its gains are asked to carry a class, not one body;
-the six corners of the accepted box (30-200 kg, 1.2-2.2 m, 0.4-2.0 m/s) that `tests` and the issue
-walk, one body each; and the shipped `nominal` class (80 kg, 1.72 m, 1.3 m/s), its gains kept, its
-box cut to its own region (`NOMINAL_BOX`) once classes are written beside it. Every
+the eight corners of the accepted box (30-200 kg, 1.2-2.2 m, 0.4-2.0 m/s) that `tests` and the issue
+walk (the four speed corners and the four mass-by-height corners at 1.3 m/s), one body each; and the
+shipped `nominal` class (80 kg, 1.72 m, 1.3 m/s), its gains kept, its box cut to its own region
+(`NOMINAL_BOX`) once classes are written beside it. Every
 class starts from the nominal class's gains (`--from`). `--state` holds every class's pycma state
 and best (pickled, written atomically after each generation), so a run cut short (a device call's
 10 minutes) goes on from its last generation. `--write` walks each class's best on its bodies in
@@ -55,7 +56,7 @@ def _adult_classes():
 
 def _corner_classes():
   corners = [(30.0, 1.2, 0.4), (30.0, 1.2, 2.0), (200.0, 2.2, 0.4), (200.0, 2.2, 2.0), (30.0, 2.2, 1.3),
-             (200.0, 1.2, 1.3)]
+             (200.0, 1.2, 1.3), (30.0, 1.2, 1.3), (200.0, 2.2, 1.3)]
   span = {"mass_kg": (30.0, 200.0), "height_m": (1.2, 2.2), "speed_mps": (0.4, 2.0)}
   out = []
   for b in corners:

@@ -30,6 +30,22 @@ def test_simulate_json_keys(capsys):
   assert out["eta_mean"] < out["eta_true_mean"] < out["eta_mean"] + 0.05
 
 
+@pytest.mark.sim
+def test_simulate_assists_the_sides_asked(capsys):
+  """`--sides both` assists the right hip too: the left side's η and power stay those of the same
+  left-side profile (within 5 %: the right exo's push changes the gait's coupling only through the
+  cuffs' noise-free sensors), and the muscles of both legs, which the tracked human costs, cost less
+  than with the left alone (the right hip's extensors get the same help as the left's)."""
+  out = {}
+  for sides in ("left", "both"):
+    assert cli.main(["simulate", "--mode", "assist", "--sides", sides, "--cycles", str(SIM_CYCLES),
+                     "--subjects", str(SIM_LANES), "--json"]) == 0
+    out[sides] = json.loads(capsys.readouterr().out)
+    assert out[sides]["assisted_sides"] == sides
+  assert out["both"]["metabolic_w_kg"] < out["left"]["metabolic_w_kg"]
+  assert abs(out["both"]["eta_mean"] / out["left"]["eta_mean"] - 1) < 0.05
+
+
 @pytest.mark.parametrize("args,field", [
     (["--mass", "0"], "body_mass_kg"),
     (["--mass", "nan"], "body_mass_kg"),
@@ -43,6 +59,7 @@ def test_simulate_json_keys(capsys):
     (["--velocity-cutoff-hz", "0"], "velocity_cutoff_hz"),
     (["--velocity-cutoff-hz", "5"], "velocity_cutoff_hz"),
     (["--velocity-cutoff-hz", "1e4"], "velocity_cutoff_hz"),
+    (["--mode", "assist", "--sides", "right"], "sides"),
 ])
 def test_bad_input_exit_2(args, field, capsys, monkeypatch):
   # In-process: validation must fail before any model is built or anything compiled.

@@ -44,7 +44,7 @@ def cmd_simulate(args):
     return _simulate_walker(args, subject)
   r = evaluate.simulate([subject] * args.subjects, args.mode, timing_pct=(args.peak, args.offset),
                         n_cycles=args.cycles, seed=args.seed, ctrl=_ctrl_overrides(args),
-                        true_power=True)
+                        true_power=True, assist_sides=limits.SIDES[args.sides])
   worn = args.mode != "free"
   left = {k: v[:, 0] for k, v in r.items() if k != "recorded"}  # (subjects, cycles), assisted side
   muscle_keys = metrics.MUSCLE_FIELDS
@@ -61,6 +61,7 @@ def cmd_simulate(args):
       for c in range(args.cycles)]
   out = {
       "mode": args.mode, "subjects": args.subjects, "cycles": args.cycles,
+      "assisted_sides": args.sides if args.mode == "assist" else None,
       "t_peak_pct": args.peak if args.mode == "assist" else None,
       "t_offset_pct": args.offset if args.mode == "assist" else None,
       "cycles_recorded_min": int(r["recorded"][:, 0].min()),
@@ -101,8 +102,10 @@ def _simulate_walker(args, subject):
   if args.velocity_cutoff_hz is not None:
     raise ValueError("velocity_cutoff_hz is not allowed with --human walker: the walker runs the device's defaults")
   body = (subject.body_mass_kg, subject.height_m, subject.speed_mps)
-  r = walker_tune.simulate([body] * args.subjects, args.mode, (args.peak, args.offset), args.seconds, args.seed)
+  r = walker_tune.simulate([body] * args.subjects, args.mode, (args.peak, args.offset), args.seconds, args.seed,
+                           assist_sides=limits.SIDES[args.sides])
   out = {"human": "walker", "mode": args.mode, "subjects": args.subjects, "seconds": args.seconds,
+         "assisted_sides": args.sides if args.mode == "assist" else None,
          "t_peak_pct": args.peak if args.mode == "assist" else None,
          "t_offset_pct": args.offset if args.mode == "assist" else None,
          **walker_tune.summary(r, subject.body_mass_kg, worn=args.mode != "free")}

@@ -105,6 +105,9 @@ def _simulate_command(add):
     "--subjects", type=int, default=1, help="copies of the subject (integer >= 1), each with its own noise"
   )
   p.add_argument("--cycles", type=int, default=10, help="gait cycles recorded per subject")
+  p.add_argument("--sides", choices=tuple(limits.SIDES), default="left",
+                 help="with --mode assist: the assisted hips (the paper's device: the left; the hip-exo studies "
+                      "whose metabolic savings docs/walker.md compares: both); measures are of the left side")
   p.add_argument("--human", choices=limits.HUMANS, default="tracked",
                  help="the wearer: legs that track a normative gait on a fixed pelvis, or the muscle-driven reflex "
                       "walker (docs/walker.md), which can fall")
@@ -251,8 +254,19 @@ def _bench_command(add):
   p.set_defaults(fn="bench")
 
 
+class _Parser(argparse.ArgumentParser):
+  """argparse with a one-line error (what was wrong and where to look), not the usage block: a bad
+  choice or a missing value reads like every other bad input (`core.errors`)."""
+
+  def error(self, message):
+    command = self.prog.split()[1:]  # a subcommand's parser is "hipexo simulate"
+    where = f" (hipexo {' '.join(command)} --help for usage)" if command else " (hipexo --help for usage)"
+    print(f"hipexo: error: {message}{where}", file=sys.stderr)
+    raise SystemExit(EXIT_BAD_INPUT)
+
+
 def parser():
-  ap = argparse.ArgumentParser(prog="hipexo", description=__doc__, formatter_class=_Help)
+  ap = _Parser(prog="hipexo", description=__doc__, formatter_class=_Help)
   sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
   add = lambda name, help: sub.add_parser(name, help=help, description=help, formatter_class=_Help)
   _simulate_command(add)
@@ -266,7 +280,10 @@ def parser():
 
 def main(argv=None) -> int:
   """Runs `hipexo` with `argv` (default: the process's); returns the exit code (`core.errors`)."""
-  args = parser().parse_args(argv)
+  try:
+    args = parser().parse_args(argv)
+  except SystemExit as e:  # --help (0) or a bad argument (2, said in one line by `_Parser`)
+    return int(e.code or 0)
   try:
     runtime.use_host_cores()  # before JAX starts
   except ValueError as e:

@@ -19,6 +19,9 @@ PEAK_BOUNDS_PCT = (15.0, 40.0)
 OFFSET_BOUNDS_PCT = (30.0, 55.0)
 SEED_MAX = 2 ** 32 - 1  # the PRNG's seeds: 32-bit unsigned
 MODES = ("free", "zero-torque", "assist")  # fixed-mode simulation (`sim.MODES`)
+# The assisted sides in a fixed-mode simulation: the paper's device assists one hip (the left);
+# the hip-exo studies whose metabolic savings docs/walker.md compares against assist both.
+SIDES = {"left": (True, False), "both": (True, True)}
 HUMANS = ("tracked", "walker")  # the simulated wearer: torque-tracked legs on a fixed pelvis, or the reflex walker
 WALK_SECONDS = (1.0, 900.0)  # a walker's fixed-mode simulation, s (`hipexo simulate --human walker --seconds`)
 IMPLS = ("jax", "warp")  # MJX implementations of the physics step
