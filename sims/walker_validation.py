@@ -2,7 +2,9 @@
 
     python sims/walker_validation.py --out results/walker_validation.json [--from x.npy]
 
-Walks the body `--seconds` at zero torque and assisted at the paper's timing (25, 35) % with the
+Walks the body `--seconds` at zero torque and assisted at the paper's timing (25, 35) %, on the left
+hip as the paper's device and on both hips as the devices of the metabolic studies it is compared
+with (Young et al. 2017, Kim et al. 2019, Ding et al. 2018), with the
 shipped gains of its class (or a tuning checkpoint, `--from`), keeps the 1 kHz traces of the second
 half, cuts them at the left leg's heel strikes (stance onsets) and reports, each beside its source:
 hip and knee angle over the cycle against Winter's (2009, App. A) normative curves and the ankle
@@ -15,7 +17,6 @@ gluteus RMS, the exo's peak positive power, hip range, stride).
 import argparse
 import json
 import pathlib
-import subprocess
 import sys
 
 import numpy as np
@@ -40,7 +41,7 @@ def heel_strikes(stance, swing_min):
   return np.asarray([i for i in on if i >= swing_min and off[i] - off[i - swing_min] == swing_min])
 
 
-def walk(args, mode):
+def walk(args, mode, sides=(True, False)):
   import jax
   import jax.numpy as jnp
   from hipexo_jax.experiment import walker_tune as T
@@ -55,7 +56,7 @@ def walk(args, mode):
   p = build.walker_params(*body, rp, start)
   m = build.single(args.mass, args.height)
   n = int(round(args.seconds / 1e-3))
-  inputs = tracked.inputs(mode, (25.0, 35.0))
+  inputs = tracked.inputs(mode, (25.0, 35.0), sides)
   state, out = jax.jit(lambda k: W.rollout(m, p, inputs, k, n))(jax.random.PRNGKey(args.seed))
   keep = slice(n // 2, n)
   tr = {k: np.asarray(v)[keep] for k, v in (("qpos", out.qpos), ("grf", out.grf_n), ("a", out.activation),
@@ -119,21 +120,24 @@ def main(argv=None):
   args = ap.parse_args(argv)
   import hipexo_jax  # noqa: F401
   res = {}
-  for mode in ("zero-torque", "assist"):
-    fell, t_fall, tr, cyc, mass = walk(args, mode)
-    res[mode] = {"fell": fell, "fall_time_s": t_fall if fell else None}
+  conditions = {"zero-torque": ("zero-torque", (True, False)), "assist": ("assist", (True, False)),
+                "assist_both": ("assist", (True, True))}
+  for name, (mode, sides) in conditions.items():
+    fell, t_fall, tr, cyc, mass = walk(args, mode, sides)
+    res[name] = {"fell": fell, "fall_time_s": t_fall if fell else None}
     if not fell:
-      res[mode].update(summarize(tr, cyc, mass, args.speed))
-  zt, asst = res["zero-torque"], res["assist"]
-  if not zt["fell"] and not asst["fell"]:
-    res["response"] = {"metabolic_change": asst["metabolic_w_kg"] / zt["metabolic_w_kg"] - 1,
-                       "gluteus_rms_change": asst["gluteus_rms"] / zt["gluteus_rms"] - 1,
-                       "hip_range_change_deg": asst["hip_range_deg"] - zt["hip_range_deg"],
-                       "stride_change_s": asst["stride_s"] - zt["stride_s"]}
-  commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-  res["provenance"] = {"command": "python " + " ".join(sys.argv), "git_commit": commit,
-                       "body": [args.mass, args.height, args.speed], "seconds": args.seconds,
-                       "gains": args.x0 or "shipped"}
+      res[name].update(summarize(tr, cyc, mass, args.speed))
+  zt = res["zero-torque"]
+  for name, key in (("assist", "response"), ("assist_both", "response_both")):
+    asst = res[name]
+    if not zt["fell"] and not asst["fell"]:
+      res[key] = {"metabolic_change": asst["metabolic_w_kg"] / zt["metabolic_w_kg"] - 1,
+                  "gluteus_rms_change": asst["gluteus_rms"] / zt["gluteus_rms"] - 1,
+                  "hip_range_change_deg": asst["hip_range_deg"] - zt["hip_range_deg"],
+                  "stride_change_s": asst["stride_s"] - zt["stride_s"]}
+  from hipexo_jax.core import runtime
+  res["provenance"] = {**runtime.provenance(sys.argv), "body": [args.mass, args.height, args.speed],
+                       "seconds": args.seconds, "gains": args.x0 or "shipped"}
   text = json.dumps(res, indent=1)
   if args.out:
     pathlib.Path(args.out).write_text(text + "\n")

@@ -2,6 +2,8 @@
 source's muscle paths, SciPy's stiff integrator, the closed forms of the contact law, and the
 reflex rules as Geyer & Herr (2010) state them."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -470,3 +472,37 @@ def test_on_the_walker_an_adapting_wearer_gives_up_extensor_drive_to_the_exo():
   assert out["none"]["glu_correction_end"] == [0.0, 0.0]
   assert out["error_based"]["glu_correction_end"][0] < 0.0 and out["error_effort"]["glu_correction_end"][0] < 0.0
   assert out["error_effort"]["metabolic_w_kg_assisted"] < out["none"]["metabolic_w_kg_assisted"]
+
+
+# The bodies that `hipexo simulate --human walker` walks 60 s at zero torque (issue 48's first
+# done-when item): the paper's subject and the two mass-by-height corners at 1.3 m/s that the shipped
+# classes carry. The speed corners and the two other mass-by-height corners fall (docs/walker.md).
+WALKING_BODIES = [(80.0, 1.72, 1.3), (30.0, 2.2, 1.3), (200.0, 1.2, 1.3)]
+# The hip-exo literature's metabolic band at the paper's timing (Young et al. 2017 -8 to -10 %,
+# Kim et al. 2019 -9.3 %, Ding et al. 2018 -17.4 %: bilateral devices; docs/walker.md).
+BAND = (-0.20, -0.05)
+
+
+@pytest.mark.slow  # 4 walks of 60 s, two compiles
+def test_the_walker_walks_a_minute_and_both_sides_assisted_save_inside_the_band(capsys):
+  """`hipexo simulate --human walker --json --seconds 60`: the paper's subject and the corners that
+  walk do not fall at zero torque (`fell` false, `metabolic_w_kg` a number); the paper's subject
+  assisted on both hips at (25, 35) % spends (1 + change) times its zero-torque cost, the change
+  inside the band of the studies whose devices assist both hips."""
+  from hipexo_jax.cli import main as cli
+
+  def walk(body, *mode):
+    m, h, v = body
+    assert cli.main(["simulate", "--human", "walker", "--seconds", "60", "--json", "--mass", str(m),
+                     "--height", str(h), "--speed", str(v), *mode]) == 0
+    return json.loads(capsys.readouterr().out)
+
+  free = {}
+  for body in WALKING_BODIES:
+    free[body] = walk(body, "--mode", "zero-torque")
+    assert free[body]["fell"] is False and free[body]["falls"] == 0, body
+    assert 1.0 < free[body]["metabolic_w_kg"] < 20.0, body  # W/kg: above rest, below sprinting
+  both = walk(WALKING_BODIES[0], "--mode", "assist", "--sides", "both")
+  assert both["fell"] is False and both["assisted_sides"] == "both"
+  change = both["metabolic_w_kg"] / free[WALKING_BODIES[0]]["metabolic_w_kg"] - 1
+  assert BAND[0] <= change <= BAND[1], change
