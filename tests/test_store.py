@@ -491,3 +491,17 @@ def test_the_executor_reads_a_store_only_through_the_declared_interface(tmp_path
     inflight_folder = None
   with pytest.raises(TypeError, match="abstract"):
     Partial()
+
+
+def test_a_library_error_over_lines_reads_as_one_line(tmp_path):
+  """`storage.atomic_write`: an OSError whose message spans lines (HDF5's did, on a full disk)
+  becomes a one-line OutputError naming the file, and the temporary file is gone."""
+  import errno
+  from hipexo_jax.core import storage
+
+  def fails(p):
+    p.write_bytes(b"partial")
+    raise OSError(errno.ENOSPC, "Can't close file (time = Fri\n, errno = 28, 'No space left on device')")
+  with pytest.raises(errors.OutputError, match=r"study.nc: could not be written \(Can't close.*No space left") as e:
+    storage.atomic_write(tmp_path / "study.nc", fails)
+  assert "\n" not in str(e.value) and not list(tmp_path.iterdir())

@@ -50,7 +50,8 @@ def atomic_write(path, write) -> pathlib.Path:
     except OSError:
       pass
     if isinstance(e, OSError):
-      raise OutputError(f"{path}: could not be written ({e.strerror or e}); finished results are kept") from None
+      why = " ".join(str(e.strerror or e).split())  # one line, whatever the library's message
+      raise OutputError(f"{path}: could not be written ({why}); finished results are kept") from None
     raise
   return path
 

@@ -125,7 +125,12 @@ def write(ds, path, sealed: bool = False) -> pathlib.Path:
   if sealed:
     ds.attrs["data_sha256"] = digest(ds)
   encoding = {k: dict(COMPRESSION) for k in ds.variables if np.asarray(ds[k].values).dtype.kind in "fiub"}
-  return storage.atomic_write(path, lambda p: ds.to_netcdf(p, engine="h5netcdf", encoding=encoding))
+  # Encoded in memory, then written as plain bytes: HDF5 writing into a full disk left its library in
+  # a state that killed the process at exit (SIGSEGV after the error was reported; measured in
+  # tests/test_faults.py::test_a_really_full_filesystem), and its message spanned lines. So HDF5
+  # never sees the disk; the cost is the file's size in memory for a moment.
+  data = ds.to_netcdf(None, engine="h5netcdf", encoding=encoding)
+  return storage.atomic_write(path, lambda p: p.write_bytes(data))
 
 
 def study_file(path) -> pathlib.Path:
