@@ -41,7 +41,7 @@ def heel_strikes(stance, swing_min):
   return np.asarray([i for i in on if i >= swing_min and off[i] - off[i - swing_min] == swing_min])
 
 
-def walk(args, mode, sides=(True, False)):
+def walk(args, mode, sides):
   import jax
   import jax.numpy as jnp
   from hipexo_jax.experiment import walker_tune as T
@@ -120,8 +120,9 @@ def main(argv=None):
   args = ap.parse_args(argv)
   import hipexo_jax  # noqa: F401
   res = {}
-  conditions = {"zero-torque": ("zero-torque", (True, False)), "assist": ("assist", (True, False)),
-                "assist_both": ("assist", (True, True))}
+  from hipexo_jax.core import limits
+  conditions = {"zero-torque": ("zero-torque", limits.SIDES["left"]), "assist": ("assist", limits.SIDES["left"]),
+                "assist_both": ("assist", limits.SIDES["both"])}
   for name, (mode, sides) in conditions.items():
     fell, t_fall, tr, cyc, mass = walk(args, mode, sides)
     res[name] = {"fell": fell, "fall_time_s": t_fall if fell else None}

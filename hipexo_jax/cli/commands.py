@@ -60,10 +60,7 @@ def cmd_simulate(args):
        "metabolic_w_kg": _mean(left["metabolic_w"][:, c]) / subject.body_mass_kg}
       for c in range(args.cycles)]
   out = {
-      "mode": args.mode, "subjects": args.subjects, "cycles": args.cycles,
-      "assisted_sides": args.sides if args.mode == "assist" else None,
-      "t_peak_pct": args.peak if args.mode == "assist" else None,
-      "t_offset_pct": args.offset if args.mode == "assist" else None,
+      "mode": args.mode, "subjects": args.subjects, "cycles": args.cycles, **_assistance(args),
       "cycles_recorded_min": int(r["recorded"][:, 0].min()),
       "eta_mean": _mean(left["eta"]) if worn else None,
       "eta_true_mean": _mean(left["eta_true"]) if worn else None,
@@ -97,6 +94,13 @@ def cmd_simulate(args):
   )
 
 
+def _assistance(args) -> dict:
+  """What `simulate` reports of the assistance: its sides and timing with --mode assist, else None."""
+  on = args.mode == "assist"
+  return {"assisted_sides": args.sides if on else None, "t_peak_pct": args.peak if on else None,
+          "t_offset_pct": args.offset if on else None}
+
+
 def _simulate_walker(args, subject):
   check_range("seconds", args.seconds, *limits.WALK_SECONDS)
   if args.velocity_cutoff_hz is not None:
@@ -104,10 +108,7 @@ def _simulate_walker(args, subject):
   body = (subject.body_mass_kg, subject.height_m, subject.speed_mps)
   r = walker_tune.simulate([body] * args.subjects, args.mode, (args.peak, args.offset), args.seconds, args.seed,
                            assist_sides=limits.SIDES[args.sides])
-  out = {"human": "walker", "mode": args.mode, "subjects": args.subjects, "seconds": args.seconds,
-         "assisted_sides": args.sides if args.mode == "assist" else None,
-         "t_peak_pct": args.peak if args.mode == "assist" else None,
-         "t_offset_pct": args.offset if args.mode == "assist" else None,
+  out = {"human": "walker", "mode": args.mode, "subjects": args.subjects, "seconds": args.seconds, **_assistance(args),
          **walker_tune.summary(r, subject.body_mass_kg, worn=args.mode != "free")}
   if args.json:
     print(json.dumps(_json_safe(out)))
