@@ -505,3 +505,17 @@ def test_a_library_error_over_lines_reads_as_one_line(tmp_path):
   with pytest.raises(errors.OutputError, match=r"study.nc: could not be written \(Can't close.*No space left") as e:
     storage.atomic_write(tmp_path / "study.nc", fails)
   assert "\n" not in str(e.value) and not list(tmp_path.iterdir())
+
+
+def test_a_dataset_is_written_while_a_dask_client_is_active(tmp_path):
+  """A study on the cluster writes its `study.nc` in the client's process: xarray then picks a
+  distributed lock, which must not be named after the in-memory target (CI's cluster tests failed
+  with "Semaphore or Lock `<_io.BytesIO ...>` not known"). A TCP scheduler in this process, no
+  worker processes: the lock's name goes over the wire as it does on a real cluster."""
+  import xarray as xr
+  from distributed import Client, LocalCluster
+  ds = xr.Dataset({"a": ("x", np.arange(3.0))}, attrs={"name": "t"})
+  with LocalCluster(n_workers=0, processes=False, protocol="tcp", dashboard_address=None) as cluster, \
+       Client(cluster):
+    path = dataset.write(ds, tmp_path / "study.nc")
+  np.testing.assert_array_equal(xr.load_dataset(path)["a"].values, ds["a"].values)

@@ -128,8 +128,14 @@ def write(ds, path, sealed: bool = False) -> pathlib.Path:
   # Encoded in memory, then written as plain bytes: HDF5 writing into a full disk left its library in
   # a state that killed the process at exit (SIGSEGV after the error was reported; measured in
   # tests/test_faults.py::test_a_really_full_filesystem), and its message spanned lines. So HDF5
-  # never sees the disk; the cost is the file's size in memory for a moment.
-  data = ds.to_netcdf(None, engine="h5netcdf", encoding=encoding)
+  # never sees the disk; the cost is the file's size in memory for a moment. The scheduler is named:
+  # with a Dask client active (a study on the cluster), xarray takes a distributed lock named after
+  # its target, and an in-memory target's name is unknown to the scheduler ("Semaphore or Lock
+  # `<_io.BytesIO ...>` not known"; the cluster's slow tests in CI). The arrays are NumPy, so no
+  # task graph runs; only the lock changes.
+  import dask
+  with dask.config.set(scheduler="synchronous"):
+    data = ds.to_netcdf(None, engine="h5netcdf", encoding=encoding)
   return storage.atomic_write(path, lambda p: p.write_bytes(data))
 
 
