@@ -506,3 +506,43 @@ def test_the_walker_walks_a_minute_and_both_sides_assisted_save_inside_the_band(
   assert both["fell"] is False and both["assisted_sides"] == "both"
   change = both["metabolic_w_kg"] / free[WALKING_BODIES[0]]["metabolic_w_kg"] - 1
   assert BAND[0] <= change <= BAND[1], change
+
+
+@pytest.mark.slow  # one compile, three walks of 0.1 s
+def test_a_light_body_with_its_strength_and_device_scaled_walks_as_the_heavy_one():
+  """Dimensional analysis (`sims/walker_scaling.py`): at one height every term of the walker but
+  the muscles' strength (Handsfield's volume intercept) and the device is proportional to body mass,
+  so a 30-kg body whose F0 is matched to a 200-kg body's relative strength and whose device is scaled
+  by 30/200 walks the 200-kg body's walk. Over 100 ms the two differ by no more than the same
+  200-kg walk differs from itself with F0 × (1 + 1e-6) (the walk's own sensitivity to rounding),
+  times 3; one device term left unscaled (the cuff's damping) puts them ~50x apart."""
+  import importlib.util
+  import pathlib
+
+  from hipexo_jax.physics import sim as tracked
+  from hipexo_jax.physics.walker import build, tuned
+  from hipexo_jax.physics.walker import sim as W
+  path = pathlib.Path(__file__).parents[1] / "sims" / "walker_scaling.py"
+  spec = importlib.util.spec_from_file_location("walker_scaling", path)
+  ws = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(ws)
+  rp, start = tuned.gains(next(c for c in tuned.classes() if c["name"] == ws.GAINS))
+  mj = B.build_walker_model(ws.LIGHT_KG, ws.HEIGHT_M)
+  exo = jnp.array([mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, s) for s in ("exo_l", "exo_r")])
+  inputs = tracked.inputs("zero-torque", (25.0, 35.0), (True, False))
+  walk = jax.jit(lambda p, m: W.rollout(m, p, inputs, jax.random.PRNGKey(0), 100)[1].qpos)
+  match = ws.relative_strength(ws.HEAVY_KG, ws.HEIGHT_M) / ws.relative_strength(ws.LIGHT_KG, ws.HEIGHT_M)
+
+  def qpos(mass, strength, device, cuff_unscaled=False):
+    p = build.walker_params(mass, ws.HEIGHT_M, ws.SPEED_MPS, reflex_params=jax.tree.map(jnp.asarray, rp), start=start)
+    p, m = ws.scaled(p, build.single(mass, ws.HEIGHT_M), strength, device, exo)
+    if cuff_unscaled:
+      p = p.replace(exo=p.exo.replace(cuff_damping_nms_rad=p.exo.cuff_damping_nms_rad / device))
+    return np.asarray(walk(p, m))
+
+  heavy = qpos(ws.HEAVY_KG, 1.0, 1.0)
+  rounding = np.abs(qpos(ws.HEAVY_KG, 1.0 + 1e-6, 1.0) - heavy).max()
+  light = np.abs(qpos(ws.LIGHT_KG, match, ws.LIGHT_KG / ws.HEAVY_KG) - heavy).max()
+  broken = np.abs(qpos(ws.LIGHT_KG, match, ws.LIGHT_KG / ws.HEAVY_KG, cuff_unscaled=True) - heavy).max()
+  assert 0 < rounding < 0.01 and light <= 3 * rounding, (light, rounding)
+  assert broken > 10 * rounding, (broken, rounding)
