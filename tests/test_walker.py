@@ -322,12 +322,17 @@ def test_simulate_gives_each_body_its_own_params():
   assert not np.allclose(swapped.metabolic_w, both.metabolic_w, rtol=1e-2)
 
 
-def test_select_gains_keeps_the_own_class_where_it_walks_else_the_nearest_that_walks(monkeypatch):
+@pytest.mark.parametrize("staged", [False, True])
+def test_select_gains_keeps_the_own_class_where_it_walks_else_the_nearest_that_walks(monkeypatch, staged):
   """`walker_tune.select_gains`'s rule, the walks stubbed (which class's gains fall on which body
   is given): a body its own class walks in every condition keeps it; one that falls in any
   condition takes the nearest class that walks all; one no class walks keeps its own and is
-  reported; every candidate walks the body's own key (its index)."""
+  reported; every candidate walks the body's own key (its index). Where the walker is
+  width-invariant (`staged`) the same choice comes from walking the own classes first and the
+  others only for the two bodies theirs drops."""
+  from hipexo_jax.core import runtime
   from hipexo_jax.experiment import walker_tune as T
+  monkeypatch.setattr(runtime, "walker_width_invariant", lambda: staged)
   from hipexo_jax.physics.walker import tuned
   box = lambda m: {"mass_kg": m, "height_m": [1.2, 2.2], "speed_mps": [0.4, 2.0]}
   cs = tuple({"name": n, "box": box(m), "reflex": {"g_sol": g}, "start": {k: 0.0 for k in tuned.START}}
@@ -337,18 +342,22 @@ def test_select_gains_keeps_the_own_class_where_it_walks_else_the_nearest_that_w
   # falls assisted only, c at zero torque only, a walks both; body 2 falls on every class
   falls = {(1, 1.1, "assist"), (1, 1.2, "zero-torque")} | {(2, g, m) for g in (1.0, 1.1, 1.2)
                                                            for m in ("zero-torque", "assist")}
-  seen = {}
+  seen = []
 
   def fake(lanes, modes, timings, seconds, seed, params, ids):
     fallen = [(int(i), round(float(p[0].g_sol), 2), mo) in falls for i, p, mo in zip(ids, params, modes)]
-    seen["ids"] = list(ids)
+    seen.append(list(ids))
     return T.WalkScore(**{f: np.zeros(len(lanes)) for f in T.WalkScore.__dataclass_fields__
                           if f != "fallen"}, fallen=np.asarray(fallen))
   monkeypatch.setattr(T, "simulate", fake)
   chosen, rank, found = T.select_gains([(50.0, 1.7, 1.3), (90.0, 1.7, 1.3), (150.0, 1.7, 1.3)], seconds=1.0)
   assert [c["name"] for c in chosen] == ["a", "a", "c"]
   assert rank.tolist() == [0, 2, 0] and found.tolist() == [True, True, False]
-  assert seen["ids"] == [i for i in range(3) for _ in range(3 * len(T.SELECT_CONDITIONS))]
+  n_c = len(T.SELECT_CONDITIONS)
+  if staged:
+    assert seen == [[i for i in range(3) for _ in range(n_c)], [i for i in (1, 2) for _ in range(2 * n_c)]]
+  else:
+    assert seen == [[i for i in range(3) for _ in range(3 * n_c)]]
 
 
 def test_walker_gains_checked_is_refused_for_the_tracked_human():

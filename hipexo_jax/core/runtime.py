@@ -87,6 +87,25 @@ def use_host_cores():
     os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
 
 
+# The walker's width invariance on a CPU (docs/walker.md): its loop's multiply-adds are contracted into
+# fused multiply-adds differently at different loop widths, so a walk's last bits (and, the walk
+# being chaotic, its outcome) depended on how many lanes ran beside it. Without AVX2 (so without
+# FMA) for the whole process, the same walk is the same at 2, 3, 5, 8, 13 and 32 lanes; 1 lane still
+# differs, so the walker's batches are then padded to 2 (`walker_width_invariant`). The ISA is the
+# process's (XLA reads $XLA_FLAGS when its CPU backend starts; a per-program option does not carry
+# it), and it would move the tracked human's committed bits, so it is the walker's opt-in.
+WALKER_ISA_FLAG = "--xla_cpu_max_isa=AVX"
+
+
+def walker_width_invariant() -> bool:
+  """Whether this process's walker loops give a lane the same bits at any width of 2 or more: on a
+  CPU, with `WALKER_ISA_FLAG` in $XLA_FLAGS (set before JAX's backend started). Then the walker's
+  loops compact like the tracked human's and its 1-lane batches are padded to 2. Elsewhere False
+  (on a GPU the walker's width invariance is not measured)."""
+  import jax
+  return jax.default_backend() == "cpu" and WALKER_ISA_FLAG in os.environ.get("XLA_FLAGS", "").split()
+
+
 # The XLA:CPU options every program of the package is compiled with (`jit`).
 CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 

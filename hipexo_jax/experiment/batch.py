@@ -21,7 +21,7 @@ import numpy as np
 from hipexo_jax.physics import defaults, model, muscles, sim
 from hipexo_jax.physics.walker import build as walker_build
 from hipexo_jax.physics.walker import tuned as walker_tuned
-from hipexo_jax.core import sharding
+from hipexo_jax.core import runtime, sharding
 from hipexo_jax.people import subjects as subjects_lib
 from hipexo_jax.physics.model import mjx
 from hipexo_jax.core.pytrees import pytree, static
@@ -121,6 +121,8 @@ def build(subjects: Sequence[subjects_lib.Subject], seed: int = 0, exo=None, ctr
     if v is not None and len(v) != n:
       raise ValueError(f"{name}: need one entry per subject ({n}), got {len(v)}")
   n_pad = sharding.padded_size(n)
+  if human == "walker" and runtime.walker_width_invariant():
+    n_pad = max(n_pad, sharding.padded_size(2))  # its 1-lane loop rounds otherwise (runtime says why)
   subjects = list(subjects)
   if n_pad != n:
     subjects, exo, ctrl = pad(subjects, n_pad), pad(exo, n_pad), pad(ctrl, n_pad)

@@ -57,16 +57,22 @@ COMPACT_MIN_WIDTH = 8  # a loop narrower than this is not compacted: its compile
 # tracked human's, since the YNNPACK fix). The walker's does not (a walk's last bits depend on the
 # width it is compiled at, `walker_tune.checked_gains`), and a loop compacts at the end of a segment
 # sized by wall time, so a compacting walker run did not repeat itself (8 adults run twice gave
-# different assisted arrays; docs/walker.md): it never compacts by default.
+# different assisted arrays; docs/walker.md): it compacts only in a process whose walker is width-
+# invariant (`runtime.walker_width_invariant`: on a CPU without FMA).
 WIDTH_INVARIANT_HUMANS = ("tracked",)
 
 
+def width_invariant(human: str) -> bool:
+  """Whether `human`'s loop gives every lane the same bits at any width in this process."""
+  return human in WIDTH_INVARIANT_HUMANS or (human == "walker" and runtime.walker_width_invariant())
+
+
 def compact_default(cfg: ProtocolConfig | None = None) -> float | None:
-  """The compaction threshold: None for a protocol whose wearer is not in `WIDTH_INVARIANT_HUMANS`;
+  """The compaction threshold: None for a protocol whose wearer's loop is not `width_invariant`;
   else $HIPEXO_COMPACT_AT if set (a fraction in (0, 1), or "off"), else the backend's
   (`COMPACT_AT`), None where it does not pay. For those wearers compaction never changes a result,
   only the wall time, so it is a setting of the machine, not of the study (no fingerprint holds it)."""
-  if cfg is not None and cfg.human not in WIDTH_INVARIANT_HUMANS:
+  if cfg is not None and not width_invariant(cfg.human):
     return None
   text = os.environ.get("HIPEXO_COMPACT_AT")
   if text is None or text == "":

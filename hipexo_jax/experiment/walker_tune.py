@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hipexo_jax.core import runtime
 from hipexo_jax.core.pytrees import pytree
 from hipexo_jax.experiment import batch as batch_lib
 from hipexo_jax.people import subjects as subjects_lib
@@ -96,6 +97,14 @@ class WalkScore:
   slip: jax.Array  # friction work of the feet / (m g · distance), from 1 s on
   strides: jax.Array  # heel strikes (stance onsets) of the leg with fewer, from 1 s on
   cost: jax.Array  # the tuning cost (module docstring)
+
+
+def _jit(f):
+  """`runtime.jit` (XLA:CPU's YNNPACK fusion off, as for every tracked-human program) in a process
+  whose walker is width-invariant (`runtime.walker_width_invariant`), else plain `jax.jit`, which
+  the walker's committed results were made with: YNNPACK takes a dot once the lanes make it large
+  (`runtime.jit` says why), so the same walk at 2 and 64 lanes differed even without FMA."""
+  return runtime.jit(f) if runtime.walker_width_invariant() else jax.jit(f)
 
 
 def walk(m, p: W.WalkerParams, inputs: tracked.SimInputs, key, n_steps: int) -> WalkScore:
@@ -187,7 +196,7 @@ def make_evaluator(bodies, n_steps: int, conditions=CONDITIONS):
 
   per_lane = jax.vmap(one, in_axes=(None, None, 0, axes, 0, 0))
 
-  @jax.jit
+  @_jit
   def evaluate(xs, base, key):
     keys = jax.random.split(key, n)
     return jax.vmap(lambda x: per_lane(x, base, p, m, inputs, keys))(xs)
@@ -231,7 +240,7 @@ def make_class_evaluator(class_bodies, popsize: int, n_steps: int, conditions=CO
     rp, start = decode(x, base)
     return walk(mb, pb.replace(reflex=rp, start=start), u, key, n_steps)
 
-  run_lanes = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, axes, 0, 0)))
+  run_lanes = _jit(jax.vmap(one, in_axes=(0, 0, 0, axes, 0, 0)))
   n_lanes = len(lane_body)
   width = n_lanes if lane_batch is None else min(lane_batch, n_lanes)
   m_axes = jax.tree.leaves(axes, is_leaf=lambda a: a is None)
@@ -365,7 +374,7 @@ def _walk_lanes(n_steps: int, axes_leaves: tuple, axes_def, per_lane_inputs: boo
   (the mode and timing are traced)."""
   axes = jax.tree.unflatten(axes_def, axes_leaves)
   u_axis = 0 if per_lane_inputs else None
-  return jax.jit(jax.vmap(lambda mb, pb, u, k: walk(mb, pb, u, k, n_steps), in_axes=(axes, 0, u_axis, 0)))
+  return _jit(jax.vmap(lambda mb, pb, u, k: walk(mb, pb, u, k, n_steps), in_axes=(axes, 0, u_axis, 0)))
 
 
 def encode(rp: reflex.ReflexParams, start) -> np.ndarray:
@@ -391,6 +400,11 @@ def simulate(bodies, mode="zero-torque", timing_pct=(25.0, 35.0), seconds: float
   per_body = isinstance(params, list)
   if (per_body and len(params) != n_b) or len(modes) != n_b or len(ids) != n_b:
     raise ValueError(f"params, mode, ids: one entry per body ({n_b}), or one for all")
+  if n_b == 1 and runtime.walker_width_invariant():  # a 1-lane loop rounds otherwise (`runtime`)
+    r = simulate(list(bodies) * 2, modes * 2 if per_lane else mode, np.concatenate([timings] * 2) if per_lane
+                 else timing_pct, seconds, seed, assist_sides, list(params) * 2 if per_body else params,
+                 ids=np.concatenate([ids, ids]))
+    return jax.tree.map(lambda a: a[:1], r)
   if jax.default_backend() == "cpu" and n_b > CPU_LANES:
     cut = lambda x, i: x[i:i + CPU_LANES]
     parts = [simulate(bodies[i:i + CPU_LANES], cut(modes, i) if per_lane else mode,
@@ -422,7 +436,8 @@ SELECT_CONDITIONS = CONDITIONS
 
 
 def select_gains(bodies, seconds: float = 10.0, seed: int = 0, conditions=SELECT_CONDITIONS,
-                 candidates: int | None = None, ids=None) -> tuple[list, np.ndarray, np.ndarray]:
+                 candidates: int | None = None, ids=None, staged: bool | None = None
+                 ) -> tuple[list, np.ndarray, np.ndarray]:
   """Each body's gains checked on the body itself: every shipped class's gains (the body's own
   first, then by distance; the nearest `candidates` of them, default all) walk the body for
   `seconds` in each of `conditions` (`SELECT_CONDITIONS`), all in one batch; the
@@ -430,20 +445,39 @@ def select_gains(bodies, seconds: float = 10.0, seed: int = 0, conditions=SELECT
   its class carries keeps its class, and one it drops is walked by a neighbour's gains where one
   does (a fitting step per subject before its protocol, as the issue's "per class, with a check
   that each subject walks"; body i's walks take the key fold_in(seed, ids[i]), default ids[i] = i).
+  `staged` (default: where the walker is width-invariant, `runtime.walker_width_invariant`): the
+  own class walks first and the others only for the bodies it drops, the same choice for fewer
+  walks where each lane's bits are its own at any width.
 
   Returns (the chosen class per body, its index in the body's ranking (0: its own class), and
   whether any candidate walked (n,) bool)."""
   ranks = [tuned.ranked(*b) for b in bodies]
   k = min(len(r) for r in ranks) if candidates is None else candidates
   ids = np.arange(len(bodies)) if ids is None else np.asarray(ids)
-  lanes, params, modes, timings, lane_ids = [], [], [], [], []
-  for i, (b, r) in enumerate(zip(bodies, ranks)):
-    for c in r[:k]:
-      g = tuned.gains(c)
-      for mode, t in conditions:
-        lanes.append(tuple(b)), params.append(g), modes.append(mode), timings.append(t), lane_ids.append(ids[i])
-  w = simulate(lanes, modes, np.asarray(timings, np.float32), seconds, seed, params=params, ids=lane_ids)
-  ok = (~np.asarray(w.fallen, bool)).reshape(len(bodies), k, len(conditions)).all(2)
+
+  def walks(which, first, last):
+    """ok (len(which), last - first): body which[i]'s candidates first..last-1 walk every condition."""
+    lanes, params, modes, timings, lane_ids = [], [], [], [], []
+    for i in which:
+      for c in ranks[i][first:last]:
+        g = tuned.gains(c)
+        for mode, t in conditions:
+          lanes.append(tuple(bodies[i])), params.append(g), modes.append(mode), timings.append(t)
+          lane_ids.append(ids[i])
+    w = simulate(lanes, modes, np.asarray(timings, np.float32), seconds, seed, params=params, ids=lane_ids)
+    return (~np.asarray(w.fallen, bool)).reshape(len(which), last - first, len(conditions)).all(2)
+
+  if (runtime.walker_width_invariant() if staged is None else staged) and k > 1:
+    # Each lane's bits are its own at any width here, so walking the own class first and the
+    # others only for the bodies it drops gives the choice one batch of every candidate gives, for
+    # a fraction of the walks (most bodies keep their class).
+    ok = np.zeros((len(bodies), k), bool)
+    ok[:, :1] = walks(range(len(bodies)), 0, 1)
+    rest = np.flatnonzero(~ok[:, 0])
+    if len(rest):
+      ok[rest, 1:] = walks(rest, 1, k)
+  else:
+    ok = walks(range(len(bodies)), 0, k)
   rank = np.where(ok.any(1), np.argmax(ok, 1), 0)
   return [r[j] for r, j in zip(ranks, rank)], rank, ok.any(1)
 
@@ -479,7 +513,7 @@ def adaptation_walk(body, model: str, zero_torque_s: float = 30.0, assist_s: flo
       return s, (o.metabolic_w, o.activation[0, mtu.GLU], o.glu_correction, o.fall.fallen)
     return jax.lax.scan(one, s, jax.random.split(k, n))
 
-  @jax.jit
+  @_jit
   def walk():
     s = W.init(m, p, zt, key)
     s, a = phase(s, zt, n_zt, key)
