@@ -67,21 +67,23 @@ print("OK")
 
 @pytest.mark.slow  # a subprocess: three walk widths, then the protocol at 8, 4 and 2 lanes (~5 min)
 def test_without_fma_a_walker_has_the_same_bits_alone_beside_others_and_compacted(tmp_path):
-  env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {runtime.WALKER_ISA_FLAG}".strip(),
-         "JAX_PLATFORMS": "cpu"}
+  # XLA's own threading (the suite's workers run Eigen on one thread, where the walker is not
+  # width-invariant: `runtime.walker_width_invariant`)
+  env = {**os.environ, "XLA_FLAGS": runtime.WALKER_ISA_FLAG, "JAX_PLATFORMS": "cpu"}
   r = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=1500)
   assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stderr[-3000:]
 
 
 def test_the_walker_is_width_invariant_only_where_the_process_is_without_fma(monkeypatch):
   """`runtime.walker_width_invariant` reads the process's $XLA_FLAGS: the flag as a whole word, on
-  a CPU; the walker's compaction default follows it."""
+  a CPU, Eigen not on one thread; the walker's compaction default follows it."""
   import jax
   from hipexo_jax.experiment import stream
   from hipexo_jax.experiment.protocol import ProtocolConfig
   cpu = jax.default_backend() == "cpu"
   for flags, want in (("", False), (runtime.WALKER_ISA_FLAG, cpu), (f"--foo {runtime.WALKER_ISA_FLAG}", cpu),
-                      (runtime.WALKER_ISA_FLAG + "512", False)):
+                      (runtime.WALKER_ISA_FLAG + "512", False),
+                      (f"{runtime.WALKER_ISA_FLAG} --xla_cpu_multi_thread_eigen=false", False)):
     monkeypatch.setenv("XLA_FLAGS", flags)
     assert runtime.walker_width_invariant() is want, flags
     compact = stream._checked_compact("default", ProtocolConfig(human="walker"))

@@ -101,9 +101,14 @@ def walker_width_invariant() -> bool:
   """Whether this process's walker loops give a lane the same bits at any width of 2 or more: on a
   CPU, with `WALKER_ISA_FLAG` in $XLA_FLAGS (set before JAX's backend started). Then the walker's
   loops compact like the tracked human's and its 1-lane batches are padded to 2. Elsewhere False
-  (on a GPU the walker's width invariance is not measured)."""
+  (on a GPU the walker's width invariance is not measured), and False where Eigen runs on one
+  thread (`--xla_cpu_multi_thread_eigen=false`, as a one-thread cluster worker's and the test
+  suite's workers): there the same walk at 64 lanes differed from 1 and 2 lanes even without FMA
+  (measured; a dot of the loop taken by Eigen's matrix product at that width, not yet found)."""
   import jax
-  return jax.default_backend() == "cpu" and WALKER_ISA_FLAG in os.environ.get("XLA_FLAGS", "").split()
+  flags = os.environ.get("XLA_FLAGS", "").split()
+  return (jax.default_backend() == "cpu" and WALKER_ISA_FLAG in flags
+          and "--xla_cpu_multi_thread_eigen=false" not in flags)
 
 
 # The XLA:CPU options every program of the package is compiled with (`jit`).
