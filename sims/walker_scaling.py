@@ -13,7 +13,7 @@ device is scaled by the mass ratio (every mass, inertia, stiffness, damping, fri
 limit and noise of the device and its controller) is the heavy body scaled, and walks as it does.
 
 Walks at 1.2 m, 1.3 m/s, 30 and 200 kg, all on one gain set (the shipped `corner_200kg_1.2m_1.3mps`
-class, which walks the 200-kg body), zero torque, `--seconds` each, one batch:
+class, which walks the 200-kg body), zero torque, `--seconds` each, one compiled walk for all:
 
 - as shipped (each body its own strength, the paper's device);
 - free (the device's cuff open), the 30-kg body's strength matched to the 200-kg body's: the
@@ -23,8 +23,9 @@ class, which walks the 200-kg body), zero torque, `--seconds` each, one batch:
 - the 30-kg body, strength matched and the device scaled by 30/200: the 200-kg body's walk scaled;
 - the 30-kg body, its own strength, the device scaled by 30/200: a device sized to the body alone.
 
-Prints and writes (JSON) each walk's fall (kind, time) and, for the shipped walks, the RMS interaction
-torque against the RMS hip muscle moment over the walk's first 0.7 s.
+Prints and writes (JSON) each walk's fall (kind, time) and, for every worn walk, the RMS interaction
+torque and its ratio to the RMS hip muscle moment, left side, from 0.1 to 0.7 s (the start's first
+0.1 s left out).
 """
 
 import argparse
@@ -47,6 +48,15 @@ def relative_strength(mass_kg: float, height_m: float) -> float:
   """F0 · moment arm / (m g h) up to a constant: V / (m h), V from `muscles.muscle_volume_cm3`."""
   from hipexo_jax.physics import muscles
   return float(muscles.muscle_volume_cm3(mass_kg, height_m)) / (mass_kg * height_m)
+
+
+def exo_bodies(mass_kg: float, height_m: float):
+  """The walker model's exo link body ids (left, right), as a JAX index array."""
+  import jax.numpy as jnp
+  import mujoco
+  from hipexo_jax.physics.walker import body as B
+  mj = B.build_walker_model(mass_kg, height_m)
+  return jnp.array([mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, s) for s in ("exo_l", "exo_r")])
 
 
 def scaled(p, m, strength: float, device: float, exo_bodies):
@@ -72,12 +82,10 @@ def main(argv=None):
     ap.error(f"--seconds={args.seconds} is not allowed: 1-60")
   import jax
   import jax.numpy as jnp
-  import mujoco
 
   import hipexo_jax  # noqa: F401  (quiet mjx import)
   from hipexo_jax.core import runtime
   from hipexo_jax.physics import sim as tracked
-  from hipexo_jax.physics.walker import body as B
   from hipexo_jax.physics.walker import build, tuned
   from hipexo_jax.physics.walker import sim as W
 
@@ -93,15 +101,14 @@ def main(argv=None):
            ("30kg_strength_matched_device_x0.15", LIGHT_KG, "zero-torque", match, 1.0 / ratio),
            ("30kg_device_x0.15", LIGHT_KG, "zero-torque", 1.0, 1.0 / ratio)]
   n = int(round(args.seconds / 1e-3))
-  mj = B.build_walker_model(LIGHT_KG, HEIGHT_M)
-  exo_bodies = jnp.array([mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, s) for s in ("exo_l", "exo_r")])
+  exo = exo_bodies(LIGHT_KG, HEIGHT_M)
+  rp, start = gains
+  walk = jax.jit(lambda p, m, u: W.rollout(m, p, u, jax.random.PRNGKey(0), n)[1])  # one compile: same shapes
   results = {}
   for name, mass, mode, strength, device in walks:
-    rp, start = gains
     p = build.walker_params(mass, HEIGHT_M, SPEED_MPS, reflex_params=jax.tree.map(jnp.asarray, rp), start=start)
-    p, m = scaled(p, build.single(mass, HEIGHT_M), strength, device, exo_bodies)
-    inputs = tracked.inputs(mode, (25.0, 35.0), (True, False))
-    _, o = jax.jit(lambda p, m, k: W.rollout(m, p, inputs, k, n))(p, m, jax.random.PRNGKey(0))
+    p, m = scaled(p, build.single(mass, HEIGHT_M), strength, device, exo)
+    o = walk(p, m, tracked.inputs(mode, (25.0, 35.0), (True, False)))
     fell = bool(o.fall.fallen[-1])
     r = {"mass_kg": mass, "mode": mode, "strength_factor": round(strength, 4), "device_factor": round(device, 4),
          "fell": fell, "fall_kind": W.FALL_KINDS[int(o.fall.kind[-1])] if fell else None,
