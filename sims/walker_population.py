@@ -7,8 +7,8 @@ the share that did not fall, and every fall counted and classified (kind, time, 
 Subjects are the population sampler's (seed `--seed`), so subject i is the same person as in the
 studies; the walker uses their body and speed (not their stride variability or adaptation model).
 `--corners` walks instead the paper's subject (80 kg, 1.72 m, 1.3 m/s) and the corners of the
-accepted box: mass × height at the slowest and fastest speed (0.4, 2.0 m/s), and the two
-mass-height corners 30 kg / 2.2 m and 200 kg / 1.2 m at 1.3 m/s."""
+accepted box: mass × height at the slowest and fastest speed (0.4, 2.0 m/s), and the four
+mass-height corners at 1.3 m/s."""
 
 
 import argparse
@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 CORNERS = [(80.0, 1.72, 1.3), (30.0, 1.2, 0.4), (30.0, 1.2, 2.0), (200.0, 2.2, 0.4), (200.0, 2.2, 2.0),
-           (30.0, 2.2, 1.3), (200.0, 1.2, 1.3)]
+           (30.0, 2.2, 1.3), (200.0, 1.2, 1.3), (30.0, 1.2, 1.3), (200.0, 2.2, 1.3)]
 
 
 def _by_class(names, fell) -> dict:

@@ -322,17 +322,15 @@ def test_simulate_gives_each_body_its_own_params():
   assert not np.allclose(swapped.metabolic_w, both.metabolic_w, rtol=1e-2)
 
 
-@pytest.mark.parametrize("staged", [False, True])
-def test_select_gains_keeps_the_own_class_where_it_walks_else_the_nearest_that_walks(monkeypatch, staged):
+@pytest.mark.parametrize("early_stop", [False, True])
+def test_select_gains_keeps_the_own_class_where_it_walks_else_the_nearest_that_walks(monkeypatch, early_stop):
   """`walker_tune.select_gains`'s rule, the walks stubbed (which class's gains fall on which body
   is given): a body its own class walks in every condition keeps it; one that falls in any
   condition takes the nearest class that walks all; one no class walks keeps its own and is
-  reported; every candidate walks the body's own key (its index). Where the walker is
-  width-invariant (`staged`) the same choice comes from walking the own classes first and the
-  others only for the two bodies theirs drops."""
-  from hipexo_jax.core import runtime
+  reported; every candidate walks the body's own key (its index). The candidates walk rank by rank,
+  one batch a rank and never two classes of one body in a batch; with `early_stop` a rank walks only
+  the bodies no earlier rank walked, else every body (one width a rank), the same choice either way."""
   from hipexo_jax.experiment import walker_tune as T
-  monkeypatch.setattr(runtime, "walker_width_invariant", lambda: staged)
   from hipexo_jax.physics.walker import tuned
   box = lambda m: {"mass_kg": m, "height_m": [1.2, 2.2], "speed_mps": [0.4, 2.0]}
   cs = tuple({"name": n, "box": box(m), "reflex": {"g_sol": g}, "start": {k: 0.0 for k in tuned.START}}
@@ -350,14 +348,24 @@ def test_select_gains_keeps_the_own_class_where_it_walks_else_the_nearest_that_w
     return T.WalkScore(**{f: np.zeros(len(lanes)) for f in T.WalkScore.__dataclass_fields__
                           if f != "fallen"}, fallen=np.asarray(fallen))
   monkeypatch.setattr(T, "simulate", fake)
-  chosen, rank, found = T.select_gains([(50.0, 1.7, 1.3), (90.0, 1.7, 1.3), (150.0, 1.7, 1.3)], seconds=1.0)
+  seen_gains = []
+  real_gains = tuned.gains
+  monkeypatch.setattr(tuned, "gains", lambda c: (seen_gains.append(c["name"]), real_gains(c))[1])
+  chosen, rank, found = T.select_gains([(50.0, 1.7, 1.3), (90.0, 1.7, 1.3), (150.0, 1.7, 1.3)], seconds=1.0,
+                                       early_stop=early_stop)
   assert [c["name"] for c in chosen] == ["a", "a", "c"]
   assert rank.tolist() == [0, 2, 0] and found.tolist() == [True, True, False]
   n_c = len(T.SELECT_CONDITIONS)
-  if staged:
-    assert seen == [[i for i in range(3) for _ in range(n_c)], [i for i in (1, 2) for _ in range(2 * n_c)]]
+  lanes = lambda which: [i for i in which for _ in range(n_c)]
+  if early_stop:
+    assert seen == [lanes(range(3)), lanes((1, 2)), lanes((1, 2))]
   else:
-    assert seen == [[i for i in range(3) for _ in range(3 * n_c)]]
+    assert seen == [lanes(range(3))] * 3
+  # each rank's batch walks one class per body: rank 0 the own classes a, b, c; body 1's order b, c, a,
+  # body 2's c, b, a
+  per_rank = ([["a", "b", "c"], ["c", "b"], ["a", "a"]] if early_stop
+              else [["a", "b", "c"], ["b", "c", "b"], ["c", "a", "a"]])
+  assert seen_gains == [n for r in per_rank for n in r]
 
 
 def test_walker_gains_checked_is_refused_for_the_tracked_human():
@@ -484,15 +492,15 @@ def test_on_the_walker_an_adapting_wearer_gives_up_extensor_drive_to_the_exo():
 
 
 # The bodies that `hipexo simulate --human walker` walks 60 s at zero torque (issue 48's first
-# done-when item): the paper's subject and the two mass-by-height corners at 1.3 m/s that the shipped
-# classes carry. The speed corners and the two other mass-by-height corners fall (docs/walker.md).
-WALKING_BODIES = [(80.0, 1.72, 1.3), (30.0, 2.2, 1.3), (200.0, 1.2, 1.3)]
+# done-when item): the paper's subject and the three mass-by-height corners at 1.3 m/s that the
+# shipped classes carry. The speed corners and 30 kg / 1.2 m fall (docs/walker.md says why).
+WALKING_BODIES = [(80.0, 1.72, 1.3), (30.0, 2.2, 1.3), (200.0, 1.2, 1.3), (200.0, 2.2, 1.3)]
 # The hip-exo literature's metabolic band at the paper's timing (Young et al. 2017 -8 to -10 %,
 # Kim et al. 2019 -9.3 %, Ding et al. 2018 -17.4 %: bilateral devices; docs/walker.md).
 BAND = (-0.20, -0.05)
 
 
-@pytest.mark.slow  # 4 walks of 60 s, two compiles
+@pytest.mark.slow  # 5 walks of 60 s, two compiles
 def test_the_walker_walks_a_minute_and_both_sides_assisted_save_inside_the_band(capsys):
   """`hipexo simulate --human walker --json --seconds 60`: the paper's subject and the corners that
   walk do not fall at zero torque (`fell` false, `metabolic_w_kg` a number); the paper's subject

@@ -29,10 +29,10 @@ for w, r in runs.items():
     for got, want in zip(jax.tree.leaves(r), jax.tree.leaves(runs[1])):
         np.testing.assert_array_equal(np.asarray(got)[0], np.asarray(want)[0], err_msg=f"width {w}")
 
-# The per-subject check staged (the own class first, the others for the bodies it drops) chooses as
-# one batch of every candidate does: a body its class drops (30 kg, 1.2 m) among two it keeps.
+# The check stopping early (a rank walks only the bodies no earlier rank walked) chooses as walking
+# every body at every rank does: a body its class drops (30 kg, 1.2 m) among two it keeps.
 bodies = [(80.0, 1.72, 1.3), (30.0, 1.2, 1.3), (70.0, 1.65, 1.1)]
-full, staged = (T.select_gains(bodies, 1.0, 0, ids=[0, 1, 2], staged=st) for st in (False, True))
+full, staged = (T.select_gains(bodies, 1.0, 0, ids=[0, 1, 2], early_stop=st) for st in (False, True))
 assert [c["name"] for c in full[0]] == [c["name"] for c in staged[0]], (full, staged)
 assert (full[1] == staged[1]).all() and (full[2] == staged[2]).all()
 

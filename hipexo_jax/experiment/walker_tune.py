@@ -436,58 +436,62 @@ SELECT_CONDITIONS = CONDITIONS
 
 
 def select_gains(bodies, seconds: float = 10.0, seed: int = 0, conditions=SELECT_CONDITIONS,
-                 candidates: int | None = None, ids=None, staged: bool | None = None
+                 candidates: int | None = None, ids=None, early_stop: bool | None = None
                  ) -> tuple[list, np.ndarray, np.ndarray]:
   """Each body's gains checked on the body itself: every shipped class's gains (the body's own
   first, then by distance; the nearest `candidates` of them, default all) walk the body for
-  `seconds` in each of `conditions` (`SELECT_CONDITIONS`), all in one batch; the
-  body takes the first in that order that walks every condition, else its own class's. So a body
-  its class carries keeps its class, and one it drops is walked by a neighbour's gains where one
-  does (a fitting step per subject before its protocol, as the issue's "per class, with a check
-  that each subject walks"; body i's walks take the key fold_in(seed, ids[i]), default ids[i] = i).
-  `staged` (default: where the walker is width-invariant, `runtime.walker_width_invariant`): the
-  own class walks first and the others only for the bodies it drops, the same choice for fewer
-  walks where each lane's bits are its own at any width.
+  `seconds` in each of `conditions` (`SELECT_CONDITIONS`); the body takes the first in that order
+  that walks every condition, else its own class's. So a body its class carries keeps its class,
+  and one it drops is walked by a neighbour's gains where one does (a fitting step per subject
+  before its protocol, as the issue's "per class, with a check that each subject walks"; body i's
+  walks take the key fold_in(seed, ids[i]), default ids[i] = i).
+
+  The candidates walk rank by rank, one batch a rank (every body's own class, then every body's
+  second nearest, ...): a walk of a body on one class never shares a batch with its walks on
+  another, so a class added to the asset changes no walk of the ranks before it in a body's order
+  (a body its own class walks keeps its walks and its choice). `early_stop` (default: for one body,
+  or where the walker is width-invariant, `runtime.walker_width_invariant`): a rank's batch holds
+  only the bodies no earlier rank walked (most keep their own class, so the check costs ~one rank);
+  else every body at every rank, so each rank's batch has one width whatever the others walked (a
+  walk's last bits depend on the width it is compiled at, and a chaotic walk can turn on them).
 
   Returns (the chosen class per body, its index in the body's ranking (0: its own class), and
   whether any candidate walked (n,) bool)."""
   ranks = [tuned.ranked(*b) for b in bodies]
   k = min(len(r) for r in ranks) if candidates is None else candidates
   ids = np.arange(len(bodies)) if ids is None else np.asarray(ids)
+  stop = (len(bodies) == 1 or runtime.walker_width_invariant()) if early_stop is None else early_stop
 
-  def walks(which, first, last):
-    """ok (len(which), last - first): body which[i]'s candidates first..last-1 walk every condition."""
+  def walks(which, j):
+    """ok (len(which),): body which[i]'s candidate of rank j walks every condition."""
     lanes, params, modes, timings, lane_ids = [], [], [], [], []
     for i in which:
-      for c in ranks[i][first:last]:
-        g = tuned.gains(c)
-        for mode, t in conditions:
-          lanes.append(tuple(bodies[i])), params.append(g), modes.append(mode), timings.append(t)
-          lane_ids.append(ids[i])
+      g = tuned.gains(ranks[i][j])
+      for mode, t in conditions:
+        lanes.append(tuple(bodies[i])), params.append(g), modes.append(mode), timings.append(t)
+        lane_ids.append(ids[i])
     w = simulate(lanes, modes, np.asarray(timings, np.float32), seconds, seed, params=params, ids=lane_ids)
-    return (~np.asarray(w.fallen, bool)).reshape(len(which), last - first, len(conditions)).all(2)
+    return (~np.asarray(w.fallen, bool)).reshape(len(which), len(conditions)).all(1)
 
-  if (runtime.walker_width_invariant() if staged is None else staged) and k > 1:
-    # Each lane's bits are its own at any width here, so walking the own class first and the
-    # others only for the bodies it drops gives the choice one batch of every candidate gives, for
-    # a fraction of the walks (most bodies keep their class).
-    ok = np.zeros((len(bodies), k), bool)
-    ok[:, :1] = walks(range(len(bodies)), 0, 1)
-    rest = np.flatnonzero(~ok[:, 0])
-    if len(rest):
-      ok[rest, 1:] = walks(rest, 1, k)
-  else:
-    ok = walks(range(len(bodies)), 0, k)
+  ok = np.zeros((len(bodies), k), bool)
+  todo = np.arange(len(bodies))
+  for j in range(k):
+    if not len(todo):
+      break
+    ok[todo, j] = walks(todo, j)
+    if stop:
+      todo = todo[~ok[todo, j]]
   rank = np.where(ok.any(1), np.argmax(ok, 1), 0)
   return [r[j] for r, j in zip(ranks, rank)], rank, ok.any(1)
 
 
 @functools.lru_cache(maxsize=4096)
 def checked_gains(body: tuple, subject_id: int, seed: int, seconds: float = 10.0):
-  """One subject's checked gains (`select_gains`), the subject walked alone: one batch width for
-  every subject, so a subject's choice is the same in any chunk, stream or refill (a walk's last
-  bits depend on the width it is compiled at, and a chaotic walk can turn on them). (ReflexParams,
-  start offsets); cached per (body, id, seed, seconds) in the process."""
+  """One subject's checked gains (`select_gains`), the subject walked alone, one rank at a time: one
+  batch width (its walks in the conditions) for every subject and class, so a subject's choice is
+  the same in any chunk, stream or refill and whatever classes follow its choice in its order (a
+  walk's last bits depend on the width it is compiled at, and a chaotic walk can turn on them).
+  (ReflexParams, start offsets); cached per (body, id, seed, seconds) in the process."""
   cs, _, _ = select_gains([tuple(body)], seconds, seed, ids=[subject_id])
   return tuned.gains(cs[0])
 
