@@ -117,12 +117,12 @@ def main(argv=None):
   state_path = pathlib.Path(args.state)
   state_path.parent.mkdir(parents=True, exist_ok=True)
   state = pickle.loads(state_path.read_bytes()) if state_path.is_file() else None
-  if (state is not None and [c["name"] for c in classes] != state["names"] and args.write and not args.generations
-      and set(c["name"] for c in classes) <= set(state["names"])):
+  names = [c["name"] for c in classes]
+  if state is not None and names != state["names"] and args.write and not args.generations \
+     and set(names) <= set(state["names"]):
     # --write of some of a state's classes (--only, no tuning): those classes' bests alone
-    pick = [state["names"].index(c["name"]) for c in classes]
-    state = {**state, "names": [c["name"] for c in classes], "bests": [state["bests"][k] for k in pick]}
-  if state is not None and [c["name"] for c in classes] != state["names"]:
+    state = {**state, "names": names, "bests": [state["bests"][state["names"].index(n)] for n in names]}
+  if state is not None and names != state["names"]:
     ap.error(f"--state {state_path} holds other classes: {state['names']}")
   t0 = time.time()
   if args.generations > 0:

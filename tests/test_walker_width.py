@@ -32,9 +32,9 @@ for w, r in runs.items():
 # The check stopping early (a rank walks only the bodies no earlier rank walked) chooses as walking
 # every body at every rank does: a body its class drops (30 kg, 1.2 m) among two it keeps.
 bodies = [(80.0, 1.72, 1.3), (30.0, 1.2, 1.3), (70.0, 1.65, 1.1)]
-full, staged = (T.select_gains(bodies, 1.0, 0, ids=[0, 1, 2], early_stop=st) for st in (False, True))
-assert [c["name"] for c in full[0]] == [c["name"] for c in staged[0]], (full, staged)
-assert (full[1] == staged[1]).all() and (full[2] == staged[2]).all()
+full, early = (T.select_gains(bodies, 1.0, 0, ids=[0, 1, 2], early_stop=st) for st in (False, True))
+assert [c["name"] for c in full[0]] == [c["name"] for c in early[0]], (full, early)
+assert (full[1] == early[1]).all() and (full[2] == early[2]).all()
 
 # The protocol (BO, a short one): four subjects who fall at once (no muscle drive) interleaved with
 # four who walk, in one 8-lane loop that compacts to 4 once half have stopped, against 4-lane
