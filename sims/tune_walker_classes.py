@@ -16,6 +16,8 @@ and best (pickled, written atomically after each generation), so a run cut short
 10 minutes) goes on from its last generation. `--write` walks each class's best on its bodies in
 zero torque and at the paper's timing for `--check-seconds` and writes every class into
 `hipexo_jax/physics/assets/walker_reflex.json` with its walk check and provenance.
+`--bodies-per-class N` tunes each adult class on N bodies: its four and the first subjects of a
+held-out `adults` population (`--body-seed`, not 0) that the class carries (`population_bodies`).
 """
 
 import argparse
@@ -73,6 +75,28 @@ CLASSES = _adult_classes() + _corner_classes()
 NOMINAL_BOX = {"mass_kg": [75.0, 85.0], "height_m": [1.68, 1.76], "speed_mps": [1.25, 1.35]}
 
 
+def population_bodies(classes, per_class: int, seed: int, pool: int = 4096) -> list[dict]:
+  """`classes` with each adult class's bodies filled up to `per_class` from the `adults` preset
+  (seed `seed`, not the studies' 0: held out from every population run), taking the first
+  subjects whose own class (`tuned.class_of`, the shipped boxes) it is, so a class is tuned on the
+  bodies it will carry (their BMI spread, not only its box's four corners). Corner classes keep
+  their one body."""
+  from hipexo_jax.people import population
+  from hipexo_jax.physics.walker import tuned
+  subs = population.sample("adults", pool, seed=seed)[0]
+  pool_bodies = [(round(float(s.body_mass_kg), 1), round(float(s.height_m), 3), round(float(s.speed_mps), 3))
+                 for s in subs]
+  owner = [(tuned.class_of(*b) or {"name": None})["name"] for b in pool_bodies]
+  out = []
+  for c in classes:
+    bodies = [list(b) for b in c["bodies"]]
+    if c["name"].startswith("adult_"):
+      extra = [list(b) for b, o in zip(pool_bodies, owner) if o == c["name"]]
+      bodies += extra[: max(0, per_class - len(bodies))]
+    out.append({**c, "bodies": bodies})
+  return out
+
+
 def _save(path: pathlib.Path, obj):
   tmp = path.with_name(path.name + ".tmp")
   tmp.write_bytes(pickle.dumps(obj))
@@ -100,12 +124,18 @@ def main(argv=None):
   ap.add_argument("--lane-batch", type=int, default=None,
                   help="walk a generation in calls of this many lanes (default: 256 on a CPU, all in one elsewhere)")
   ap.add_argument("--only", nargs="*", help="tune only these classes (names; default all)")
+  ap.add_argument("--bodies-per-class", type=int, default=0,
+                  help="fill each adult class up to this many bodies from the adults preset (`population_bodies`; "
+                       "default 0: its four box bodies)")
+  ap.add_argument("--body-seed", type=int, default=1, help="the population seed of --bodies-per-class (not 0)")
   ap.add_argument("--budget-s", type=float, default=None, help="stop after the generation that passes this wall time")
   ap.add_argument("--write", action="store_true", help="check every class's best and write the package's asset")
   ap.add_argument("--check-seconds", type=float, default=60.0)
   args = ap.parse_args(argv)
-  if args.seconds <= 0 or args.popsize < 4 or args.generations < 0:
-    ap.error("--seconds must be > 0, --popsize >= 4, --generations >= 0")
+  if args.seconds <= 0 or args.popsize < 4 or args.generations < 0 or args.bodies_per_class < 0:
+    ap.error("--seconds must be > 0, --popsize >= 4, --generations >= 0, --bodies-per-class >= 0")
+  if args.bodies_per_class and args.body_seed == 0:
+    ap.error("--body-seed must not be 0 (seed 0's adults are the population runs' and the studies' subjects)")
   import jax
   import hipexo_jax  # noqa: F401  (quiet mjx import)
   from hipexo_jax.experiment import walker_tune as T
@@ -114,6 +144,8 @@ def main(argv=None):
   classes = [c for c in CLASSES if not args.only or c["name"] in args.only]
   if args.only and len(classes) != len(args.only):
     ap.error(f"--only: unknown class; allowed: {', '.join(c['name'] for c in CLASSES)}")
+  if args.bodies_per_class:
+    classes = population_bodies(classes, args.bodies_per_class, args.body_seed)
   state_path = pathlib.Path(args.state)
   state_path.parent.mkdir(parents=True, exist_ok=True)
   state = pickle.loads(state_path.read_bytes()) if state_path.is_file() else None
@@ -121,9 +153,13 @@ def main(argv=None):
   if state is not None and names != state["names"] and args.write and not args.generations \
      and set(names) <= set(state["names"]):
     # --write of some of a state's classes (--only, no tuning): those classes' bests alone
-    state = {**state, "names": names, "bests": [state["bests"][state["names"].index(n)] for n in names]}
+    state = {**state, "names": names, "bests": [state["bests"][state["names"].index(n)] for n in names],
+             **({"bodies": {n: state["bodies"][n] for n in names}} if "bodies" in state else {})}
   if state is not None and names != state["names"]:
     ap.error(f"--state {state_path} holds other classes: {state['names']}")
+  bodies_of = {c["name"]: c["bodies"] for c in classes}
+  if state is not None and "bodies" in state and any(state["bodies"][n] != bodies_of[n] for n in names):
+    ap.error(f"--state {state_path} was tuned on other bodies (--bodies-per-class / --body-seed differ)")
   t0 = time.time()
   if args.generations > 0:
     def keep(g, strategies, bests, costs, walked):
@@ -132,6 +168,7 @@ def main(argv=None):
         state_path,
         {
           "names": [c["name"] for c in classes],
+          "bodies": bodies_of,
           "strategies": strategies,
           "bests": bests,
           "best_costs": costs,
@@ -208,6 +245,8 @@ def main(argv=None):
         "stage_seconds": state["seconds"],
         "popsize": state["popsize"],
         "conditions": state.get("conditions"),
+        "bodies_per_class": args.bodies_per_class or None,
+        "body_seed": args.body_seed if args.bodies_per_class else None,
         "from": args.x0 if args.x0 == "asset" else os.path.relpath(args.x0, ROOT),
         "stages": "results/walker_tuning/README.md",
       },

@@ -282,7 +282,7 @@ def tune_classes(class_bodies, seconds: float, generations: int, popsize: int = 
                  budget_s: float | None = None, lane_batch: int | None = None):
   """One CMA-ES per class (`tune`'s search and cost), every class's generation walked in one
   batch (`make_class_evaluator`). `x0s` (K, dim): each class's start (default: the published
-  gains); `strategies`: pycma objects to continue (a resumed run). `on_generation(g, strategies,
+  gains), walked as one of the first generation's candidates; `strategies`: pycma objects to continue (a resumed run). `on_generation(g, strategies,
   bests, best_costs, walked)` after each generation (a checkpoint). Returns (strategies, bests
   (K, dim), best costs (K,), history: per generation (seconds, best costs, share walked per
   class))."""
@@ -294,6 +294,10 @@ def tune_classes(class_bodies, seconds: float, generations: int, popsize: int = 
     x0s = np.zeros((K, dim)) if x0s is None else np.asarray(x0s)
     strategies = [cma.CMAEvolutionStrategy(x0s[k], sigma, {"popsize": popsize, "seed": seed + 1 + k, "verbose": -9})
                   for k in range(K)]
+    # The start itself is walked in the first generation (one of its candidates), so a class's
+    # best is never worse than the gains it started from under this run's bodies and walks.
+    for k, es in enumerate(strategies):
+      es.inject([x0s[k]], force=True)
   bests = np.array([np.asarray(es.result.xbest if es.result.xbest is not None else es.mean) for es in strategies],
                    np.float32)
   best_costs = np.array([es.result.fbest if es.result.fbest is not None else np.inf for es in strategies])
