@@ -239,6 +239,34 @@ def test_the_shipped_classes_cover_their_bodies_and_the_paper_subject_keeps_its_
     assert c["walk_check"]["seconds"] >= 60 and c["provenance"]["commit"]
 
 
+def test_a_class_is_tuned_on_held_out_bodies_it_carries():
+  """`sims/tune_walker_classes.py --bodies-per-class N`: each adult class keeps its four box bodies
+  and is filled up to N with bodies of a held-out population that take its gains; corners keep
+  their one body; seed 0 (the population runs' subjects) is refused before anything runs."""
+  import importlib.util
+  import pathlib
+
+  from hipexo_jax.physics.walker import tuned
+  path = pathlib.Path(__file__).parents[1] / "sims" / "tune_walker_classes.py"
+  spec = importlib.util.spec_from_file_location("tune_walker_classes", path)
+  tw = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(tw)
+  cs = tw.population_bodies(tw.CLASSES, 6, seed=1, pool=512)
+  assert [c["name"] for c in cs] == [c["name"] for c in tw.CLASSES]
+  for c, c0 in zip(cs, tw.CLASSES):
+    assert c["bodies"][: len(c0["bodies"])] == [list(b) for b in c0["bodies"]]
+    if c["name"].startswith("adult_"):
+      assert len(c["bodies"]) == 6, c["name"]
+      for b in c["bodies"][4:]:
+        assert tuned.class_of(*b)["name"] == c["name"] and 30 <= b[0] <= 200 and 0.4 <= b[2] <= 2.0
+    else:
+      assert len(c["bodies"]) == 1
+  assert cs == tw.population_bodies(tw.CLASSES, 6, seed=1, pool=512)  # the same bodies on a resume
+  assert cs != tw.population_bodies(tw.CLASSES, 6, seed=2, pool=512)
+  with pytest.raises(SystemExit):
+    tw.main(["--bodies-per-class", "6", "--body-seed", "0", "--generations", "0"])
+
+
 def test_a_walker_without_muscle_drive_collapses_and_the_fall_is_recorded():
   """Every reflex gain and prestimulation at zero (excitations at their 0.01 floor): nothing holds
   the body up, it falls within 2 s, as a collapse, and the walk says when; the exo's sensors never
