@@ -352,12 +352,13 @@ def test_simulate_gives_each_body_its_own_params():
 
 @pytest.mark.parametrize("early_stop", [False, True])
 def test_select_gains_keeps_the_own_class_where_it_walks_else_the_nearest_that_walks(monkeypatch, early_stop):
-  """`walker_tune.select_gains`'s rule, the walks stubbed (which class's gains fall on which body
-  is given): a body its own class walks in every condition keeps it; one that falls in any
-  condition takes the nearest class that walks all; one no class walks keeps its own and is
-  reported; every candidate walks the body's own key (its index). The candidates walk rank by rank,
-  one batch a rank and never two classes of one body in a batch; with `early_stop` a rank walks only
-  the bodies no earlier rank walked, else every body (one width a rank), the same choice either way."""
+  """`walker_tune.select_gains`'s rule, the walks stubbed (which class's gains fall on which body is
+  given): a body its own class walks in every condition keeps it; one that falls in any condition
+  takes the nearest class that walks all; one no class walks takes the class it stood longest on
+  (summed over the conditions; ties: the nearest) and is reported; every candidate walks the body's
+  own key (its index). The candidates walk rank by rank, one batch a rank and never two classes of
+  one body in a batch; with `early_stop` a rank walks only the bodies no earlier rank walked, else
+  every body (one width a rank), the same choice either way."""
   from hipexo_jax.experiment import walker_tune as T
   from hipexo_jax.physics.walker import tuned
   box = lambda m: {"mass_kg": m, "height_m": [1.2, 2.2], "speed_mps": [0.4, 2.0]}
@@ -370,19 +371,24 @@ def test_select_gains_keeps_the_own_class_where_it_walks_else_the_nearest_that_w
                                                            for m in ("zero-torque", "assist")}
   seen = []
 
+  # when each fall comes (s): body 2 stands longest on b (its second nearest), ties elsewhere
+  stood = {(2, 1.1): 0.6}
+
   def fake(lanes, modes, timings, seconds, seed, params, ids):
     fallen = [(int(i), round(float(p[0].g_sol), 2), mo) in falls for i, p, mo in zip(ids, params, modes)]
+    t_fall = [stood.get((int(i), round(float(p[0].g_sol), 2)), 0.2) for i, p in zip(ids, params)]
     seen.append(list(ids))
     return T.WalkScore(**{f: np.zeros(len(lanes)) for f in T.WalkScore.__dataclass_fields__
-                          if f != "fallen"}, fallen=np.asarray(fallen))
+                          if f not in ("fallen", "fall_time_s")}, fallen=np.asarray(fallen),
+                       fall_time_s=np.asarray(t_fall))
   monkeypatch.setattr(T, "simulate", fake)
   seen_gains = []
   real_gains = tuned.gains
   monkeypatch.setattr(tuned, "gains", lambda c: (seen_gains.append(c["name"]), real_gains(c))[1])
   chosen, rank, found = T.select_gains([(50.0, 1.7, 1.3), (90.0, 1.7, 1.3), (150.0, 1.7, 1.3)], seconds=1.0,
                                        early_stop=early_stop)
-  assert [c["name"] for c in chosen] == ["a", "a", "c"]
-  assert rank.tolist() == [0, 2, 0] and found.tolist() == [True, True, False]
+  assert [c["name"] for c in chosen] == ["a", "a", "b"]
+  assert rank.tolist() == [0, 2, 1] and found.tolist() == [True, True, False]
   n_c = len(T.SELECT_CONDITIONS)
   lanes = lambda which: [i for i in which for _ in range(n_c)]
   if early_stop:
@@ -394,6 +400,9 @@ def test_select_gains_keeps_the_own_class_where_it_walks_else_the_nearest_that_w
   per_rank = ([["a", "b", "c"], ["c", "b"], ["a", "a"]] if early_stop
               else [["a", "b", "c"], ["b", "c", "b"], ["c", "a", "a"]])
   assert seen_gains == [n for r in per_rank for n in r]
+  stood.clear()  # body 2 stands as long on every class: its own
+  chosen, rank, found = T.select_gains([(150.0, 1.7, 1.3)], seconds=1.0, ids=[2], early_stop=early_stop)
+  assert [c["name"] for c in chosen] == ["c"] and rank.tolist() == [0] and found.tolist() == [False]
 
 
 def test_walker_gains_checked_is_refused_for_the_tracked_human():

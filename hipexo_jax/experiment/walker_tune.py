@@ -280,12 +280,12 @@ def lane_means(values, lane_class, lane_cand, shape) -> np.ndarray:
 def tune_classes(class_bodies, seconds: float, generations: int, popsize: int = 32, sigma: float = 0.5,
                  seed: int = 0, x0s=None, strategies=None, conditions=CONDITIONS, log=print, on_generation=None,
                  budget_s: float | None = None, lane_batch: int | None = None):
-  """One CMA-ES per class (`tune`'s search and cost), every class's generation walked in one
-  batch (`make_class_evaluator`). `x0s` (K, dim): each class's start (default: the published
-  gains), walked as one of the first generation's candidates; `strategies`: pycma objects to continue (a resumed run). `on_generation(g, strategies,
-  bests, best_costs, walked)` after each generation (a checkpoint). Returns (strategies, bests
-  (K, dim), best costs (K,), history: per generation (seconds, best costs, share walked per
-  class))."""
+  """One CMA-ES per class (`tune`'s search and cost), every class's generation walked in one batch
+  (`make_class_evaluator`). `x0s` (K, dim): each class's start (default: the published gains),
+  walked as one of the first generation's candidates; `strategies`: pycma objects to continue (a
+  resumed run). `on_generation(g, strategies, bests, best_costs, walked)` after each generation (a
+  checkpoint). Returns (strategies, bests (K, dim), best costs (K,), history: per generation
+  (seconds, best costs, share walked per class))."""
   import cma
   K, dim = len(class_bodies), len(SEARCH)
   base = base_vector()
@@ -445,7 +445,9 @@ def select_gains(bodies, seconds: float = 10.0, seed: int = 0, conditions=SELECT
   """Each body's gains checked on the body itself: every shipped class's gains (the body's own
   first, then by distance; the nearest `candidates` of them, default all) walk the body for
   `seconds` in each of `conditions` (`SELECT_CONDITIONS`); the body takes the first in that order
-  that walks every condition, else its own class's. So a body its class carries keeps its class,
+  that walks every condition, else (none walks them all) the one it walked longest on, summed over
+  the conditions (the first such in its order: its own class where none stood longer). So a body
+  its class carries keeps its class,
   and one it drops is walked by a neighbour's gains where one does (a fitting step per subject
   before its protocol, as the issue's "per class, with a check that each subject walks"; body i's
   walks take the key fold_in(seed, ids[i]), default ids[i] = i).
@@ -467,7 +469,8 @@ def select_gains(bodies, seconds: float = 10.0, seed: int = 0, conditions=SELECT
   stop = (len(bodies) == 1 or runtime.walker_width_invariant()) if early_stop is None else early_stop
 
   def walks(which, j):
-    """ok (len(which),): body which[i]'s candidate of rank j walks every condition."""
+    """(ok, walked s) (len(which),): body which[i]'s candidate of rank j walks every condition, and
+    the seconds it walked, summed over them."""
     lanes, params, modes, timings, lane_ids = [], [], [], [], []
     for i in which:
       g = tuned.gains(ranks[i][j])
@@ -475,17 +478,21 @@ def select_gains(bodies, seconds: float = 10.0, seed: int = 0, conditions=SELECT
         lanes.append(tuple(bodies[i])), params.append(g), modes.append(mode), timings.append(t)
         lane_ids.append(ids[i])
     w = simulate(lanes, modes, np.asarray(timings, np.float32), seconds, seed, params=params, ids=lane_ids)
-    return (~np.asarray(w.fallen, bool)).reshape(len(which), len(conditions)).all(1)
+    fell = np.asarray(w.fallen, bool)
+    t = np.where(fell, np.minimum(np.asarray(w.fall_time_s, np.float64), seconds), seconds)
+    shape = (len(which), len(conditions))
+    return (~fell).reshape(shape).all(1), t.reshape(shape).sum(1)
 
   ok = np.zeros((len(bodies), k), bool)
+  walked = np.full((len(bodies), k), -1.0)  # a rank not walked (early_stop after a walking one): never chosen
   todo = np.arange(len(bodies))
   for j in range(k):
     if not len(todo):
       break
-    ok[todo, j] = walks(todo, j)
+    ok[todo, j], walked[todo, j] = walks(todo, j)
     if stop:
       todo = todo[~ok[todo, j]]
-  rank = np.where(ok.any(1), np.argmax(ok, 1), 0)
+  rank = np.where(ok.any(1), np.argmax(ok, 1), np.argmax(walked, 1))
   return [r[j] for r, j in zip(ranks, rank)], rank, ok.any(1)
 
 
