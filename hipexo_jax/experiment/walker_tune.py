@@ -447,10 +447,9 @@ def select_gains(bodies, seconds: float = 10.0, seed: int = 0, conditions=SELECT
   `seconds` in each of `conditions` (`SELECT_CONDITIONS`); the body takes the first in that order
   that walks every condition, else (none walks them all) the one it walked longest on, summed over
   the conditions (the first such in its order: its own class where none stood longer). So a body
-  its class carries keeps its class,
-  and one it drops is walked by a neighbour's gains where one does (a fitting step per subject
-  before its protocol, as the issue's "per class, with a check that each subject walks"; body i's
-  walks take the key fold_in(seed, ids[i]), default ids[i] = i).
+  its class carries keeps its class, and one it drops is walked by a neighbour's gains where one
+  does (a fitting step per subject before its protocol, as the issue's "per class, with a check
+  that each subject walks"; body i's walks take the key fold_in(seed, ids[i]), default ids[i] = i).
 
   The candidates walk rank by rank, one batch a rank (every body's own class, then every body's
   second nearest, ...): a walk of a body on one class never shares a batch with its walks on
